@@ -1,0 +1,264 @@
+"""Quadrotor UAV: Newton-Euler plant with rotor speeds squared as input, and
+the wrench mapper of Table 2.2 (Sec. 2.1.5, Eq. 2.24-2.26)."""
+
+import dataclasses
+
+import numpy as np
+from pydrake.math import RollPitchYaw_
+from pydrake.systems.framework import (
+    ContinuousStateIndex,
+    DiagramBuilder,
+    LeafSystem_,
+)
+from pydrake.systems.primitives import MatrixGain, Saturation
+from pydrake.systems.scalar_conversion import TemplateSystem
+
+from systems.checks import require_positive, require_shape
+
+QUADROTOR_STATE_SIZE = 12  # p (3), rpy (3), v world (3), w body (3)
+
+# Slices into the quadrotor state.
+POSITION = slice(0, 3)
+RPY = slice(3, 6)
+VELOCITY = slice(6, 9)
+BODY_RATES = slice(9, 12)
+
+
+@dataclasses.dataclass(frozen=True)
+class QuadrotorParams:
+    """Physical parameters of the quadrotor (Table 2.2 defaults)."""
+
+    mass: float = 1.5  # [kg]
+    inertia: tuple = (0.029125, 0.029125, 0.055225)  # diag J [kg m^2]
+    # Rotor centres (x, y) in the body frame [m].
+    rotor_positions: tuple = ((0.13, -0.22), (-0.13, 0.20), (0.13, 0.22),
+                              (-0.13, -0.20))
+    thrust_coefficient: float = 5.84e-6  # c_f [N s^2]
+    drag_thrust_ratio: float = 0.06  # c_tau [m]
+    spin_directions: tuple = (-1.0, -1.0, 1.0, 1.0)
+    max_rotor_speed: float = 1100.0  # [rad/s]
+    gravity: float = 9.81  # [m/s^2]
+
+    def validate(self):
+        for name in ("mass", "inertia", "thrust_coefficient",
+                     "drag_thrust_ratio", "max_rotor_speed", "gravity"):
+            require_positive(name, getattr(self, name))
+        require_shape("inertia", self.inertia, (3,))
+        require_shape("rotor_positions", self.rotor_positions, (4, 2))
+        spins = require_shape("spin_directions", self.spin_directions, (4,))
+        if not np.all(np.isin(spins, (-1.0, 1.0))):
+            raise ValueError(
+                f"spin_directions must be +1 or -1, got {self.spin_directions!r}")
+        if abs(np.linalg.det(self.force_matrix())) < 1e-30:
+            raise ValueError(
+                "rotor_positions and spin_directions give a singular force "
+                f"matrix: {self.rotor_positions!r}, {self.spin_directions!r}")
+        return self
+
+    @property
+    def inertia_matrix(self):
+        return np.diag(np.asarray(self.inertia, dtype=float))
+
+    def force_matrix(self):
+        """F with [T, tau_x, tau_y, tau_z] = F u^2 (Eq. 2.26)."""
+        positions = np.asarray(self.rotor_positions, dtype=float)
+        cf = self.thrust_coefficient
+        return np.vstack([
+            cf * np.ones(4),
+            cf * positions[:, 1],
+            -cf * positions[:, 0],
+            cf * self.drag_thrust_ratio * np.asarray(self.spin_directions),
+        ])
+
+    def wrench_mapper_matrix(self):
+        """M with u^2 = M [tau_x, tau_y, tau_z, T] (Table 2.2's mapper)."""
+        reorder = np.array([[0, 0, 0, 1], [1, 0, 0, 0], [0, 1, 0, 0],
+                            [0, 0, 1, 0]], dtype=float)
+        # F u^2 = [T, tau]; reorder maps [tau, T] -> [T, tau].
+        return np.linalg.solve(self.force_matrix(), reorder)
+
+    @property
+    def hover_thrust(self):
+        return self.mass * self.gravity
+
+    @property
+    def max_total_thrust(self):
+        return 4.0 * self.thrust_coefficient * self.max_rotor_speed**2
+
+
+def euler_rates_from_body_rates(rpy, w):
+    """rpy' for R = Rz(yaw) Ry(pitch) Rx(roll) and body angular velocity w.
+
+    Works on scalars of any Drake type and on stacked arrays (rpy and w of
+    shape (..., 3)); singular at pitch = +-pi/2.
+    """
+    roll, pitch = rpy[..., 0], rpy[..., 1]
+    sr, cr = np.sin(roll), np.cos(roll)
+    cp, tp = np.cos(pitch), np.tan(pitch)
+    wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
+    return np.stack([
+        wx + sr * tp * wy + cr * tp * wz,
+        cr * wy - sr * wz,
+        (sr * wy + cr * wz) / cp,
+    ], axis=-1)
+
+
+@TemplateSystem.define("QuadrotorPlant_")
+def QuadrotorPlant_(T):
+
+    class Impl(LeafSystem_[T]):
+        """Newton-Euler quadrotor driven by its rotor speeds squared.
+
+        .. pydrake_system::
+
+            name: QuadrotorPlant
+            input_ports:
+            - rotor_speeds_squared
+            - disturbance_force (optional)
+            output_ports:
+            - state
+            - pose
+            - velocity
+            - applied_wrench
+
+        State ``[p (3), rpy (3), v (3), w (3)]``: world position, roll-pitch-
+        yaw with R = Rz(psi) Ry(theta) Rx(phi) (Eq. 2.24), world velocity,
+        body angular velocity. Equations (Eq. 2.25-2.26)::
+
+            [T, tau] = F u^2
+            p' = v
+            rpy' = E(rpy)^-1 w           (consistent with R)
+            m v' = -m g e_z + R [0, 0, T] + f_d
+            J w' = -w x J w + tau
+
+        ``disturbance_force`` f_d is a world-frame force, zero when not
+        connected. ``pose = [p, psi]``; ``velocity = [v, psi']``;
+        ``applied_wrench = [tau_x, tau_y, tau_z, T]`` is what the rotors
+        produce (direct feedthrough). Supports double, AutoDiffXd and
+        Expression.
+        """
+
+        def _construct(self, params=None, converter=None):
+            LeafSystem_[T].__init__(self, converter)
+            self.params = (params or QuadrotorParams()).validate()
+            self._F = self.params.force_matrix()
+            self._J = np.asarray(self.params.inertia, dtype=float)
+            self.DeclareContinuousState(QUADROTOR_STATE_SIZE)
+            self.DeclareVectorInputPort("rotor_speeds_squared", 4)
+            self.DeclareVectorInputPort("disturbance_force", 3)
+            self.DeclareStateOutputPort("state", ContinuousStateIndex(0))
+            self.DeclareVectorOutputPort(
+                "pose", 4, self._calc_pose,
+                prerequisites_of_calc={self.all_state_ticket()})
+            self.DeclareVectorOutputPort(
+                "velocity", 4, self._calc_velocity,
+                prerequisites_of_calc={self.all_state_ticket()})
+            self.DeclareVectorOutputPort(
+                "applied_wrench", 4, self._calc_wrench)
+
+        def _construct_copy(self, other, converter=None):
+            Impl._construct(self, other.params, converter=converter)
+
+        def _state(self, context):
+            return context.get_continuous_state_vector().CopyToVector()
+
+        def _thrust_and_torques(self, context):
+            u2 = self.get_input_port(0).Eval(context)
+            return self._F @ u2  # [T, tau_x, tau_y, tau_z]
+
+        def DoCalcTimeDerivatives(self, context, derivatives):
+            x = self._state(context)
+            rpy, v, w = x[RPY], x[VELOCITY], x[BODY_RATES]
+            wrench = self._thrust_and_torques(context)
+            force = np.zeros(3)
+            disturbance = self.get_input_port(1)
+            if disturbance.HasValue(context):
+                force = disturbance.Eval(context)
+            params = self.params
+            R = RollPitchYaw_[T](rpy).ToRotationMatrix().matrix()
+            acceleration = (R[:, 2] * wrench[0] + force) / params.mass \
+                - np.array([0.0, 0.0, params.gravity])
+            Jw = self._J * w
+            w_dot = (wrench[1:] - np.cross(w, Jw)) / self._J
+            rpy_dot = euler_rates_from_body_rates(rpy, w)
+            derivatives.get_mutable_vector().SetFromVector(
+                np.concatenate([v, rpy_dot, acceleration, w_dot]))
+
+        def _calc_pose(self, context, output):
+            x = self._state(context)
+            output.SetFromVector(np.append(x[POSITION], x[5]))
+
+        def _calc_velocity(self, context, output):
+            x = self._state(context)
+            yaw_rate = euler_rates_from_body_rates(x[RPY], x[BODY_RATES])[2]
+            output.SetFromVector(np.append(x[VELOCITY], yaw_rate))
+
+        def _calc_wrench(self, context, output):
+            wrench = self._thrust_and_torques(context)
+            output.SetFromVector(np.append(wrench[1:], wrench[0]))
+
+    return Impl
+
+
+QuadrotorPlant = QuadrotorPlant_[None]
+
+
+def make_wrench_mapper(params=None):
+    """Wrench [tau_x, tau_y, tau_z, T] -> clipped rotor speeds squared.
+
+    .. pydrake_system::
+
+        name: wrench_mapper
+        input_ports:
+        - wrench
+        output_ports:
+        - rotor_speeds_squared
+
+    A ``MatrixGain`` with Table 2.2's mapper F^-1 followed by a
+    ``Saturation`` to [0, max_rotor_speed^2].
+    """
+    params = (params or QuadrotorParams()).validate()
+    builder = DiagramBuilder()
+    gain = builder.AddNamedSystem(
+        "inverse_force_matrix", MatrixGain(params.wrench_mapper_matrix()))
+    clip = builder.AddNamedSystem(
+        "rotor_speed_limits",
+        Saturation(np.zeros(4), np.full(4, params.max_rotor_speed**2)))
+    builder.Connect(gain.get_output_port(), clip.get_input_port())
+    builder.ExportInput(gain.get_input_port(), "wrench")
+    builder.ExportOutput(clip.get_output_port(), "rotor_speeds_squared")
+    diagram = builder.Build()
+    diagram.set_name("wrench_mapper")
+    return diagram
+
+
+def make_quadrotor(params=None, name="quadrotor"):
+    """The quadrotor plant behind its wrench mapper, as one Diagram.
+
+    .. pydrake_system::
+
+        name: quadrotor
+        input_ports:
+        - wrench
+        - disturbance_force (optional)
+        output_ports:
+        - state
+        - pose
+        - velocity
+        - applied_wrench
+        - rotor_speeds_squared
+    """
+    params = (params or QuadrotorParams()).validate()
+    builder = DiagramBuilder()
+    mapper = builder.AddNamedSystem("wrench_mapper", make_wrench_mapper(params))
+    plant = builder.AddNamedSystem("plant", QuadrotorPlant(params))
+    builder.Connect(mapper.get_output_port(), plant.get_input_port(0))
+    builder.ExportInput(mapper.get_input_port(), "wrench")
+    builder.ExportInput(plant.GetInputPort("disturbance_force"),
+                        "disturbance_force")
+    for port in ("state", "pose", "velocity", "applied_wrench"):
+        builder.ExportOutput(plant.GetOutputPort(port), port)
+    builder.ExportOutput(mapper.get_output_port(), "rotor_speeds_squared")
+    diagram = builder.Build()
+    diagram.set_name(name)
+    return diagram

@@ -1,0 +1,155 @@
+"""Leader reference trajectories: unicycle kinematics integrated exactly over
+piecewise-constant speed commands (Sec. 2.1.4, 2.1.6)."""
+
+import dataclasses
+
+import numpy as np
+from pydrake.systems.framework import LeafSystem
+
+from systems.checks import require_finite
+
+# The thesis' turn-rate profile: (start time [s], w [rad/s]).
+THESIS_TURN_RATES = ((0.0, 0.0), (10.0, 0.02), (20.0, 0.0), (30.0, -0.02),
+                     (40.0, 0.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class UnicycleReference:
+    """Reference pose, velocity and acceleration of a unicycle driven by a
+    constant speed and a piecewise-constant turn rate.
+
+    ``turn_rates`` holds (start time, w) pairs with increasing start times,
+    the first at 0; the last rate holds forever. ``altitude`` is the z of the
+    reference (0 for a ground robot, 2 m for the thesis' quadrotor). Each arc
+    is integrated in closed form, so the trajectory is exact.
+    """
+
+    speed: float = 0.05
+    turn_rates: tuple = THESIS_TURN_RATES
+    start: tuple = (0.0, 0.0, 0.0)  # x, y, heading
+    altitude: float = 0.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "turn_rates",
+                           tuple(tuple(float(v) for v in pair)
+                                 for pair in self.turn_rates))
+        object.__setattr__(self, "start", tuple(float(v) for v in self.start))
+        self.validate()
+        # Knots: the state at the start of every segment.
+        knots = [np.array(self.start)]
+        for (t0, w), (t1, _) in zip(self.turn_rates, self.turn_rates[1:]):
+            knots.append(self._advance(knots[-1], w, t1 - t0))
+        object.__setattr__(self, "_knots", knots)
+
+    def validate(self):
+        require_finite("speed", self.speed)
+        require_finite("altitude", self.altitude)
+        if len(self.start) != 3:
+            raise ValueError(f"start must be (x, y, heading), got {self.start!r}")
+        require_finite("start", self.start)
+        if not self.turn_rates:
+            raise ValueError("turn_rates must not be empty")
+        times = np.array([pair[0] for pair in self.turn_rates])
+        require_finite("turn_rates", [list(p) for p in self.turn_rates])
+        if any(len(pair) != 2 for pair in self.turn_rates):
+            raise ValueError(
+                f"turn_rates must be (start time, rate) pairs, got "
+                f"{self.turn_rates!r}")
+        if times[0] != 0.0 or np.any(np.diff(times) <= 0):
+            raise ValueError(
+                "turn_rates start times must begin at 0 and increase, got "
+                f"{times.tolist()!r}")
+        return self
+
+    def _advance(self, state, w, dt):
+        x, y, theta = state
+        v = self.speed
+        theta1 = theta + w * dt
+        if abs(w) < 1e-12:
+            return np.array([x + v * dt * np.cos(theta),
+                             y + v * dt * np.sin(theta), theta1])
+        return np.array([x + v / w * (np.sin(theta1) - np.sin(theta)),
+                         y - v / w * (np.cos(theta1) - np.cos(theta)), theta1])
+
+    def _segment(self, t):
+        times = [pair[0] for pair in self.turn_rates]
+        k = int(np.searchsorted(times, t, side="right")) - 1
+        k = max(k, 0)
+        return k, times[k], self.turn_rates[k][1]
+
+    def speed_commands(self, t):
+        """(v, w) at time t."""
+        _, _, w = self._segment(t)
+        return np.array([self.speed, w])
+
+    def pose(self, t):
+        """[x, y, heading] at time t (t < 0 is treated as 0)."""
+        t = max(float(t), 0.0)
+        k, t0, w = self._segment(t)
+        return self._advance(self._knots[k], w, t - t0)
+
+    def evaluate(self, t):
+        """(position (3), velocity (3), acceleration (3), heading, v, w)."""
+        x, y, theta = self.pose(t)
+        v, w = self.speed_commands(t)
+        c, s = np.cos(theta), np.sin(theta)
+        position = np.array([x, y, self.altitude])
+        velocity = np.array([v * c, v * s, 0.0])
+        acceleration = np.array([-v * w * s, v * w * c, 0.0])
+        return position, velocity, acceleration, theta, v, w
+
+
+class ReferenceSource(LeafSystem):
+    """Publishes a `UnicycleReference` as a function of time.
+
+    .. pydrake_system::
+
+        name: ReferenceSource
+        output_ports:
+        - position
+        - velocity
+        - acceleration
+        - pose
+        - speed_commands
+
+    ``pose = [x, y, z, heading]`` and ``speed_commands = [v, w]`` are what a
+    unicycle tracker needs; position, velocity and acceleration (world frame)
+    feed the quadrotor controller. No state; exact at every time.
+    """
+
+    def __init__(self, reference=None):
+        super().__init__()
+        self.reference = reference or UnicycleReference()
+        self._cache_time = None
+        self._cache = None
+        for name, size, index in (("position", 3, 0), ("velocity", 3, 1),
+                                  ("acceleration", 3, 2)):
+            self.DeclareVectorOutputPort(
+                name, size, self._make_calc(index),
+                prerequisites_of_calc={self.time_ticket()})
+        self.DeclareVectorOutputPort(
+            "pose", 4, self._calc_pose,
+            prerequisites_of_calc={self.time_ticket()})
+        self.DeclareVectorOutputPort(
+            "speed_commands", 2, self._calc_speeds,
+            prerequisites_of_calc={self.time_ticket()})
+
+    def _evaluate(self, t):
+        # The five ports are usually read at the same time: evaluate once.
+        if t != self._cache_time:
+            self._cache = self.reference.evaluate(t)
+            self._cache_time = t
+        return self._cache
+
+    def _make_calc(self, index):
+        def calc(context, output):
+            output.SetFromVector(self._evaluate(context.get_time())[index])
+        return calc
+
+    def _calc_pose(self, context, output):
+        position, _, _, theta, _, _ = self._evaluate(context.get_time())
+        output.SetFromVector(np.append(position, theta))
+
+    def _calc_speeds(self, context, output):
+        _, _, _, _, v, w = self._evaluate(context.get_time())
+        output.SetFromVector([v, w])

@@ -1,0 +1,222 @@
+"""Reference-tracking controllers: the unicycle tracking law (Eq. 2.16-2.20)
+and the quadrotor's cascaded PID (Eq. 2.27-2.29)."""
+
+import dataclasses
+
+import numpy as np
+from pydrake.systems.controllers import PidController
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import MatrixGain, Multiplexer
+
+from systems.checks import require_positive, require_nonnegative
+from systems.quadrotor import (
+    BODY_RATES,
+    POSITION,
+    QUADROTOR_STATE_SIZE,
+    RPY,
+    VELOCITY,
+    QuadrotorParams,
+    euler_rates_from_body_rates,
+)
+
+
+def wrap_angle(angle):
+    """Maps an angle (or array of angles) to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - np.asarray(angle), 2.0 * np.pi)
+
+
+@dataclasses.dataclass(frozen=True)
+class UnicycleTrackingGains:
+    """k1, k2, k3 of Eq. 2.20 (ours; the thesis does not give them)."""
+
+    k1: float = 3.0
+    k2: float = 60.0
+    k3: float = 4.0
+
+    def validate(self):
+        for field in dataclasses.fields(self):
+            require_positive(field.name, getattr(self, field.name))
+        return self
+
+
+class UnicycleTrackingController(LeafSystem):
+    """Trajectory-tracking law for a unicycle (Eq. 2.16-2.20, 2.23).
+
+    .. pydrake_system::
+
+        name: UnicycleTrackingController
+        input_ports:
+        - state
+        - reference_pose
+        - reference_speed_commands
+        output_ports:
+        - command
+
+    ``state = [x, y, theta]``; ``reference_pose = [x_d, y_d, z_d, theta_d]``;
+    ``reference_speed_commands = [v_d, w_d]``. The body-frame error
+    e_B = Rz(theta)^T [x_d - x, y_d - y, theta_d - theta] drives
+    u1 = -k1 e1, u2 = -k2 e2 - k3 e3, and the output ``command = [v, w]`` is
+    v = v_d cos(e3) - u1, w = w_d - u2. The heading error is wrapped to
+    (-pi, pi]. Stateless, direct feedthrough from every input.
+    """
+
+    def __init__(self, gains=None):
+        super().__init__()
+        self.gains = (gains or UnicycleTrackingGains()).validate()
+        self.DeclareVectorInputPort("state", 3)
+        self.DeclareVectorInputPort("reference_pose", 4)
+        self.DeclareVectorInputPort("reference_speed_commands", 2)
+        self.DeclareVectorOutputPort("command", 2, self._calc_command)
+
+    def body_frame_error(self, state, reference_pose):
+        x, y, theta = state
+        ex, ey = reference_pose[0] - x, reference_pose[1] - y
+        c, s = np.cos(theta), np.sin(theta)
+        return np.array([c * ex + s * ey, -s * ex + c * ey,
+                         wrap_angle(reference_pose[3] - theta)])
+
+    def _calc_command(self, context, output):
+        state = self.get_input_port(0).Eval(context)
+        e1, e2, e3 = self.body_frame_error(
+            state, self.get_input_port(1).Eval(context))
+        v_d, w_d = self.get_input_port(2).Eval(context)
+        g = self.gains
+        u1 = -g.k1 * e1
+        u2 = -g.k2 * e2 - g.k3 * e3
+        output.SetFromVector([v_d * np.cos(e3) - u1, w_d - u2])
+
+
+@dataclasses.dataclass(frozen=True)
+class QuadrotorTrackingGains:
+    """Gains of the cascaded quadrotor controller (ours; the thesis gives
+    none). Position gains act on accelerations [1/s^2, 1/s, 1/s^3];
+    attitude gains are scaled by the inertia (natural frequency form)."""
+
+    position_kp: tuple = (6.75, 6.75, 6.75)  # (s + 1.5)^3
+    position_kd: tuple = (4.5, 4.5, 4.5)
+    position_ki: tuple = (3.375, 3.375, 3.375)
+    attitude_kp: tuple = (150.0, 150.0, 60.0)
+    attitude_kd: tuple = (22.0, 22.0, 14.0)
+    max_tilt: float = 0.6  # roll/pitch set-point limit [rad]
+
+    def validate(self):
+        for name in ("position_kp", "position_kd", "attitude_kp",
+                     "attitude_kd", "max_tilt"):
+            require_positive(name, getattr(self, name))
+        require_nonnegative("position_ki", self.position_ki)
+        return self
+
+
+class QuadrotorAttitudeThrustController(LeafSystem):
+    """Inner loop of the cascade: a desired acceleration becomes roll/pitch
+    set-points, then thrust and torques (Eq. 2.27-2.29).
+
+    .. pydrake_system::
+
+        name: QuadrotorAttitudeThrustController
+        input_ports:
+        - state
+        - acceleration_command
+        - feedforward_acceleration
+        output_ports:
+        - wrench
+
+    With a = feedforward + command and desired yaw psi_d::
+
+        phi_d   = (sin psi_d a_x - cos psi_d a_y) / g          (Eq. 2.27)
+        theta_d = (cos psi_d a_x + sin psi_d a_y) / g          (Eq. 2.28)
+        T       = m (g + a_z) / (cos phi cos theta)            (gravity + tilt)
+        tau     = J (Kp (rpy_d - rpy) - Kd rpy')               (attitude PD)
+
+    ``wrench = [tau_x, tau_y, tau_z, T]``. The roll/pitch set-points are
+    clipped to +-max_tilt. Stateless.
+    """
+
+    def __init__(self, params=None, gains=None, desired_yaw=0.0):
+        super().__init__()
+        self.params = (params or QuadrotorParams()).validate()
+        self.gains = (gains or QuadrotorTrackingGains()).validate()
+        self.desired_yaw = float(desired_yaw)
+        self.DeclareVectorInputPort("state", QUADROTOR_STATE_SIZE)
+        self.DeclareVectorInputPort("acceleration_command", 3)
+        self.DeclareVectorInputPort("feedforward_acceleration", 3)
+        self.DeclareVectorOutputPort("wrench", 4, self._calc_wrench)
+
+    def _calc_wrench(self, context, output):
+        x = self.get_input_port(0).Eval(context)
+        a = self.get_input_port(1).Eval(context) \
+            + self.get_input_port(2).Eval(context)
+        p, g = self.params, self.params.gravity
+        psi_d = self.desired_yaw
+        s, c = np.sin(psi_d), np.cos(psi_d)
+        tilt = self.gains.max_tilt
+        roll_d = np.clip((s * a[0] - c * a[1]) / g, -tilt, tilt)
+        pitch_d = np.clip((c * a[0] + s * a[1]) / g, -tilt, tilt)
+        rpy = x[RPY]
+        rpy_dot = euler_rates_from_body_rates(rpy, x[BODY_RATES])
+        error = np.array([roll_d, pitch_d, psi_d]) - rpy
+        error[2] = wrap_angle(error[2])
+        torques = np.asarray(p.inertia) * (
+            np.asarray(self.gains.attitude_kp) * error
+            - np.asarray(self.gains.attitude_kd) * rpy_dot)
+        thrust = p.mass * (g + a[2]) / (np.cos(rpy[0]) * np.cos(rpy[1]))
+        output.SetFromVector(np.append(torques, thrust))
+
+
+def position_velocity_selector():
+    """MatrixGain picking [p, v] out of the 12-element quadrotor state."""
+    select = np.zeros((6, QUADROTOR_STATE_SIZE))
+    select[0:3, POSITION] = np.eye(3)
+    select[3:6, VELOCITY] = np.eye(3)
+    return MatrixGain(select)
+
+
+def make_quadrotor_tracking_controller(params=None, gains=None,
+                                       desired_yaw=0.0):
+    """The thesis' cascaded quadrotor controller as one Diagram.
+
+    .. pydrake_system::
+
+        name: quadrotor_tracking_controller
+        input_ports:
+        - state
+        - reference_position
+        - reference_velocity
+        - reference_acceleration
+        output_ports:
+        - wrench
+
+    Outer loop: Drake's ``PidController`` on position (desired state
+    [p_ref, v_ref]) gives an acceleration command; the reference
+    acceleration is the feed-forward. Inner loop:
+    `QuadrotorAttitudeThrustController`.
+    """
+    gains = (gains or QuadrotorTrackingGains()).validate()
+    builder = DiagramBuilder()
+    select = builder.AddNamedSystem("position_velocity",
+                                    position_velocity_selector())
+    desired = builder.AddNamedSystem("desired_state", Multiplexer([3, 3]))
+    pid = builder.AddNamedSystem(
+        "position_pid",
+        PidController(np.asarray(gains.position_kp, dtype=float),
+                      np.asarray(gains.position_ki, dtype=float),
+                      np.asarray(gains.position_kd, dtype=float)))
+    inner = builder.AddNamedSystem(
+        "attitude_thrust",
+        QuadrotorAttitudeThrustController(params, gains, desired_yaw))
+    builder.Connect(select.get_output_port(),
+                    pid.get_input_port_estimated_state())
+    builder.Connect(desired.get_output_port(),
+                    pid.get_input_port_desired_state())
+    builder.Connect(pid.get_output_port_control(),
+                    inner.GetInputPort("acceleration_command"))
+    state_in = builder.ExportInput(select.get_input_port(), "state")
+    builder.ConnectInput(state_in, inner.GetInputPort("state"))
+    builder.ExportInput(desired.get_input_port(0), "reference_position")
+    builder.ExportInput(desired.get_input_port(1), "reference_velocity")
+    builder.ExportInput(inner.GetInputPort("feedforward_acceleration"),
+                        "reference_acceleration")
+    builder.ExportOutput(inner.get_output_port(), "wrench")
+    diagram = builder.Build()
+    diagram.set_name("quadrotor_tracking_controller")
+    return diagram
