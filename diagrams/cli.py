@@ -1,0 +1,207 @@
+"""The `formation` command line."""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+USAGE_ERROR = 2
+
+
+class UsageError(Exception):
+    """A bad argument or input file: printed on one line, exit code 2."""
+
+
+def _positive_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return value
+
+
+def _positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return value
+
+
+def _writable_folder(path):
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as error:
+        raise UsageError(f"cannot create output folder {path!r}: "
+                         f"{error.strerror}") from None
+    if not os.access(path, os.W_OK):
+        raise UsageError(f"output folder {path!r} is not writable")
+    return path
+
+
+def _load_scenario(name):
+    from diagrams.library import get_scenario
+    try:
+        return get_scenario(name)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+
+
+def _apply_overrides(scenario, args):
+    """--distance, --mpc-solver, --horizon, --mpc-period on every MPC."""
+    import dataclasses
+
+    from diagrams.scenario import MpcSpec
+    changes = {key: value for key, value in (
+        ("distance", getattr(args, "distance", None)),
+        ("solver", getattr(args, "mpc_solver", None)),
+        ("horizon", getattr(args, "horizon", None)),
+        ("period", getattr(args, "mpc_period", None))) if value is not None}
+    if not changes:
+        return scenario
+    agents = [dataclasses.replace(
+        agent, controller=dataclasses.replace(agent.controller, **changes))
+        if isinstance(agent.controller, MpcSpec) else agent
+        for agent in scenario.agents]
+    try:
+        return scenario.replace(agents=agents)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+
+
+def _progress_printer(enabled):
+    if not enabled:
+        return None
+
+    def show(sim_time, duration, wall):
+        width = 30
+        done = int(width * sim_time / duration)
+        rate = sim_time / wall if wall > 0 else float("inf")
+        sys.stderr.write(f"\r[{'#' * done}{'.' * (width - done)}] "
+                         f"{sim_time:6.1f}/{duration:.1f} s  "
+                         f"real-time factor {rate:5.2f}")
+        if sim_time >= duration:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+    return show
+
+
+def command_list(args):
+    from diagrams.library import SCENARIOS
+    for name, factory in SCENARIOS.items():
+        print(f"{name:20s} {factory().description}")
+    return 0
+
+
+def command_run(args):
+    from diagrams.build import build
+    from diagrams.library import DEFAULT_SCENARIO
+    from diagrams.metrics import summarize
+    scenario = _load_scenario(args.scenario or DEFAULT_SCENARIO)
+    scenario = _apply_overrides(scenario, args)
+    out = _writable_folder(args.out)
+    built = build(scenario)
+    duration = args.duration or scenario.duration
+    show_progress = not args.quiet and sys.stderr.isatty() and duration > 2
+    run = built.simulate(duration, seed=args.seed,
+                         progress=_progress_printer(show_progress))
+    summary = summarize(run)
+    path = os.path.join(out, "summary.json")
+    with open(path, "w") as f:
+        json.dump(summary, f, indent=2)
+    written = [path]
+    if not args.no_plots:
+        from diagrams.plots import plot_run
+        written += plot_run(run, out)
+    if not args.quiet:
+        print(f"{scenario.name}: {duration:g} s simulated in "
+              f"{run.wall_time:.1f} s")
+        for item in written:
+            print(f"wrote {item}")
+    return 0
+
+
+def command_graph(args):
+    from diagrams.build import build
+    scenario = _load_scenario(args.scenario)
+    if not args.out.endswith((".svg", ".dot")):
+        raise UsageError(f"--out must end in .svg or .dot, got {args.out!r}")
+    folder = os.path.dirname(os.path.abspath(args.out))
+    _writable_folder(folder)
+    dot = build(scenario).diagram.GetGraphvizString(max_depth=args.depth)
+    if args.out.endswith(".dot"):
+        with open(args.out, "w") as f:
+            f.write(dot)
+    else:
+        try:
+            result = subprocess.run(["dot", "-Tsvg", "-o", args.out],
+                                    input=dot, text=True,
+                                    capture_output=True, check=False)
+        except FileNotFoundError:
+            raise UsageError("SVG output needs Graphviz's `dot` (apt-get "
+                             "install graphviz); or write .dot") from None
+        if result.returncode != 0:
+            raise UsageError(f"dot failed: {result.stderr.strip()}")
+    if not args.quiet:
+        print(f"wrote {args.out}")
+    return 0
+
+
+def make_parser():
+    parser = argparse.ArgumentParser(
+        prog="formation",
+        description="Bearing-only leader-follower formations of quadrotors "
+                    "and unicycles, simulated in Drake.")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    listing = commands.add_parser("list", help="list the scenarios")
+    listing.set_defaults(handler=command_list)
+
+    run = commands.add_parser("run", help="simulate a scenario; write "
+                              "summary.json and plots")
+    run.add_argument("scenario", nargs="?", help="scenario name (default: "
+                     "the full team)")
+    run.add_argument("--duration", type=_positive_float,
+                     help="simulated seconds (default: the scenario's)")
+    run.add_argument("--out", default="out", help="output folder")
+    run.add_argument("--seed", type=int, help="random seed for the noise")
+    run.add_argument("--no-plots", action="store_true")
+    run.add_argument("--quiet", action="store_true",
+                     help="no progress bar and no messages")
+    run.add_argument("--distance", choices=("true", "nominal", "estimated"),
+                     help="distance source of every follower MPC")
+    run.add_argument("--mpc-solver", help="QP or NLP solver of every MPC")
+    run.add_argument("--horizon", type=_positive_int,
+                     help="MPC shooting intervals N")
+    run.add_argument("--mpc-period", type=_positive_float,
+                     help="MPC shooting interval and update period [s]")
+    run.set_defaults(handler=command_run)
+
+    graph = commands.add_parser("graph", help="write the diagram's graph")
+    graph.add_argument("scenario")
+    graph.add_argument("--out", required=True, help="FILE.svg or FILE.dot")
+    graph.add_argument("--depth", type=int, default=1,
+                       help="how deep to expand subdiagrams (default 1)")
+    graph.add_argument("--quiet", action="store_true")
+    graph.set_defaults(handler=command_graph)
+    return parser
+
+
+def main(argv=None):
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.handler(args)
+    except UsageError as error:
+        print(f"formation: error: {error}", file=sys.stderr)
+        return USAGE_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

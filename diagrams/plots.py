@@ -1,0 +1,147 @@
+"""PNG figures of a run, like the thesis' figures: trajectories against the
+reference, errors, velocities, and actuator signals with their limits."""
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from diagrams.metrics import _bearings, edges_of  # noqa: E402
+from diagrams.scenario import TrackingSpec  # noqa: E402
+from systems.bearing import normalized_desired_bearing  # noqa: E402
+from systems.distance_follower import polar_coordinates  # noqa: E402
+
+
+def _save(fig, folder, name):
+    path = os.path.join(folder, name)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_trajectories(run, folder):
+    has_air = any(a.kind == "quadrotor" for a in run.scenario.agents)
+    fig = plt.figure(figsize=(12 if has_air else 7, 5.5))
+    ax = fig.add_subplot(1, 2 if has_air else 1, 1)
+    tracker = next(a for a in run.scenario.agents if a.role != "follower")
+    reference = run.reference_positions(tracker.name)
+    ax.plot(reference[0], reference[1], "k--", lw=1, label="reference")
+    for name, log in run.agents.items():
+        line, = ax.plot(log.pose[0], log.pose[1], label=name)
+        ax.plot(log.pose[0, 0], log.pose[1, 0], "o", color=line.get_color())
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("trajectories (x-y); o marks the start")
+    ax.axis("equal")
+    ax.grid(True)
+    ax.legend()
+    if has_air:
+        ax3 = fig.add_subplot(1, 2, 2, projection="3d")
+        ax3.plot(*reference, "k--", lw=1, label="reference")
+        for name, log in run.agents.items():
+            ax3.plot(log.pose[0], log.pose[1], log.pose[2], label=name)
+        ax3.set_xlabel("x [m]")
+        ax3.set_ylabel("y [m]")
+        ax3.set_zlabel("z [m]")
+        ax3.set_title("trajectories (3-D)")
+        ax3.legend()
+    return _save(fig, folder, "trajectories.png")
+
+
+def plot_errors(run, folder):
+    trackers = [a for a in run.scenario.agents
+                if isinstance(a.controller, TrackingSpec)]
+    edges = edges_of(run.scenario)
+    rows = len(trackers) + len(edges)
+    fig, axes = plt.subplots(rows, 1, figsize=(9, 2.8 * rows), squeeze=False)
+    axes = axes[:, 0]
+    k = 0
+    for agent in trackers:
+        log = run.agents[agent.name]
+        error = run.reference_positions(agent.name) - log.pose[:3]
+        for i, axis in enumerate("xyz"):
+            if agent.kind == "unicycle" and axis == "z":
+                continue
+            axes[k].plot(log.times, error[i], label=f"e_{axis}")
+        axes[k].plot(log.times, np.linalg.norm(error, axis=0), "k",
+                     lw=1, label="||e||")
+        axes[k].set_ylabel("error [m]")
+        axes[k].set_title(f"{agent.name}: tracking error p_ref - p")
+        k += 1
+    for observer, target, desired, kind in edges:
+        a, b = run.agents[observer], run.agents[target]
+        if desired is not None:
+            g = _bearings(a.pose, b.pose)
+            g_star = normalized_desired_bearing(desired)
+            for i, axis in enumerate("xyz"):
+                axes[k].plot(a.times, g_star[i] - g[i], label=f"e_g{axis}")
+            axes[k].plot(a.times, np.linalg.norm(g_star[:, None] - g,
+                                                 axis=0), "k", lw=1,
+                         label="||g* - g||")
+            axes[k].set_ylabel("bearing error [-]")
+            axes[k].set_title(f"bearing error {observer} -> {target}")
+        else:
+            polar = np.array([polar_coordinates(a.pose[:, i], b.pose[:, i])
+                              for i in range(a.pose.shape[1])]).T
+            axes[k].plot(a.times, polar[0], label="rho [m]")
+            axes[k].plot(a.times, polar[1], label="alpha [rad]")
+            axes[k].set_ylabel("rho [m], alpha [rad]")
+            axes[k].set_title(f"distance and angle {observer} -> {target}")
+        k += 1
+    for ax in axes:
+        ax.grid(True)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    return _save(fig, folder, "errors.png")
+
+
+def plot_velocities(run, folder):
+    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    labels = ["v_x [m/s]", "v_y [m/s]", "v_z [m/s]", "heading rate [rad/s]"]
+    for name, log in run.agents.items():
+        for i in range(4):
+            axes[i].plot(log.times, log.velocity[i], label=name)
+    for ax, label in zip(axes, labels):
+        ax.set_ylabel(label)
+        ax.grid(True)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title("world velocities")
+    axes[-1].set_xlabel("time [s]")
+    return _save(fig, folder, "velocities.png")
+
+
+def plot_actuators(run, folder):
+    names = list(run.agents)
+    fig, axes = plt.subplots(len(names), 1, figsize=(9, 2.8 * len(names)),
+                             squeeze=False, sharex=True)
+    for ax, name in zip(axes[:, 0], names):
+        log = run.agents[name]
+        handles = run.built.agents[name]
+        limit = handles.actuator_limit
+        if handles.spec.kind == "unicycle":
+            labels, unit = ["w_R", "w_L"], "wheel speed [rad/s]"
+            ax.axhline(-limit, color="r", ls="--", lw=1)
+        else:
+            labels = [f"rotor {i + 1}" for i in range(4)]
+            unit = "rotor speed [rad/s]"
+            ax.axhline(0.0, color="r", ls="--", lw=1)
+        ax.axhline(limit, color="r", ls="--", lw=1, label="limits")
+        for i, label in enumerate(labels):
+            ax.plot(log.times, log.actuator[i], label=label, lw=1)
+        ax.set_ylabel(unit)
+        ax.set_title(f"{name}: actuators")
+        ax.grid(True)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[-1, 0].set_xlabel("time [s]")
+    return _save(fig, folder, "actuators.png")
+
+
+def plot_run(run, folder):
+    """Writes every figure into `folder`; returns their paths."""
+    os.makedirs(folder, exist_ok=True)
+    return [plot_trajectories(run, folder), plot_errors(run, folder),
+            plot_velocities(run, folder), plot_actuators(run, folder)]

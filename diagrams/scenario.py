@@ -1,0 +1,292 @@
+"""Scenarios as data: agents, their initial states and controllers, the
+leader's reference, sensing edges and noise. `diagrams.build` turns one into
+a Drake diagram; `diagrams.library` holds the built-in ones.
+
+Every dataclass validates itself on construction and raises a ValueError
+whose message starts with the key path of the bad value (``agents[2].kind``),
+so that scenario files get one-line errors.
+"""
+
+import dataclasses
+import math
+from typing import Optional, Union
+
+import numpy as np
+
+from systems.reference import THESIS_TURN_RATES
+
+AGENT_KINDS = ("unicycle", "quadrotor")
+ROLES = ("tracker", "leader", "follower")
+DISTANCE_MODES = ("true", "nominal", "estimated")
+
+
+def _fail(path, message):
+    raise ValueError(f"{path}: {message}")
+
+
+def _vector(path, value, size):
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        _fail(path, f"must be a list of {size} numbers, got {value!r}")
+    if array.shape != (size,):
+        _fail(path, f"must be a list of {size} numbers, got {value!r}")
+    if not np.all(np.isfinite(array)):
+        _fail(path, f"must be finite, got {value!r}")
+    return tuple(float(v) for v in array)
+
+
+def _number(path, value, positive=False, nonnegative=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        _fail(path, f"must be a number, got {value!r}")
+    if not math.isfinite(value):
+        _fail(path, f"must be finite, got {value!r}")
+    if positive and value <= 0:
+        _fail(path, f"must be positive, got {value!r}")
+    if nonnegative and value < 0:
+        _fail(path, f"must be non-negative, got {value!r}")
+    return float(value)
+
+
+def _choice(path, value, choices):
+    if value not in choices:
+        _fail(path, f"must be one of {', '.join(choices)}; got {value!r}")
+    return value
+
+
+@dataclasses.dataclass(frozen=True)
+class ReferenceSpec:
+    """The leader's reference: unicycle kinematics at constant speed with a
+    piecewise-constant turn rate; a quadrotor flies it at `altitude`."""
+
+    speed: float = 0.05
+    turn_rates: tuple = THESIS_TURN_RATES  # (start time, rate) pairs
+    altitude: float = 2.0  # z of a quadrotor's reference [m]
+    start: tuple = (0.0, 0.0, 0.0)  # x, y, heading
+
+    def check(self, path="reference"):
+        object.__setattr__(self, "speed", _number(f"{path}.speed", self.speed))
+        object.__setattr__(self, "altitude",
+                           _number(f"{path}.altitude", self.altitude))
+        object.__setattr__(self, "start",
+                           _vector(f"{path}.start", self.start, 3))
+        rates = []
+        for k, pair in enumerate(self.turn_rates):
+            rates.append(_vector(f"{path}.turn_rates[{k}]", pair, 2))
+        if not rates or rates[0][0] != 0.0 or any(
+                b[0] <= a[0] for a, b in zip(rates, rates[1:])):
+            _fail(f"{path}.turn_rates",
+                  "start times must begin at 0 and increase")
+        object.__setattr__(self, "turn_rates", tuple(rates))
+
+    def __post_init__(self):
+        self.check()
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackingSpec:
+    """Track the scenario's reference (Eq. 2.16-2.20 or 2.27-2.29)."""
+
+    type: str = "tracking"
+
+
+@dataclasses.dataclass(frozen=True)
+class DistanceFollowerSpec:
+    """Distance/angle leader-follower (Sec. 3.3) for a unicycle."""
+
+    leader: str = ""
+    desired_distance: float = 0.3
+    desired_angle: float = math.pi / 6
+    gain: float = 1.0
+    type: str = "distance"
+
+    def check(self, path):
+        if not isinstance(self.leader, str) or not self.leader:
+            _fail(f"{path}.leader", "must name the leader agent")
+        _number(f"{path}.desired_distance", self.desired_distance,
+                positive=True)
+        _number(f"{path}.desired_angle", self.desired_angle)
+        _number(f"{path}.gain", self.gain, positive=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class MpcSpec:
+    """A bearing-only follower MPC (SPEC 4.1 for quadrotors, 4.2 for
+    unicycles). `weights` overrides entries of the follower's default
+    weights by name (see `systems.mpc`); `desired_bearing` is g* of the
+    edge follower -> leader in the follower's heading frame."""
+
+    leader: str = ""
+    desired_bearing: tuple = (0.6, 0.6, 0.52)
+    horizon: int = 80
+    period: float = 0.001
+    solver: str = "osqp"
+    distance: str = "true"
+    nominal_distance: float = 1.0
+    weights: dict = dataclasses.field(default_factory=dict)
+    # Bearing of the leader to the follower, in the leader's frame, when the
+    # graph is undirected (App. D); None for the directed edge only.
+    reverse_desired_bearing: Optional[tuple] = None
+    type: str = "mpc"
+
+    def check(self, path):
+        if not isinstance(self.leader, str) or not self.leader:
+            _fail(f"{path}.leader", "must name the leader agent")
+        g = np.array(_vector(f"{path}.desired_bearing",
+                             self.desired_bearing, 3))
+        if np.linalg.norm(g) < 1e-9:
+            _fail(f"{path}.desired_bearing",
+                  f"must be nonzero, got {self.desired_bearing!r}")
+        if self.reverse_desired_bearing is not None:
+            r = np.array(_vector(f"{path}.reverse_desired_bearing",
+                                 self.reverse_desired_bearing, 3))
+            if np.linalg.norm(r) < 1e-9:
+                _fail(f"{path}.reverse_desired_bearing",
+                      f"must be nonzero, got {self.reverse_desired_bearing!r}")
+        if isinstance(self.horizon, bool) or not isinstance(
+                self.horizon, int) or self.horizon < 1:
+            _fail(f"{path}.horizon",
+                  f"must be a positive integer, got {self.horizon!r}")
+        _number(f"{path}.period", self.period, positive=True)
+        from systems.mpc.solvers import SOLVERS
+        _choice(f"{path}.solver", self.solver, SOLVERS)
+        _choice(f"{path}.distance", self.distance, DISTANCE_MODES)
+        _number(f"{path}.nominal_distance", self.nominal_distance,
+                positive=True)
+        if not isinstance(self.weights, dict):
+            _fail(f"{path}.weights",
+                  f"must be a mapping of weight names, got {self.weights!r}")
+
+
+ControllerSpec = Union[TrackingSpec, DistanceFollowerSpec, MpcSpec]
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentSpec:
+    """One robot: its kind, role, initial state and controller."""
+
+    name: str
+    kind: str
+    role: str
+    position: tuple
+    heading: float = 0.0
+    velocity: tuple = (0.0, 0.0, 0.0)  # initial world velocity (quadrotor)
+    controller: ControllerSpec = TrackingSpec()
+
+    def check(self, path):
+        if not isinstance(self.name, str) or not self.name.isidentifier():
+            _fail(f"{path}.name",
+                  f"must be an identifier like ugv_1, got {self.name!r}")
+        _choice(f"{path}.kind", self.kind, AGENT_KINDS)
+        _choice(f"{path}.role", self.role, ROLES)
+        position = _vector(f"{path}.position", self.position, 3)
+        if self.kind == "unicycle" and position[2] != 0.0:
+            _fail(f"{path}.position",
+                  f"a unicycle lives at z = 0, got z = {position[2]!r}")
+        object.__setattr__(self, "position", position)
+        object.__setattr__(self, "heading",
+                           _number(f"{path}.heading", self.heading))
+        object.__setattr__(self, "velocity",
+                           _vector(f"{path}.velocity", self.velocity, 3))
+        controller = self.controller
+        if isinstance(controller, DistanceFollowerSpec):
+            if self.kind != "unicycle":
+                _fail(f"{path}.controller",
+                      "the distance follower drives a unicycle only")
+            controller.check(f"{path}.controller")
+        elif isinstance(controller, MpcSpec):
+            controller.check(f"{path}.controller")
+        elif not isinstance(controller, TrackingSpec):
+            _fail(f"{path}.controller", f"unknown controller {controller!r}")
+        if self.role == "follower" and isinstance(controller, TrackingSpec):
+            _fail(f"{path}.controller",
+                  "a follower needs a distance or mpc controller")
+        if self.role != "follower" and not isinstance(controller,
+                                                      TrackingSpec):
+            _fail(f"{path}.role",
+                  f"only a follower can use a {controller.type} controller")
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseSpec:
+    """White noise on what followers receive (Sec. 5.5, SPEC 4.4).
+
+    ``velocity`` maps a follower name to the standard deviation per axis of
+    the noise added to the leader velocity it receives [m/s]; ``bearing``
+    is the standard deviation added to every bearing measurement before it
+    is normalised again. Samples are drawn every ``period`` seconds."""
+
+    velocity: dict = dataclasses.field(default_factory=dict)
+    bearing: float = 0.0
+    period: float = 0.001
+
+    def check(self, path="noise"):
+        if not isinstance(self.velocity, dict):
+            _fail(f"{path}.velocity", "must map follower names to sigmas")
+        for name, sigma in self.velocity.items():
+            _vector(f"{path}.velocity.{name}", sigma, 3)
+            if min(sigma) < 0:
+                _fail(f"{path}.velocity.{name}",
+                      f"must be non-negative, got {sigma!r}")
+        _number(f"{path}.bearing", self.bearing, nonnegative=True)
+        _number(f"{path}.period", self.period, positive=True)
+
+    @property
+    def active(self):
+        return self.bearing > 0 or any(
+            max(s) > 0 for s in self.velocity.values())
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """A team of agents, the reference the tracker or leader follows, and
+    the default duration of a run."""
+
+    name: str
+    description: str
+    agents: tuple
+    reference: ReferenceSpec = ReferenceSpec()
+    duration: float = 50.0
+    noise: NoiseSpec = NoiseSpec()
+    log_period: float = 0.01
+
+    def __post_init__(self):
+        object.__setattr__(self, "agents", tuple(self.agents))
+        if not self.agents:
+            _fail("agents", "a scenario needs at least one agent")
+        names = []
+        for k, agent in enumerate(self.agents):
+            if not isinstance(agent, AgentSpec):
+                _fail(f"agents[{k}]", f"must be an agent, got {agent!r}")
+            agent.check(f"agents[{k}]")
+            if agent.name in names:
+                _fail(f"agents[{k}].name", f"duplicate name {agent.name!r}")
+            names.append(agent.name)
+        for k, agent in enumerate(self.agents):
+            leader = getattr(agent.controller, "leader", None)
+            if leader is not None:
+                if leader not in names:
+                    _fail(f"agents[{k}].controller.leader",
+                          f"unknown agent {leader!r}")
+                if leader == agent.name:
+                    _fail(f"agents[{k}].controller.leader",
+                          "an agent cannot follow itself")
+        for name in self.noise.velocity:
+            if name not in names:
+                _fail(f"noise.velocity.{name}", f"unknown agent {name!r}")
+        self.reference.check()
+        self.noise.check()
+        _number("duration", self.duration, positive=True)
+        _number("log_period", self.log_period, positive=True)
+
+    def agent(self, name):
+        for agent in self.agents:
+            if agent.name == name:
+                return agent
+        raise KeyError(name)
+
+    def followers(self):
+        return [a for a in self.agents if a.role == "follower"]
+
+    def replace(self, **changes):
+        return dataclasses.replace(self, **changes)
