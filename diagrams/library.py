@@ -48,13 +48,98 @@ def ugv_distance_lf():
         ])
 
 
+UAV_FOLLOWER = AgentSpec(
+    name="uav_follower", kind="quadrotor", role="follower",
+    position=(-0.15, 0.0, 1.04), velocity=(0.1, 0.0, -0.46),
+    controller=MpcSpec(leader="uav_leader",
+                       desired_bearing=(0.6, 0.6, 0.52915)))
+UGV_1 = AgentSpec(
+    name="ugv_1", kind="unicycle", role="follower", position=(-0.3, 0.0, 0.0),
+    controller=MpcSpec(leader="uav_leader", desired_bearing=(0.6, 0.6, 0.52)))
+# The thesis gives no g* for ugv_2: the mirror of ugv_1's keeps the two
+# apart (one bearing would bring both to one point).
+UGV_2 = AgentSpec(
+    name="ugv_2", kind="unicycle", role="follower", position=(0.3, 0.0, 0.0),
+    controller=MpcSpec(leader="uav_leader",
+                       desired_bearing=(0.6, -0.6, 0.52)))
+
+# Sec. 5.5: Simulink band-limited white noise of power 0.001 sampled every
+# 1 ms has sigma = sqrt(0.001 / 0.001) = 1 m/s per sample.
+THESIS_NOISE = NoiseSpec(velocity={"ugv_1": (1.0, 0.0, 0.0),
+                                   "ugv_2": (1.0, 1.0, 0.0)},
+                         period=0.001)
+
+
+def ugv_ugv():
+    g_star = (1.0 / math.sqrt(2.0), 1.0 / math.sqrt(2.0), 0.0)
+    return Scenario(
+        name="ugv-ugv",
+        description="Unicycle follower with a bearing MPC behind a unicycle "
+                    "leader, undirected edge (App. D).",
+        agents=[
+            AgentSpec(name="ugv_leader", kind="unicycle", role="leader",
+                      position=(0.0, 0.0, 0.0)),
+            AgentSpec(name="ugv_follower", kind="unicycle", role="follower",
+                      position=(0.15, 0.15, 0.0),
+                      controller=MpcSpec(
+                          leader="ugv_leader", desired_bearing=g_star,
+                          reverse_desired_bearing=tuple(-v for v in g_star))),
+        ])
+
+
+def uav_uav():
+    return Scenario(
+        name="uav-uav",
+        description="Quadrotor follower with a bearing MPC behind the "
+                    "quadrotor leader (Sec. 5.1).",
+        agents=[UAV_LEADER, UAV_FOLLOWER])
+
+
+def uav_ugv():
+    return Scenario(
+        name="uav-ugv",
+        description="Unicycle follower with a bearing MPC below the "
+                    "quadrotor leader (Sec. 5.2).",
+        agents=[UAV_LEADER, UGV_1])
+
+
+def uav_2ugv():
+    return Scenario(
+        name="uav-2ugv",
+        description="Two unicycle followers, one MPC each, below the "
+                    "quadrotor leader (Sec. 5.3).",
+        agents=[UAV_LEADER, UGV_1, UGV_2])
+
+
+def team():
+    return Scenario(
+        name="team",
+        description="The whole team in one diagram: quadrotor leader, "
+                    "quadrotor follower and two unicycle followers (Sec. 5.4).",
+        agents=[UAV_LEADER, UAV_FOLLOWER, UGV_1, UGV_2])
+
+
+def team_noise():
+    return team().replace(
+        name="team-noise",
+        description="The team with white noise on the leader velocity the "
+                    "unicycles receive (Sec. 5.5).",
+        noise=THESIS_NOISE)
+
+
 SCENARIOS = {
     "ugv-tracking": ugv_tracking,
     "uav-tracking": uav_tracking,
     "ugv-distance-lf": ugv_distance_lf,
+    "ugv-ugv": ugv_ugv,
+    "uav-uav": uav_uav,
+    "uav-ugv": uav_ugv,
+    "uav-2ugv": uav_2ugv,
+    "team": team,
+    "team-noise": team_noise,
 }
 
-DEFAULT_SCENARIO = "ugv-distance-lf"
+DEFAULT_SCENARIO = "team"
 
 
 def scenario_names():

@@ -1,0 +1,164 @@
+"""Wires one follower MPC into a scenario's diagram: its bearing sensor,
+the leader's message (with optional noise), its distance source and the
+MPC itself. A follower sees only what this wiring gives it."""
+
+import numpy as np
+from pydrake.common import RandomDistribution
+from pydrake.systems.primitives import (
+    Adder,
+    ConstantVectorSource,
+    MatrixGain,
+    Multiplexer,
+    RandomSource,
+)
+
+from systems.bearing import BearingSensor
+from systems.mpc import quadrotor_follower, unicycle_follower
+from systems.mpc.distance import DistanceEstimator, RelativeDistance
+from systems.mpc.quadrotor_follower import QuadrotorFollowerMpc
+from systems.mpc.unicycle_follower import UnicycleFollowerMpc
+
+
+def _quadrotor_message(builder, name, leader):
+    """[v, w, rpy, tau, T] of a quadrotor leader."""
+    select = np.zeros((9, 12))
+    select[0:3, 6:9] = np.eye(3)  # v
+    select[3:6, 9:12] = np.eye(3)  # w
+    select[6:9, 3:6] = np.eye(3)  # rpy
+    gain = builder.AddNamedSystem(f"{name}_leader_state_message",
+                                  MatrixGain(select))
+    mux = builder.AddNamedSystem(f"{name}_leader_message", Multiplexer([9, 4]))
+    builder.Connect(leader.system.GetOutputPort("state"), gain.get_input_port())
+    builder.Connect(gain.get_output_port(), mux.get_input_port(0))
+    builder.Connect(leader.system.GetOutputPort("applied_wrench"),
+                    mux.get_input_port(1))
+    return mux.get_output_port()
+
+
+def _unicycle_message(builder, name, leader):
+    """[v (3), heading rate, heading] of any leader."""
+    mux = builder.AddNamedSystem(f"{name}_leader_signals", Multiplexer([4, 4]))
+    builder.Connect(leader.system.GetOutputPort("velocity"),
+                    mux.get_input_port(0))
+    builder.Connect(leader.system.GetOutputPort("pose"), mux.get_input_port(1))
+    select = np.zeros((5, 8))
+    select[0:4, 0:4] = np.eye(4)
+    select[4, 7] = 1.0
+    gain = builder.AddNamedSystem(f"{name}_leader_message", MatrixGain(select))
+    builder.Connect(mux.get_output_port(), gain.get_input_port())
+    return gain.get_output_port()
+
+
+def _white_noise(builder, name, sigmas, size, period):
+    """Gaussian white noise held for `period`, scaled per entry by
+    `sigmas` into a vector of `size` (the first len(sigmas) entries)."""
+    source = builder.AddNamedSystem(
+        f"{name}_source",
+        RandomSource(RandomDistribution.kGaussian, len(sigmas), period))
+    scale = np.zeros((size, len(sigmas)))
+    scale[:len(sigmas), :] = np.diag(sigmas)
+    gain = builder.AddNamedSystem(f"{name}_scale", MatrixGain(scale))
+    builder.Connect(source.get_output_port(), gain.get_input_port())
+    return gain.get_output_port()
+
+
+def _add_noise(builder, name, clean, noise):
+    adder = builder.AddNamedSystem(name, Adder(2, clean.size()))
+    builder.Connect(clean, adder.get_input_port(0))
+    builder.Connect(noise, adder.get_input_port(1))
+    return adder.get_output_port()
+
+
+def add_mpc_follower(builder, built, follower, leader):
+    """Adds the MPC of `follower` (AgentHandles) following `leader`."""
+    spec = follower.spec.controller
+    name = follower.spec.name
+    noise = built.scenario.noise
+    if follower.spec.kind == "quadrotor":
+        if leader.spec.kind != "quadrotor":
+            raise ValueError(
+                f"{name}: a quadrotor follower MPC needs a quadrotor leader "
+                f"(it matches the leader's attitude and thrust), got "
+                f"{leader.spec.kind} {leader.spec.name!r}")
+        message = _quadrotor_message(builder, name, leader)
+        size = quadrotor_follower.MESSAGE_SIZE
+        mpc = QuadrotorFollowerMpc(
+            desired_bearing=spec.desired_bearing, horizon=spec.horizon,
+            period=spec.period, weights=spec.weights, solver=spec.solver,
+            params=follower.plant.params)
+    else:
+        message = _unicycle_message(builder, name, leader)
+        size = unicycle_follower.MESSAGE_SIZE
+        mpc = UnicycleFollowerMpc(
+            desired_bearing=spec.desired_bearing, horizon=spec.horizon,
+            period=spec.period, weights=spec.weights, solver=spec.solver,
+            params=follower.plant.params,
+            reverse_desired_bearing=spec.reverse_desired_bearing)
+    sigmas = noise.velocity.get(name)
+    if sigmas is not None and max(sigmas) > 0:
+        message = _add_noise(
+            builder, f"{name}_noisy_leader_message", message,
+            _white_noise(builder, f"{name}_velocity_noise", list(sigmas),
+                         size, noise.period))
+    mpc = builder.AddNamedSystem(f"{name}_mpc", mpc)
+    sensor = builder.AddNamedSystem(
+        f"{name}_bearing_sensor",
+        BearingSensor(observer=name, neighbors=(leader.spec.name,)))
+    builder.Connect(follower.system.GetOutputPort("pose"),
+                    sensor.GetInputPort("observer_pose"))
+    builder.Connect(leader.system.GetOutputPort("pose"),
+                    sensor.GetInputPort("neighbor_pose_0"))
+    if noise.bearing > 0:
+        builder.Connect(
+            _white_noise(builder, f"{name}_bearing_noise",
+                         [noise.bearing] * 3, 3, noise.period),
+            sensor.GetInputPort("noise"))
+    builder.Connect(sensor.get_output_port(), mpc.GetInputPort("bearing"))
+    builder.Connect(message, mpc.GetInputPort("leader_message"))
+    state_port = "state" if follower.spec.kind == "quadrotor" else "pose"
+    builder.Connect(follower.system.GetOutputPort(state_port),
+                    mpc.get_input_port(0))
+    distance = _add_distance_source(builder, built, follower, leader, spec,
+                                    sensor, message)
+    builder.Connect(distance, mpc.GetInputPort("distance"))
+    command = mpc.get_output_port()
+    builder.Connect(command, follower.system.GetInputPort(
+        "wrench" if follower.spec.kind == "quadrotor" else "command"))
+    follower.command_output = command
+    built.mpcs[name] = mpc
+    return mpc
+
+
+def _add_distance_source(builder, built, follower, leader, spec, sensor,
+                         message):
+    name = follower.spec.name
+    if spec.distance == "true":
+        source = builder.AddNamedSystem(f"{name}_true_distance",
+                                        RelativeDistance())
+        builder.Connect(follower.system.GetOutputPort("pose"),
+                        source.get_input_port(0))
+        builder.Connect(leader.system.GetOutputPort("pose"),
+                        source.get_input_port(1))
+        return source.get_output_port()
+    if spec.distance == "nominal":
+        source = builder.AddNamedSystem(
+            f"{name}_nominal_distance",
+            ConstantVectorSource([spec.nominal_distance]))
+        return source.get_output_port()
+    estimator = builder.AddNamedSystem(
+        f"{name}_distance_estimator",
+        DistanceEstimator(period=spec.period,
+                          initial_distance=spec.nominal_distance,
+                          leader_size=message.size()))
+    heading = builder.AddNamedSystem(
+        f"{name}_heading", MatrixGain(np.array([[0.0, 0.0, 0.0, 1.0]])))
+    builder.Connect(follower.system.GetOutputPort("pose"),
+                    heading.get_input_port())
+    builder.Connect(sensor.get_output_port(), estimator.GetInputPort("bearing"))
+    builder.Connect(follower.system.GetOutputPort("velocity"),
+                    estimator.GetInputPort("follower_velocity"))
+    builder.Connect(heading.get_output_port(),
+                    estimator.GetInputPort("follower_heading"))
+    builder.Connect(message, estimator.GetInputPort("leader_velocity"))
+    built.distance_estimators[name] = estimator
+    return estimator.get_output_port()

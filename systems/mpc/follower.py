@@ -1,0 +1,174 @@
+"""The LeafSystem shared by the follower MPCs: a periodic real-time
+iteration whose command and plan live in discrete state."""
+
+import time
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from systems.mpc.ocp import MultipleShootingQp
+from systems.mpc.solvers import NLP_SOLVERS, make_backend
+
+
+def diagonal_weights(defaults, overrides, name):
+    """Merges user weight overrides (name -> list of diagonal entries) into
+    the defaults; raises ValueError naming a bad key or value."""
+    weights = {key: np.asarray(value, dtype=float)
+               for key, value in defaults.items()}
+    for key, value in (overrides or {}).items():
+        if key not in weights:
+            raise ValueError(f"{name} weights: unknown weight {key!r}; known: "
+                             f"{', '.join(weights)}")
+        try:
+            array = np.asarray(value, dtype=float).ravel()
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} weights.{key} must be numbers, got "
+                             f"{value!r}") from None
+        if array.size == 1:
+            array = np.full(weights[key].size, array[0])
+        if array.shape != weights[key].shape:
+            raise ValueError(
+                f"{name} weights.{key} must have {weights[key].size} entries, "
+                f"got {array.size}")
+        if not np.all(np.isfinite(array)) or np.any(array < 0):
+            raise ValueError(f"{name} weights.{key} must be finite and "
+                             f"non-negative, got {value!r}")
+        weights[key] = array
+    return weights
+
+
+class FollowerMpc(LeafSystem):
+    """Base of the follower MPCs (float only: it calls a solver).
+
+    Every ``period`` seconds it reads its inputs, linearises the prediction
+    model about the previous plan shifted by one interval, solves one QP
+    (or the full NLP for IPOPT/SNOPT) and stores the first input in the
+    discrete state behind the ``command`` output, so the output is not
+    direct feedthrough. When a solve fails, returns non-finite values or
+    leaves the input bounds, the shifted previous plan is applied instead
+    and the failure is counted. The QP duals used for the next warm start
+    are a solver cache outside the context.
+    """
+
+    def __init__(self, model, horizon, period, stage_weights,
+                 terminal_weights, solver="osqp", stage_scale=1.0):
+        super().__init__()
+        if not period > 0:
+            raise ValueError(f"MPC period must be positive, got {period!r}")
+        self.model = model
+        self.solver_name = solver
+        self.period = float(period)
+        self.qp = MultipleShootingQp(model, horizon, period, stage_weights,
+                                     terminal_weights, stage_scale)
+        self.backend = make_backend(self.qp, solver)
+        self._command_index = self.DeclareDiscreteState(model.nu)
+        self._plan_index = self.DeclareDiscreteState(self.qp.n + 1)
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        self._y = None
+        self.reset_statistics()
+
+    def declare_command_output(self, name="command"):
+        return self.DeclareStateOutputPort(name, self._command_index)
+
+    # ---- subclasses -------------------------------------------------
+    def read_problem(self, context):
+        """(x0, dynamics params, reference) from the input ports."""
+        raise NotImplementedError
+
+    def initial_input(self, reference):
+        raise NotImplementedError
+
+    # ---- the real-time iteration ------------------------------------
+    def reset(self, context):
+        """Clears the plan and the statistics (call before a run)."""
+        self.reset_statistics()
+        self._y = None
+        context.SetDiscreteState(self._plan_index,
+                                 np.zeros(self.qp.n + 1))
+
+    def reset_statistics(self):
+        self.step_times, self.linearize_times = [], []
+        self.solve_times, self.iterations = [], []
+        self.solves = 0
+        self.failures = 0
+
+    def _guess(self, plan, x0, reference):
+        qp, N = self.qp, self.qp.N
+        if plan[0] == 0.0:  # no plan yet
+            X = np.tile(x0, (N + 1, 1))
+            U = np.tile(self.initial_input(reference), (N, 1))
+            return X, U
+        X, U = qp.split(plan[1:])
+        X = np.vstack([X[1:], X[-1:]])
+        U = np.vstack([U[1:], U[-1:]])
+        return X, U
+
+    def _within_bounds(self, U):
+        C = np.asarray(self.model.input_matrix)
+        values = U @ C.T
+        tol = 1e-4 * (1.0 + np.abs(self.model.input_upper))
+        return bool(np.all(values <= self.model.input_upper + tol)
+                    and np.all(values >= self.model.input_lower - tol))
+
+    def step(self, x0, params, reference, plan):
+        """One real-time iteration; returns (command, new plan)."""
+        start = time.perf_counter()
+        X, U = self._guess(plan, x0, reference)
+        self.qp.linearize(x0, X, U, params, reference)
+        linearized = time.perf_counter()
+        X[0] = x0
+        z_guess = self.qp.stack(X, U)
+        y_guess = None if self._y is None else self.qp.shift_duals(self._y)
+        try:
+            if self.solver_name in NLP_SOLVERS:
+                result = self.backend.solve(z_guess, y_guess, x0, params,
+                                            reference)
+            else:
+                result = self.backend.solve(z_guess, y_guess)
+            ok = result.success and np.all(np.isfinite(result.z))
+            X_new, U_new = self.qp.split(result.z)
+            ok = ok and self._within_bounds(U_new)
+        except (RuntimeError, ValueError):
+            ok = False
+        self.solves += 1
+        if ok:
+            self._y = result.y
+            command = np.clip(U_new[0], *self._box())
+            new_plan = np.concatenate([[1.0], result.z])
+            self.iterations.append(result.iterations)
+        else:
+            self.failures += 1
+            self._y = None
+            command = np.clip(U[0], *self._box())
+            new_plan = np.concatenate([[1.0], self.qp.stack(X, U)])
+        done = time.perf_counter()
+        self.step_times.append(done - start)
+        self.linearize_times.append(linearized - start)
+        self.solve_times.append(done - linearized)
+        return command, new_plan
+
+    def _box(self):
+        """Per-input box implied by the input constraints (for clipping)."""
+        C = np.asarray(self.model.input_matrix)
+        if C.shape[0] == C.shape[1] and np.allclose(C, np.eye(C.shape[0])):
+            return self.model.input_lower, self.model.input_upper
+        return np.full(C.shape[1], -np.inf), np.full(C.shape[1], np.inf)
+
+    def _update(self, context, discrete_state):
+        x0, params, reference = self.read_problem(context)
+        plan = context.get_discrete_state(self._plan_index).get_value()
+        command, new_plan = self.step(x0, params, reference, plan)
+        discrete_state.set_value(self._command_index, command)
+        discrete_state.set_value(self._plan_index, new_plan)
+
+    def statistics(self):
+        """The `summary.json` entry: solves, failures, step times [s]."""
+        times = np.asarray(self.step_times)
+        if times.size == 0:
+            step = {"median": None, "p95": None, "max": None}
+        else:
+            step = {"median": float(np.median(times)),
+                    "p95": float(np.percentile(times, 95)),
+                    "max": float(np.max(times))}
+        return {"solves": int(self.solves), "failures": int(self.failures),
+                "solver": self.solver_name, "step_time_s": step}

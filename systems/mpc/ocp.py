@@ -1,0 +1,269 @@
+"""The optimal control problem shared by every follower MPC.
+
+Multiple shooting over N intervals of length h with an RK4 integrator and a
+least-squares cost (MATMPC's formulation, Eq. 5.1)::
+
+    min  sum_k 1/2 ||r_k(x_k, u_k)||^2_W + 1/2 ||r_N(x_N)||^2_WN
+    s.t. x_0 = x_hat,  x_{k+1} = RK4(x_k, u_k),  lc <= C u_k <= uc
+
+solved by Gauss-Newton SQP with one QP per control step (real-time
+iteration): dynamics and residuals are linearised about the previous plan
+shifted by one interval. The QP's sparsity is fixed once; every step only
+rewrites values (vectorised over the horizon, no Python loop over stages).
+
+A prediction model provides, for stacked stages (arrays of shape (M, ...)):
+``nx, nu, nr, nr_terminal``; structural masks ``A_pattern (nx, nx)``,
+``B_pattern (nx, nu)``, ``residual_x_pattern (nr, nx)``,
+``residual_u_pattern (nr, nu)``, ``terminal_x_pattern (nr_terminal, nx)``;
+``dynamics(x, u, p)``; ``dynamics_jacobians(x, u, p) -> (A, B)``;
+``stage_residuals(x, u, ref) -> (r, Jx, Ju)``;
+``terminal_residuals(x, ref) -> (r, Jx)``; and the input constraint
+``input_matrix (nc, nu), input_lower (nc,), input_upper (nc,)``.
+"""
+
+import numpy as np
+import scipy.sparse as sparse
+
+
+def rk4_step(model, x, u, p, h):
+    """One RK4 step for stacked stages: (x_next, A_d, B_d) with the exact
+    Jacobians of the discrete map (chain rule through the four stages)."""
+    k1 = model.dynamics(x, u, p)
+    A1, B1 = model.dynamics_jacobians(x, u, p)
+    x2 = x + 0.5 * h * k1
+    k2 = model.dynamics(x2, u, p)
+    A2, B2 = model.dynamics_jacobians(x2, u, p)
+    x3 = x + 0.5 * h * k2
+    k3 = model.dynamics(x3, u, p)
+    A3, B3 = model.dynamics_jacobians(x3, u, p)
+    x4 = x + h * k3
+    k4 = model.dynamics(x4, u, p)
+    A4, B4 = model.dynamics_jacobians(x4, u, p)
+    # d k_i / d(x, u) stacked as [A | B] so that one matmul serves both.
+    J1 = np.concatenate([A1, B1], axis=2)
+    J2 = np.concatenate([A2, B2], axis=2) + 0.5 * h * (A2 @ J1)
+    J3 = np.concatenate([A3, B3], axis=2) + 0.5 * h * (A3 @ J2)
+    J4 = np.concatenate([A4, B4], axis=2) + h * (A4 @ J3)
+    J = (h / 6.0) * (J1 + 2.0 * J2 + 2.0 * J3 + J4)
+    nx = x.shape[1]
+    x_next = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x_next, J[:, :, :nx] + np.eye(nx), J[:, :, nx:]
+
+
+def rk4_pattern(A_pattern, B_pattern):
+    """Structural nonzeros of RK4's discrete Jacobians (A^k up to k = 4)."""
+    nx = A_pattern.shape[0]
+    A = A_pattern.astype(int)
+    reach = np.eye(nx, dtype=int)
+    power = np.eye(nx, dtype=int)
+    inputs = B_pattern.astype(int)
+    total_B = inputs.copy()
+    for _ in range(4):
+        power = np.minimum(power @ A, 1)
+        reach = np.minimum(reach + power, 1)
+    for _ in range(3):
+        inputs = np.minimum(A @ inputs, 1)
+        total_B = np.minimum(total_B + inputs, 1)
+    return reach.astype(bool), total_B.astype(bool)
+
+
+class _SparseLayout:
+    """Builds a CSC matrix from blocks whose values change but whose
+    structure is fixed: `slots` name each nonzero, `values[slot]` is set
+    per step, `data()` returns the CSC data array."""
+
+    def __init__(self, shape):
+        self.shape = shape
+        self.rows, self.cols, self.initial = [], [], []
+        self.count = 0
+
+    def add(self, rows, cols, values=0.0):
+        """Adds entries (with constant or initial `values`); their slots."""
+        rows = np.asarray(rows).ravel()
+        cols = np.asarray(cols).ravel()
+        slots = np.arange(self.count, self.count + rows.size)
+        self.rows.append(rows)
+        self.cols.append(cols)
+        self.initial.append(np.broadcast_to(values, rows.shape).astype(float))
+        self.count += rows.size
+        return slots
+
+    def finish(self):
+        rows = np.concatenate(self.rows)
+        cols = np.concatenate(self.cols)
+        ids = np.arange(1, self.count + 1, dtype=float)
+        matrix = sparse.csc_matrix((ids, (rows, cols)), shape=self.shape)
+        if matrix.nnz != self.count:
+            raise AssertionError("duplicate entries in a sparse layout")
+        matrix.sort_indices()
+        self.order = matrix.data.astype(int) - 1  # CSC position -> slot
+        self.values = np.concatenate(self.initial)
+        self.matrix = matrix
+        return self
+
+    def data(self):
+        return self.values[self.order]
+
+    def csc(self):
+        return sparse.csc_matrix(
+            (self.data(), self.matrix.indices, self.matrix.indptr),
+            shape=self.shape)
+
+
+def _block_indices(row_offsets, col_offsets, pattern):
+    """Global (rows, cols) of a pattern placed at each pair of offsets."""
+    local_rows, local_cols = np.nonzero(pattern)
+    rows = row_offsets[:, None] + local_rows[None, :]
+    cols = col_offsets[:, None] + local_cols[None, :]
+    return rows, cols, local_rows, local_cols
+
+
+class MultipleShootingQp:
+    """The RTI quadratic program of one follower MPC, with fixed sparsity.
+
+    ``stage_scale`` multiplies every stage cost (1 for the thesis' plain sum,
+    h to weight stages by their duration as acados does).
+    """
+
+    REGULARIZATION = 1e-8  # keeps the Hessian positive definite
+
+    def __init__(self, model, horizon, step, stage_weights, terminal_weights,
+                 stage_scale=1.0):
+        self.model = model
+        self.N = N = int(horizon)
+        self.h = float(step)
+        nx, nu = model.nx, model.nu
+        self.W = np.asarray(stage_weights, dtype=float) * stage_scale
+        self.WN = np.asarray(terminal_weights, dtype=float)
+        if self.W.shape != (model.nr,) or self.WN.shape != (
+                model.nr_terminal,):
+            raise ValueError(
+                f"weights must have {model.nr} stage and {model.nr_terminal} "
+                f"terminal entries, got {self.W.shape} and {self.WN.shape}")
+        if np.any(self.W < 0) or np.any(self.WN < 0) or not np.all(
+                np.isfinite(np.concatenate([self.W, self.WN]))):
+            raise ValueError("weights must be finite and non-negative")
+        self.n = n = (N + 1) * nx + N * nu
+        C = np.asarray(model.input_matrix, dtype=float)
+        self.nc = nc = C.shape[0]
+        self.m = m = (N + 1) * nx + N * nc
+        self.x_offsets = np.arange(N + 1) * nx
+        self.u_offsets = (N + 1) * nx + np.arange(N) * nu
+        self._build_hessian_layout()
+        self._build_constraint_layout(C)
+        self.lower = np.zeros(m)
+        self.upper = np.zeros(m)
+        self.lower[(N + 1) * nx:] = np.tile(model.input_lower, N)
+        self.upper[(N + 1) * nx:] = np.tile(model.input_upper, N)
+        self.q = np.zeros(n)
+
+    # ---- structure ---------------------------------------------------
+    def _build_hessian_layout(self):
+        model, N = self.model, self.N
+        nx, nu = model.nx, model.nu
+        M = np.concatenate([model.residual_x_pattern,
+                            model.residual_u_pattern], axis=1).astype(int)
+        stage = np.minimum(M.T @ M, 1).astype(bool) | np.eye(nx + nu,
+                                                              dtype=bool)
+        terminal = np.minimum(model.terminal_x_pattern.T.astype(int)
+                              @ model.terminal_x_pattern.astype(int),
+                              1).astype(bool) | np.eye(nx, dtype=bool)
+        layout = _SparseLayout((self.n, self.n))
+        # Stage k couples (x_k, u_k): place its upper triangle.
+        local_r, local_c = np.nonzero(np.triu(stage))
+
+        def glob(local, k):
+            # Local index in [0, nx + nu) of stage k -> global index.
+            return np.where(local < nx, self.x_offsets[k] + local,
+                            self.u_offsets[k] + local - nx)
+        ks = np.arange(N)[:, None]
+        rows = glob(local_r[None, :], ks)
+        cols = glob(local_c[None, :], ks)
+        self._stage_hess = (layout.add(rows, cols), local_r, local_c)
+        term_r, term_c = np.nonzero(np.triu(terminal))
+        self._terminal_hess = (
+            layout.add(self.x_offsets[N] + term_r, self.x_offsets[N] + term_c),
+            term_r, term_c)
+        self.P_layout = layout.finish()
+
+    def _build_constraint_layout(self, C):
+        model, N = self.model, self.N
+        nx, nu = model.nx, model.nu
+        Ad_pattern, Bd_pattern = rk4_pattern(model.A_pattern, model.B_pattern)
+        self.Ad_pattern, self.Bd_pattern = Ad_pattern, Bd_pattern
+        layout = _SparseLayout((self.m, self.n))
+        layout.add(np.arange((N + 1) * nx), np.arange((N + 1) * nx), 1.0)
+        dyn_rows = nx + np.arange(N) * nx
+        rows, cols, self._Ad_r, self._Ad_c = _block_indices(
+            dyn_rows, self.x_offsets[:N], Ad_pattern)
+        self._Ad_slots = layout.add(rows, cols)
+        rows, cols, self._Bd_r, self._Bd_c = _block_indices(
+            dyn_rows, self.u_offsets, Bd_pattern)
+        self._Bd_slots = layout.add(rows, cols)
+        con_rows = (N + 1) * nx + np.arange(N) * self.nc
+        pattern = C != 0
+        rows, cols, lr, lc = _block_indices(con_rows, self.u_offsets, pattern)
+        layout.add(rows, cols, np.tile(C[lr, lc], N))
+        self.A_layout = layout.finish()
+
+    # ---- values --------------------------------------------------------
+    def linearize(self, x0, X, U, params, reference):
+        """Rewrites the QP about the plan (X (N+1, nx), U (N, nu))."""
+        model, N, nx = self.model, self.N, self.model.nx
+        X_next, Ad, Bd = rk4_step(model, X[:N], U, params, self.h)
+        # x_{k+1} - Ad x_k - Bd u_k = F(xb, ub) - Ad xb - Bd ub
+        defect = X_next - np.einsum("kij,kj->ki", Ad, X[:N]) \
+            - np.einsum("kij,kj->ki", Bd, U)
+        self.A_layout.values[self._Ad_slots] = -Ad[:, self._Ad_r,
+                                                   self._Ad_c].ravel()
+        self.A_layout.values[self._Bd_slots] = -Bd[:, self._Bd_r,
+                                                   self._Bd_c].ravel()
+        self.lower[:nx] = x0
+        self.upper[:nx] = x0
+        self.lower[nx:(N + 1) * nx] = defect.ravel()
+        self.upper[nx:(N + 1) * nx] = defect.ravel()
+        # Gauss-Newton cost about the plan.
+        r, Jx, Ju = model.stage_residuals(X[:N], U, reference)
+        J = np.concatenate([Jx, Ju], axis=2)  # (N, nr, nx + nu)
+        WJ = self.W[None, :, None] * J
+        H = np.einsum("kri,krj->kij", J, WJ)
+        Z = np.concatenate([X[:N], U], axis=1)
+        g = np.einsum("kri,kr->ki", WJ, r - np.einsum("kri,ki->kr", J, Z))
+        slots, lr, lc = self._stage_hess
+        H = H + self.REGULARIZATION * np.eye(nx + model.nu)[None]
+        self.P_layout.values[slots] = H[:, lr, lc].ravel()
+        rN, JN = model.terminal_residuals(X[N], reference)
+        WJN = self.WN[:, None] * JN
+        HN = JN.T @ WJN + self.REGULARIZATION * np.eye(nx)
+        slots, lr, lc = self._terminal_hess
+        self.P_layout.values[slots] = HN[lr, lc]
+        gN = WJN.T @ (rN - JN @ X[N])
+        q = self.q
+        q[:(N + 1) * nx].reshape(N + 1, nx)[:N] = g[:, :nx]
+        q[:(N + 1) * nx].reshape(N + 1, nx)[N] = gN
+        q[(N + 1) * nx:] = g[:, nx:].ravel()
+
+    def split(self, z):
+        """(X (N+1, nx), U (N, nu)) from the stacked decision vector."""
+        nx, nu, N = self.model.nx, self.model.nu, self.N
+        return (z[:(N + 1) * nx].reshape(N + 1, nx),
+                z[(N + 1) * nx:].reshape(N, nu))
+
+    def stack(self, X, U):
+        return np.concatenate([X.ravel(), U.ravel()])
+
+    def cost(self, X, U, reference):
+        """The nonlinear least-squares cost of a plan (for checks)."""
+        r, _, _ = self.model.stage_residuals(X[:self.N], U, reference)
+        rN, _ = self.model.terminal_residuals(X[self.N], reference)
+        return 0.5 * np.sum(self.W * r**2) + 0.5 * np.sum(self.WN * rN**2)
+
+    def shift_duals(self, y):
+        """Duals of the previous QP shifted one interval (warm start)."""
+        nx, nc, N = self.model.nx, self.nc, self.N
+        y = y.copy()
+        dyn = y[nx:(N + 1) * nx].reshape(N, nx)
+        dyn[:-1] = dyn[1:].copy()
+        con = y[(N + 1) * nx:].reshape(N, nc)
+        con[:-1] = con[1:].copy()
+        return y

@@ -1,0 +1,213 @@
+"""Backends that solve a `MultipleShootingQp`.
+
+* ``osqp`` (default): one persistent OSQP workspace per MPC; every step
+  rewrites q, bounds and the values of P and A (fixed sparsity) and warm
+  starts primal and dual from the shifted previous solution. This is the
+  fast path.
+* ``drake-osqp``, ``clarabel``: the same QP as one Drake
+  `MathematicalProgram`, built once and updated in place
+  (`UpdateCoefficients`), solved by Drake's `OsqpSolver` or
+  `ClarabelSolver`. The reference path for the QP.
+* ``ipopt``, ``snopt``: the full nonlinear program (RK4 defects as
+  nonlinear constraints, the least-squares cost as written), built once as a
+  `MathematicalProgram` whose costs and constraints read the current
+  parameters, solved to convergence every step. For reference: slow.
+"""
+
+import dataclasses
+
+import numpy as np
+import osqp
+from pydrake.autodiffutils import (
+    ExtractGradient,
+    ExtractValue,
+    InitializeAutoDiff,
+)
+from pydrake.solvers import (
+    ClarabelSolver,
+    IpoptSolver,
+    MathematicalProgram,
+    OsqpSolver,
+    SnoptSolver,
+)
+
+from systems.mpc.ocp import rk4_step
+
+QP_SOLVERS = ("osqp", "drake-osqp", "clarabel")
+NLP_SOLVERS = ("ipopt", "snopt")
+SOLVERS = QP_SOLVERS + NLP_SOLVERS
+
+
+@dataclasses.dataclass
+class SolveResult:
+    z: np.ndarray  # stacked [X, U]
+    y: np.ndarray  # constraint duals (QP backends), or None
+    success: bool
+    iterations: int
+    status: str
+
+
+class OsqpBackend:
+    """Persistent OSQP workspace with primal and dual warm start."""
+
+    def __init__(self, qp, eps_abs=1e-6, eps_rel=1e-6, max_iter=400):
+        self.qp = qp
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            qp.P_layout.csc(), qp.q, qp.A_layout.csc(), qp.lower, qp.upper,
+            verbose=False, eps_abs=eps_abs, eps_rel=eps_rel,
+            max_iter=max_iter, polishing=False, warm_starting=True,
+            adaptive_rho=True, check_termination=10)
+
+    def solve(self, z_guess, y_guess):
+        qp = self.qp
+        self.solver.update(q=qp.q, l=qp.lower, u=qp.upper,
+                           Px=qp.P_layout.data(), Ax=qp.A_layout.data())
+        if y_guess is None:
+            self.solver.warm_start(x=z_guess)
+        else:
+            self.solver.warm_start(x=z_guess, y=y_guess)
+        result = self.solver.solve()
+        status = str(result.info.status)
+        success = result.info.status_val in (1, 2)  # solved (inaccurate)
+        return SolveResult(z=np.asarray(result.x, dtype=float).copy(),
+                           y=np.asarray(result.y, dtype=float).copy(),
+                           success=success, iterations=int(result.info.iter),
+                           status=status)
+
+
+class DrakeQpBackend:
+    """The QP as a MathematicalProgram, built once, updated in place."""
+
+    def __init__(self, qp, solver="drake-osqp"):
+        self.qp = qp
+        self.prog = MathematicalProgram()
+        self.z = self.prog.NewContinuousVariables(qp.n, "z")
+        self.cost = self.prog.AddQuadraticCost(
+            self._full_hessian(), qp.q, self.z, is_convex=True)
+        self.constraint = self.prog.AddLinearConstraint(
+            qp.A_layout.csc(), qp.lower, qp.upper, self.z)
+        self.solver = ClarabelSolver() if solver == "clarabel" \
+            else OsqpSolver()
+        if solver != "clarabel":
+            from pydrake.solvers import SolverOptions
+            self.options = SolverOptions()
+            for name, value in (("eps_abs", 1e-6), ("eps_rel", 1e-6),
+                                ("max_iter", 4000), ("polish", 0)):
+                self.options.SetOption(OsqpSolver.id(), name, value)
+        else:
+            self.options = None
+
+    def _full_hessian(self):
+        upper = self.qp.P_layout.csc().toarray()
+        return upper + np.triu(upper, 1).T
+
+    def solve(self, z_guess, y_guess):
+        qp = self.qp
+        self.cost.evaluator().UpdateCoefficients(
+            self._full_hessian(), qp.q, 0.0, True)
+        self.constraint.evaluator().UpdateCoefficients(
+            qp.A_layout.csc(), qp.lower, qp.upper)
+        result = self.solver.Solve(self.prog, z_guess, self.options)
+        z = result.GetSolution(self.z)
+        return SolveResult(z=z, y=None, success=result.is_success(),
+                           iterations=0,
+                           status=str(result.get_solution_result()))
+
+
+def _stage_params(params, k, N):
+    return {key: (value[k:k + 1] if value.shape[0] == N else value)
+            for key, value in params.items()}
+
+
+def _autodiff_function(evaluate):
+    """Wraps evaluate(values) -> (value, jacobian) for Drake: returns a
+    function that accepts float or AutoDiffXd arrays."""
+    def function(v):
+        if v.dtype == float:
+            return evaluate(v)[0]
+        value, jacobian = evaluate(ExtractValue(v).ravel())
+        return InitializeAutoDiff(np.atleast_1d(value),
+                                  np.atleast_2d(jacobian)
+                                  @ ExtractGradient(v)).ravel()
+    return function
+
+
+class NlpBackend:
+    """The full nonlinear program, built once; reads `self.params`."""
+
+    def __init__(self, qp, solver="ipopt"):
+        self.qp = qp
+        model, N, nx, nu = qp.model, qp.N, qp.model.nx, qp.model.nu
+        self.params, self.reference = None, None
+        prog = self.prog = MathematicalProgram()
+        self.X = prog.NewContinuousVariables(N + 1, nx, "x")
+        self.U = prog.NewContinuousVariables(N, nu, "u")
+        self.initial = prog.AddBoundingBoxConstraint(
+            np.zeros(nx), np.zeros(nx), self.X[0])
+        C = np.asarray(model.input_matrix, dtype=float)
+        for k in range(N):
+            prog.AddLinearConstraint(C, model.input_lower, model.input_upper,
+                                     self.U[k])
+            prog.AddConstraint(
+                _autodiff_function(self._defect(k)), np.zeros(nx),
+                np.zeros(nx),
+                np.concatenate([self.X[k], self.U[k], self.X[k + 1]]))
+            prog.AddCost(_autodiff_function(self._stage_cost(k)),
+                         np.concatenate([self.X[k], self.U[k]]))
+        prog.AddCost(_autodiff_function(self._terminal_cost), self.X[N])
+        self.solver = SnoptSolver() if solver == "snopt" else IpoptSolver()
+
+    def _defect(self, k):
+        qp = self.qp
+        nx, nu = qp.model.nx, qp.model.nu
+
+        def evaluate(v):
+            x, u, x_next = v[:nx], v[nx:nx + nu], v[nx + nu:]
+            p = _stage_params(self.params, k, qp.N)
+            predicted, Ad, Bd = rk4_step(qp.model, x[None], u[None], p, qp.h)
+            jacobian = np.hstack([-Ad[0], -Bd[0], np.eye(nx)])
+            return x_next - predicted[0], jacobian
+        return evaluate
+
+    def _stage_cost(self, k):
+        qp = self.qp
+        nx = qp.model.nx
+
+        def evaluate(v):
+            ref = _stage_params(self.reference, k, qp.N)
+            r, Jx, Ju = qp.model.stage_residuals(v[None, :nx], v[None, nx:],
+                                                 ref)
+            J = np.concatenate([Jx[0], Ju[0]], axis=1)
+            Wr = qp.W * r[0]
+            return 0.5 * r[0] @ Wr, (J.T @ Wr)[None, :]
+        return evaluate
+
+    def _terminal_cost(self, x):
+        r, J = self.qp.model.terminal_residuals(x, self.reference)
+        Wr = self.qp.WN * r
+        return 0.5 * r @ Wr, (J.T @ Wr)[None, :]
+
+    def solve(self, z_guess, y_guess, x0, params, reference):
+        self.params, self.reference = params, reference
+        self.initial.evaluator().set_bounds(x0, x0)
+        X_guess, U_guess = self.qp.split(z_guess)
+        self.prog.SetInitialGuess(self.X, X_guess)
+        self.prog.SetInitialGuess(self.U, U_guess)
+        result = self.solver.Solve(self.prog)
+        z = np.concatenate([result.GetSolution(self.X).ravel(),
+                            result.GetSolution(self.U).ravel()])
+        return SolveResult(z=z, y=None, success=result.is_success(),
+                           iterations=0,
+                           status=str(result.get_solution_result()))
+
+
+def make_backend(qp, solver):
+    if solver == "osqp":
+        return OsqpBackend(qp)
+    if solver in ("drake-osqp", "clarabel"):
+        return DrakeQpBackend(qp, solver)
+    if solver in NLP_SOLVERS:
+        return NlpBackend(qp, solver)
+    raise ValueError(f"solver must be one of {', '.join(SOLVERS)}; "
+                     f"got {solver!r}")

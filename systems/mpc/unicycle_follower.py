@@ -1,0 +1,252 @@
+"""Ground follower MPC for a unicycle (Sec. 5.2-5.3, App. D, SPEC 4.2).
+
+The thesis modelled the UGV as a holonomic 3-D point and zeroed z
+afterwards. Here the follower is a unicycle: the MPC predicts the bearing
+rate together with the unicycle's own heading, its inputs are the unicycle
+commands (v, w), and the wheel-speed limits are linear constraints of the
+QP (|v +- w d / 2| <= r w_max).
+
+Adaptation of the thesis' cost (Eq. 5.38-5.47) to what a unicycle can do
+(weights named as in the thesis, entries ours, see the README):
+
+* ``L``: the bearing error g* - g (3);
+* ``M``: velocity matching, as the leader's planar velocity minus the
+  unicycle's v [cos theta, sin theta] (2) and the leader's heading rate
+  minus w (1); a unicycle has no vertical velocity to match;
+* ``K``: for an undirected edge (App. D), the leader's bearing to the
+  follower, predicted as g_12 = -Rz(theta - theta_l) g_21 from the
+  follower's state and the leader's communicated heading, against its
+  desired value (3); zero for a directed edge;
+* ``N``: terminal bearing error (3) and ``KN`` terminal leader bearing (3).
+
+The velocity residual is nonlinear in (theta, v): Gauss-Newton linearises
+it every step like the dynamics.
+"""
+
+import numpy as np
+
+from systems.bearing import S_Z, normalized_desired_bearing
+from systems.mpc.follower import FollowerMpc, diagonal_weights
+from systems.unicycle import UnicycleParams
+
+MESSAGE_SIZE = 5  # leader v (3, world), heading rate, heading
+
+THESIS_WEIGHTS = {
+    "L": [1000.0] * 3,
+    "M": [0.001, 0.001, 100000.0],  # v_x, v_y, heading rate (Eq. 5.47's M)
+    "K": [0.0] * 3,
+    "N": [1000.0] * 3,
+    "KN": [0.0] * 3,
+}
+
+TUNED_WEIGHTS = {
+    "L": [1000.0] * 3,
+    "M": [50.0, 50.0, 0.5],
+    "K": [0.0] * 3,
+    "N": [2.0e5] * 3,
+    "KN": [0.0] * 3,
+}
+
+
+def _rz(angle):
+    """Stacked Rz for an array of angles: (M, 3, 3)."""
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros(angle.shape + (3, 3))
+    R[..., 0, 0], R[..., 0, 1] = c, -s
+    R[..., 1, 0], R[..., 1, 1] = s, c
+    R[..., 2, 2] = 1.0
+    return R
+
+
+class UnicycleFollowerModel:
+    """Prediction model: bearing rate of a unicycle follower + its heading.
+
+    x = [g (3), theta], u = [v, w]; parameters ``leader_velocity`` (3,
+    world) and ``distance`` (1)::
+
+        g'     = P (Rz(theta)^T v_l - v e_x) / d - w S g
+        theta' = w
+    """
+
+    nx, nu = 4, 2
+    nr, nr_terminal = 9, 6
+
+    def __init__(self, params=None):
+        self.params = (params or UnicycleParams()).validate()
+        self.input_matrix = self.params.command_to_wheel_speeds()
+        limit = self.params.wheel_speed_limit
+        self.input_lower = np.full(2, -limit)
+        self.input_upper = np.full(2, limit)
+        self.A_pattern = np.array([[1, 1, 1, 1]] * 3 + [[0, 0, 0, 0]],
+                                  dtype=bool)
+        self.B_pattern = np.array([[1, 1]] * 3 + [[0, 1]], dtype=bool)
+        rx = np.zeros((9, 4), dtype=bool)
+        rx[0:3, 0:3] = np.eye(3, dtype=bool)
+        rx[3:5, 3] = True
+        rx[6:9, 0:4] = True
+        self.residual_x_pattern = rx
+        ru = np.zeros((9, 2), dtype=bool)
+        ru[3:5, 0] = True
+        ru[5, 1] = True
+        self.residual_u_pattern = ru
+        tx = np.zeros((6, 4), dtype=bool)
+        tx[0:3, 0:3] = np.eye(3, dtype=bool)
+        tx[3:6, :] = True
+        self.terminal_x_pattern = tx
+
+    def _relative(self, x, u, p):
+        g, theta = x[:, 0:3], x[:, 3]
+        c, s = np.cos(theta), np.sin(theta)
+        vl = p["leader_velocity"]
+        b = np.stack([c * vl[:, 0] + s * vl[:, 1],
+                      -s * vl[:, 0] + c * vl[:, 1],
+                      np.broadcast_to(vl[:, 2], theta.shape)], axis=1)
+        d = p["distance"][:, 0]
+        a = b.copy()
+        a[:, 0] -= u[:, 0]
+        a /= d[:, None]
+        return g, b, a, d
+
+    def dynamics(self, x, u, p):
+        g, _, a, _ = self._relative(x, u, p)
+        w = u[:, 1]
+        Sg = np.stack([-g[:, 1], g[:, 0], np.zeros_like(w)], axis=1)
+        g_dot = a - g * np.sum(g * a, axis=1)[:, None] - w[:, None] * Sg
+        return np.concatenate([g_dot, w[:, None]], axis=1)
+
+    def dynamics_jacobians(self, x, u, p):
+        M = x.shape[0]
+        g, b, a, d = self._relative(x, u, p)
+        d = np.broadcast_to(d, (M,))
+        w = u[:, 1]
+        ga = np.sum(g * a, axis=1)
+        P = np.eye(3)[None] - g[:, :, None] * g[:, None, :]
+        A = np.zeros((M, 4, 4))
+        B = np.zeros((M, 4, 2))
+        A[:, 0:3, 0:3] = -ga[:, None, None] * np.eye(3)[None] \
+            - g[:, :, None] * a[:, None, :] - w[:, None, None] * S_Z[None]
+        da_dtheta = np.stack([b[:, 1], -b[:, 0], np.zeros(M)], axis=1) \
+            / d[:, None]
+        A[:, 0:3, 3] = np.einsum("kij,kj->ki", P, da_dtheta)
+        B[:, 0:3, 0] = -P[:, :, 0] / d[:, None]
+        B[:, 0:3, 1] = -np.stack([-g[:, 1], g[:, 0], np.zeros(M)], axis=1)
+        B[:, 3, 1] = 1.0
+        return A, B
+
+    def _leader_bearing(self, g, theta, leader_heading):
+        """Predicted g_12 = -Rz(theta - theta_l) g_21 and its Jacobian."""
+        R = _rz(theta - leader_heading)
+        g12 = -np.einsum("kij,kj->ki", R, g)
+        dtheta = -np.einsum("ij,kjl,kl->ki", S_Z, R, g)
+        return g12, -R, dtheta
+
+    def stage_residuals(self, x, u, ref):
+        M = x.shape[0]
+        g, theta = x[:, 0:3], x[:, 3]
+        v, w = u[:, 0], u[:, 1]
+        c, s = np.cos(theta), np.sin(theta)
+        vl = ref["leader_velocity"]
+        heading = np.broadcast_to(ref["leader_heading"][:, 0], (M,))
+        g12, dg12_dg, dg12_dtheta = self._leader_bearing(g, theta, heading)
+        r = np.concatenate([
+            ref["bearing"] - g,
+            np.stack([vl[:, 0] - v * c, vl[:, 1] - v * s], axis=1),
+            (ref["leader_rate"][:, 0] - w)[:, None],
+            ref["reverse_bearing"] - g12], axis=1)
+        Jx = np.zeros((M, 9, 4))
+        Ju = np.zeros((M, 9, 2))
+        Jx[:, 0:3, 0:3] = -np.eye(3)[None]
+        Jx[:, 3, 3], Jx[:, 4, 3] = v * s, -v * c
+        Ju[:, 3, 0], Ju[:, 4, 0] = -c, -s
+        Ju[:, 5, 1] = -1.0
+        Jx[:, 6:9, 0:3] = -dg12_dg
+        Jx[:, 6:9, 3] = -dg12_dtheta
+        return r, Jx, Ju
+
+    def terminal_residuals(self, x, ref):
+        g, theta = x[None, 0:3], x[None, 3]
+        heading = ref["leader_heading_terminal"][0]
+        g12, dg12_dg, dg12_dtheta = self._leader_bearing(g, theta, heading)
+        r = np.concatenate([ref["bearing"][0] - x[0:3],
+                            ref["reverse_bearing"][0] - g12[0]])
+        J = np.zeros((6, 4))
+        J[0:3, 0:3] = -np.eye(3)
+        J[3:6, 0:3] = -dg12_dg[0]
+        J[3:6, 3] = -dg12_dtheta[0]
+        return r, J
+
+
+class UnicycleFollowerMpc(FollowerMpc):
+    """Bearing-only follower MPC for a unicycle (SPEC 4.2). Float only.
+
+    .. pydrake_system::
+
+        name: UnicycleFollowerMpc
+        input_ports:
+        - follower_pose
+        - bearing
+        - leader_message
+        - distance
+        output_ports:
+        - command
+
+    ``follower_pose = [x, y, z, theta]`` (only theta is used);
+    ``bearing`` the measured g to the leader in the follower's heading
+    frame; ``leader_message = [v (3, world), heading rate, heading]``;
+    ``distance`` the d the prediction uses. ``command = [v, w]`` (feeds the
+    unicycle's wheel chain). ``reverse_desired_bearing`` (the leader's
+    bearing to the follower, in the leader's frame) switches on the
+    undirected-edge terms K and KN.
+    """
+
+    def __init__(self, desired_bearing=(0.6, 0.6, 0.52), horizon=80,
+                 period=0.001, weights=None, solver="osqp", params=None,
+                 reverse_desired_bearing=None, stage_scale=1.0):
+        defaults = dict(TUNED_WEIGHTS)
+        if reverse_desired_bearing is not None:
+            defaults.update(K=[1000.0] * 3, KN=[2.0e5] * 3)
+        self.weights = diagonal_weights(defaults, weights,
+                                        "unicycle follower")
+        w = self.weights
+        model = UnicycleFollowerModel(params)
+        super().__init__(model, horizon, period,
+                         np.concatenate([w["L"], w["M"], w["K"]]),
+                         np.concatenate([w["N"], w["KN"]]), solver,
+                         stage_scale)
+        self.desired_bearing = normalized_desired_bearing(desired_bearing)
+        self.reverse_desired_bearing = np.zeros(3) \
+            if reverse_desired_bearing is None else \
+            normalized_desired_bearing(reverse_desired_bearing,
+                                       "reverse desired bearing")
+        self.DeclareVectorInputPort("follower_pose", 4)
+        self.DeclareVectorInputPort("bearing", 3)
+        self.DeclareVectorInputPort("leader_message", MESSAGE_SIZE)
+        self.DeclareVectorInputPort("distance", 1)
+        self.declare_command_output()
+
+    def problem(self, pose, bearing, message, distance):
+        if not distance > 0 or not np.isfinite(distance):
+            raise RuntimeError(
+                f"{self.get_name()}: distance input must be positive and "
+                f"finite, got {distance!r}")
+        N, h = self.qp.N, self.qp.h
+        x0 = np.append(bearing, pose[3])
+        params = {"leader_velocity": message[None, 0:3],
+                  "distance": np.array([[distance]])}
+        # The leader's heading advances at its communicated rate.
+        headings = message[4] + message[3] * h * np.arange(N + 1)
+        reference = {"bearing": self.desired_bearing[None],
+                     "leader_velocity": message[None, 0:3],
+                     "leader_rate": message[None, 3:4],
+                     "leader_heading": headings[:N, None],
+                     "leader_heading_terminal": headings[N:],
+                     "reverse_bearing": self.reverse_desired_bearing[None]}
+        return x0, params, reference
+
+    def read_problem(self, context):
+        return self.problem(*(self.get_input_port(i).Eval(context)
+                              for i in range(3)),
+                            float(self.get_input_port(3).Eval(context)[0]))
+
+    def initial_input(self, reference):
+        return np.zeros(2)
