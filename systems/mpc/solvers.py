@@ -57,7 +57,7 @@ class OsqpBackend:
             qp.P_layout.csc(), qp.q, qp.A_layout.csc(), qp.lower, qp.upper,
             verbose=False, eps_abs=eps_abs, eps_rel=eps_rel,
             max_iter=max_iter, polishing=False, warm_starting=True,
-            adaptive_rho=True, check_termination=10)
+            adaptive_rho=True, check_termination=5)
 
     def solve(self, z_guess, y_guess):
         qp = self.qp
