@@ -229,7 +229,11 @@ def _add_distance_follower(builder, handles, leader_handles):
 
 
 def build(scenario):
-    """Builds the scenario's diagram; returns a `BuiltScenario`."""
+    """Builds the scenario's diagram; returns a `BuiltScenario` (or a
+    `BuiltFormation` for the formation scenarios of Ch. 4)."""
+    from diagrams.formation import FormationScenario, build_formation
+    if isinstance(scenario, FormationScenario):
+        return build_formation(scenario)
     builder = DiagramBuilder()
     agents = {agent.name: _add_agent(builder, agent, scenario)
               for agent in scenario.agents}

@@ -2,6 +2,7 @@
 
 import math
 
+from diagrams.formation import FORMATION_SCENARIOS
 from diagrams.scenario import (
     AgentSpec,
     DistanceFollowerSpec,
@@ -137,6 +138,7 @@ SCENARIOS = {
     "uav-2ugv": uav_2ugv,
     "team": team,
     "team-noise": team_noise,
+    **FORMATION_SCENARIOS,
 }
 
 DEFAULT_SCENARIO = "team"

@@ -10,7 +10,7 @@ import itertools
 import numpy as np
 
 from diagrams.scenario import DistanceFollowerSpec, MpcSpec, TrackingSpec
-from systems.bearing import normalized_desired_bearing, rotation_z
+from systems.bearing import normalized_desired_bearing
 from systems.distance_follower import polar_coordinates
 
 
@@ -46,6 +46,9 @@ def edges_of(scenario):
 
 def summarize(run):
     """The summary dictionary of a run."""
+    from diagrams.formation import FormationRun, summarize_formation
+    if isinstance(run, FormationRun):
+        return summarize_formation(run)
     scenario = run.scenario
     summary = {
         "scenario": scenario.name,

@@ -142,6 +142,9 @@ def plot_actuators(run, folder):
 
 def plot_run(run, folder):
     """Writes every figure into `folder`; returns their paths."""
+    from diagrams.formation import FormationRun, plot_formation
+    if isinstance(run, FormationRun):
+        return plot_formation(run, folder)
     os.makedirs(folder, exist_ok=True)
     return [plot_trajectories(run, folder), plot_errors(run, folder),
             plot_velocities(run, folder), plot_actuators(run, folder)]
