@@ -85,7 +85,8 @@ def add_mpc_follower(builder, built, follower, leader):
         mpc = QuadrotorFollowerMpc(
             desired_bearing=spec.desired_bearing, horizon=spec.horizon,
             period=spec.period, weights=spec.weights, solver=spec.solver,
-            params=follower.plant.params)
+            params=follower.plant.params,
+            jacobian_interval=spec.jacobian_interval)
     else:
         message = _unicycle_message(builder, name, leader)
         size = unicycle_follower.MESSAGE_SIZE
@@ -93,7 +94,8 @@ def add_mpc_follower(builder, built, follower, leader):
             desired_bearing=spec.desired_bearing, horizon=spec.horizon,
             period=spec.period, weights=spec.weights, solver=spec.solver,
             params=follower.plant.params,
-            reverse_desired_bearing=spec.reverse_desired_bearing)
+            reverse_desired_bearing=spec.reverse_desired_bearing,
+            jacobian_interval=spec.jacobian_interval)
     sigmas = noise.velocity.get(name)
     if sigmas is not None and max(sigmas) > 0:
         message = _add_noise(

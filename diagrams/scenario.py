@@ -123,6 +123,9 @@ class MpcSpec:
     solver: str = "osqp"
     distance: str = "true"
     nominal_distance: float = 1.0
+    # MPC steps between refreshes of the Jacobians (and of OSQP's
+    # factorisation); 1 is the thesis' full real-time iteration.
+    jacobian_interval: int = 10
     weights: dict = dataclasses.field(default_factory=dict)
     # Bearing of the leader to the follower, in the leader's frame, when the
     # graph is undirected (App. D); None for the directed edge only.
@@ -148,6 +151,10 @@ class MpcSpec:
             _fail(f"{path}.horizon",
                   f"must be a positive integer, got {self.horizon!r}")
         _number(f"{path}.period", self.period, positive=True)
+        if isinstance(self.jacobian_interval, bool) or not isinstance(
+                self.jacobian_interval, int) or self.jacobian_interval < 1:
+            _fail(f"{path}.jacobian_interval", "must be a positive integer, "
+                  f"got {self.jacobian_interval!r}")
         from systems.mpc.solvers import SOLVERS
         _choice(f"{path}.solver", self.solver, SOLVERS)
         _choice(f"{path}.distance", self.distance, DISTANCE_MODES)

@@ -51,7 +51,8 @@ class FollowerMpc(LeafSystem):
     """
 
     def __init__(self, model, horizon, period, stage_weights,
-                 terminal_weights, solver="osqp", stage_scale=1.0):
+                 terminal_weights, solver="osqp", stage_scale=1.0,
+                 jacobian_interval=1):
         super().__init__()
         if not period > 0:
             raise ValueError(f"MPC period must be positive, got {period!r}")
@@ -61,6 +62,11 @@ class FollowerMpc(LeafSystem):
         self.qp = MultipleShootingQp(model, horizon, period, stage_weights,
                                      terminal_weights, stage_scale)
         self.backend = make_backend(self.qp, solver)
+        if isinstance(jacobian_interval, bool) or not isinstance(
+                jacobian_interval, int) or jacobian_interval < 1:
+            raise ValueError(f"jacobian_interval must be a positive integer, "
+                             f"got {jacobian_interval!r}")
+        self.jacobian_interval = jacobian_interval
         self._command_index = self.DeclareDiscreteState(model.nu)
         self._plan_index = self.DeclareDiscreteState(self.qp.n + 1)
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
@@ -114,7 +120,8 @@ class FollowerMpc(LeafSystem):
         """One real-time iteration; returns (command, new plan)."""
         start = time.perf_counter()
         X, U = self._guess(plan, x0, reference)
-        self.qp.linearize(x0, X, U, params, reference)
+        refresh = self.solves % self.jacobian_interval == 0
+        self.qp.linearize(x0, X, U, params, reference, refresh)
         linearized = time.perf_counter()
         X[0] = x0
         z_guess = self.qp.stack(X, U)

@@ -50,6 +50,15 @@ def rk4_step(model, x, u, p, h):
     return x_next, J[:, :, :nx] + np.eye(nx), J[:, :, nx:]
 
 
+def rk4_values(model, x, u, p, h):
+    """One RK4 step for stacked stages, values only."""
+    k1 = model.dynamics(x, u, p)
+    k2 = model.dynamics(x + 0.5 * h * k1, u, p)
+    k3 = model.dynamics(x + 0.5 * h * k2, u, p)
+    k4 = model.dynamics(x + h * k3, u, p)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
 def rk4_pattern(A_pattern, B_pattern):
     """Structural nonzeros of RK4's discrete Jacobians (A^k up to k = 4)."""
     nx = A_pattern.shape[0]
@@ -156,6 +165,8 @@ class MultipleShootingQp:
         self.lower[(N + 1) * nx:] = np.tile(model.input_lower, N)
         self.upper[(N + 1) * nx:] = np.tile(model.input_upper, N)
         self.q = np.zeros(n)
+        self._jacobians = None
+        self.matrices_changed = True
 
     # ---- structure ---------------------------------------------------
     def _build_hessian_layout(self):
@@ -207,41 +218,64 @@ class MultipleShootingQp:
         self.A_layout = layout.finish()
 
     # ---- values --------------------------------------------------------
-    def linearize(self, x0, X, U, params, reference):
-        """Rewrites the QP about the plan (X (N+1, nx), U (N, nu))."""
+    def linearize(self, x0, X, U, params, reference, update_matrices=True):
+        """Rewrites the QP about the plan (X (N+1, nx), U (N, nu)).
+
+        With ``update_matrices=False`` the Jacobians of the last full
+        linearisation are kept (P and A unchanged, so OSQP need not
+        factorise again); the defects F(x_k, u_k) and residuals are always
+        evaluated at the current plan, so the QP stays exact there.
+        """
         model, N, nx = self.model, self.N, self.model.nx
-        X_next, Ad, Bd = rk4_step(model, X[:N], U, params, self.h)
+        if update_matrices or self._jacobians is None:
+            X_next, Ad, Bd = rk4_step(model, X[:N], U, params, self.h)
+            self._set_dynamics_matrices(Ad, Bd)
+            r, Jx, Ju = model.stage_residuals(X[:N], U, reference)
+            rN, JN = model.terminal_residuals(X[N], reference)
+            self._set_cost_matrices(np.concatenate([Jx, Ju], axis=2), JN)
+            self.matrices_changed = True
+        else:
+            X_next = rk4_values(model, X[:N], U, params, self.h)
+            r = model.stage_residuals(X[:N], U, reference)[0]
+            rN = model.terminal_residuals(X[N], reference)[0]
+            self.matrices_changed = False
+        Ad, Bd, J, WJ, JN, WJN = self._jacobians
         # x_{k+1} - Ad x_k - Bd u_k = F(xb, ub) - Ad xb - Bd ub
         defect = X_next - np.einsum("kij,kj->ki", Ad, X[:N]) \
             - np.einsum("kij,kj->ki", Bd, U)
-        self.A_layout.values[self._Ad_slots] = -Ad[:, self._Ad_r,
-                                                   self._Ad_c].ravel()
-        self.A_layout.values[self._Bd_slots] = -Bd[:, self._Bd_r,
-                                                   self._Bd_c].ravel()
         self.lower[:nx] = x0
         self.upper[:nx] = x0
         self.lower[nx:(N + 1) * nx] = defect.ravel()
         self.upper[nx:(N + 1) * nx] = defect.ravel()
-        # Gauss-Newton cost about the plan.
-        r, Jx, Ju = model.stage_residuals(X[:N], U, reference)
-        J = np.concatenate([Jx, Ju], axis=2)  # (N, nr, nx + nu)
-        WJ = self.W[None, :, None] * J
-        H = np.einsum("kri,krj->kij", J, WJ)
+        # Gauss-Newton gradient about the plan.
         Z = np.concatenate([X[:N], U], axis=1)
         g = np.einsum("kri,kr->ki", WJ, r - np.einsum("kri,ki->kr", J, Z))
-        slots, lr, lc = self._stage_hess
-        H = H + self.REGULARIZATION * np.eye(nx + model.nu)[None]
-        self.P_layout.values[slots] = H[:, lr, lc].ravel()
-        rN, JN = model.terminal_residuals(X[N], reference)
-        WJN = self.WN[:, None] * JN
-        HN = JN.T @ WJN + self.REGULARIZATION * np.eye(nx)
-        slots, lr, lc = self._terminal_hess
-        self.P_layout.values[slots] = HN[lr, lc]
         gN = WJN.T @ (rN - JN @ X[N])
         q = self.q
         q[:(N + 1) * nx].reshape(N + 1, nx)[:N] = g[:, :nx]
         q[:(N + 1) * nx].reshape(N + 1, nx)[N] = gN
         q[(N + 1) * nx:] = g[:, nx:].ravel()
+
+    def _set_dynamics_matrices(self, Ad, Bd):
+        self.A_layout.values[self._Ad_slots] = -Ad[:, self._Ad_r,
+                                                   self._Ad_c].ravel()
+        self.A_layout.values[self._Bd_slots] = -Bd[:, self._Bd_r,
+                                                   self._Bd_c].ravel()
+        self._pending = (Ad, Bd)
+
+    def _set_cost_matrices(self, J, JN):
+        nx, nu = self.model.nx, self.model.nu
+        WJ = self.W[None, :, None] * J
+        H = np.einsum("kri,krj->kij", J, WJ) \
+            + self.REGULARIZATION * np.eye(nx + nu)[None]
+        slots, lr, lc = self._stage_hess
+        self.P_layout.values[slots] = H[:, lr, lc].ravel()
+        WJN = self.WN[:, None] * JN
+        HN = JN.T @ WJN + self.REGULARIZATION * np.eye(nx)
+        slots, lr, lc = self._terminal_hess
+        self.P_layout.values[slots] = HN[lr, lc]
+        Ad, Bd = self._pending
+        self._jacobians = (Ad, Bd, J, WJ, JN, WJN)
 
     def split(self, z):
         """(X (N+1, nx), U (N, nu)) from the stacked decision vector."""

@@ -223,7 +223,7 @@ class QuadrotorFollowerMpc(FollowerMpc):
 
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52915), horizon=80,
                  period=0.001, weights=None, solver="osqp", params=None,
-                 stage_scale=1.0):
+                 stage_scale=1.0, jacobian_interval=1):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "quadrotor follower")
         w = self.weights
@@ -231,7 +231,8 @@ class QuadrotorFollowerMpc(FollowerMpc):
         super().__init__(
             model, horizon, period,
             np.concatenate([w["C"], w["D"], w["E"], w["F"]]),
-            np.concatenate([w["G"], w["H"], w["I"]]), solver, stage_scale)
+            np.concatenate([w["G"], w["H"], w["I"]]), solver, stage_scale,
+            jacobian_interval)
         self.desired_bearing = normalized_desired_bearing(desired_bearing)
         self.DeclareVectorInputPort("follower_state", 12)
         self.DeclareVectorInputPort("bearing", 3)

@@ -50,7 +50,7 @@ class SolveResult:
 class OsqpBackend:
     """Persistent OSQP workspace with primal and dual warm start."""
 
-    def __init__(self, qp, eps_abs=1e-6, eps_rel=1e-6, max_iter=400):
+    def __init__(self, qp, eps_abs=1e-4, eps_rel=1e-4, max_iter=400):
         self.qp = qp
         self.solver = osqp.OSQP()
         self.solver.setup(
@@ -61,8 +61,11 @@ class OsqpBackend:
 
     def solve(self, z_guess, y_guess):
         qp = self.qp
-        self.solver.update(q=qp.q, l=qp.lower, u=qp.upper,
-                           Px=qp.P_layout.data(), Ax=qp.A_layout.data())
+        if qp.matrices_changed:
+            self.solver.update(q=qp.q, l=qp.lower, u=qp.upper,
+                               Px=qp.P_layout.data(), Ax=qp.A_layout.data())
+        else:  # same KKT matrix: no factorisation
+            self.solver.update(q=qp.q, l=qp.lower, u=qp.upper)
         if y_guess is None:
             self.solver.warm_start(x=z_guess)
         else:

@@ -201,7 +201,7 @@ class UnicycleFollowerMpc(FollowerMpc):
 
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52), horizon=80,
                  period=0.001, weights=None, solver="osqp", params=None,
-                 reverse_desired_bearing=None, stage_scale=1.0):
+                 reverse_desired_bearing=None, stage_scale=1.0, jacobian_interval=1):
         defaults = dict(TUNED_WEIGHTS)
         if reverse_desired_bearing is not None:
             defaults.update(K=[1000.0] * 3, KN=[2.0e5] * 3)
@@ -212,7 +212,7 @@ class UnicycleFollowerMpc(FollowerMpc):
         super().__init__(model, horizon, period,
                          np.concatenate([w["L"], w["M"], w["K"]]),
                          np.concatenate([w["N"], w["KN"]]), solver,
-                         stage_scale)
+                         stage_scale, jacobian_interval)
         self.desired_bearing = normalized_desired_bearing(desired_bearing)
         self.reverse_desired_bearing = np.zeros(3) \
             if reverse_desired_bearing is None else \
