@@ -153,6 +153,55 @@ def command_graph(args):
     return 0
 
 
+RIGIDITY_KEYS = ("dimension", "positions", "edges")
+RIGIDITY_OPTIONAL = ("headings", "leaders", "leader_positions")
+
+
+def command_rigidity(args):
+    """Checks a formation file; prints one JSON object."""
+    import yaml
+
+    from systems.rigidity import analyze_formation
+    try:
+        with open(args.file) as f:
+            data = yaml.safe_load(f)
+    except OSError as error:
+        raise UsageError(f"cannot read {args.file!r}: {error.strerror}") \
+            from None
+    except yaml.YAMLError as error:
+        raise UsageError(f"{args.file}: not valid YAML "
+                         f"({str(error).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"{args.file}: expected a mapping with keys "
+                         f"{', '.join(RIGIDITY_KEYS)}")
+    for key in RIGIDITY_KEYS:
+        if key not in data:
+            raise UsageError(f"{args.file}: missing key {key!r}")
+    unknown = set(data) - set(RIGIDITY_KEYS) - set(RIGIDITY_OPTIONAL)
+    if unknown:
+        raise UsageError(f"{args.file}: unknown key {sorted(unknown)[0]!r}")
+    if data["dimension"] not in (2, 3):
+        raise UsageError(f"{args.file}: dimension must be 2 or 3, got "
+                         f"{data['dimension']!r}")
+    if ("leaders" in data) != ("leader_positions" in data):
+        raise UsageError(f"{args.file}: leaders and leader_positions go "
+                         "together")
+    try:
+        import numpy as np
+        positions = np.asarray(data["positions"], dtype=float)
+        if positions.ndim != 2 or positions.shape[1] != data["dimension"]:
+            raise ValueError(
+                f"positions must be points of dimension {data['dimension']}, "
+                f"got {data['positions']!r}")
+        report = analyze_formation(
+            positions, data["edges"], data.get("headings"),
+            data.get("leaders"), data.get("leader_positions"))
+    except (TypeError, ValueError) as error:
+        raise UsageError(f"{args.file}: {error}") from None
+    print(json.dumps(report, indent=2))
+    return 0
+
+
 def make_parser():
     parser = argparse.ArgumentParser(
         prog="formation",
@@ -190,6 +239,13 @@ def make_parser():
                        help="how deep to expand subdiagrams (default 1)")
     graph.add_argument("--quiet", action="store_true")
     graph.set_defaults(handler=command_graph)
+
+    rigidity = commands.add_parser(
+        "rigidity", help="check a formation file for bearing rigidity and "
+        "a unique target")
+    rigidity.add_argument("file", help="YAML with dimension, positions, "
+                          "edges (and headings, leaders, leader_positions)")
+    rigidity.set_defaults(handler=command_rigidity)
     return parser
 
 

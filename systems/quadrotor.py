@@ -144,7 +144,7 @@ def QuadrotorPlant_(T):
             self._F = self.params.force_matrix()
             self._J = np.asarray(self.params.inertia, dtype=float)
             self.DeclareContinuousState(QUADROTOR_STATE_SIZE)
-            self.DeclareVectorInputPort("rotor_speeds_squared", 4)
+            rotors = self.DeclareVectorInputPort("rotor_speeds_squared", 4)
             self.DeclareVectorInputPort("disturbance_force", 3)
             self.DeclareStateOutputPort("state", ContinuousStateIndex(0))
             self.DeclareVectorOutputPort(
@@ -154,7 +154,9 @@ def QuadrotorPlant_(T):
                 "velocity", 4, self._calc_velocity,
                 prerequisites_of_calc={self.all_state_ticket()})
             self.DeclareVectorOutputPort(
-                "applied_wrench", 4, self._calc_wrench)
+                "applied_wrench", 4, self._calc_wrench,
+                prerequisites_of_calc={
+                    self.input_port_ticket(rotors.get_index())})
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.params, converter=converter)

@@ -86,12 +86,16 @@ def UnicyclePlant_(T):
             self.params = (params or UnicycleParams()).validate()
             self._to_command = self.params.wheel_speeds_to_command()
             self.DeclareContinuousState(UNICYCLE_STATE_SIZE)
-            self.DeclareVectorInputPort("wheel_speeds", 2)
+            wheels = self.DeclareVectorInputPort("wheel_speeds", 2)
             self.DeclareStateOutputPort("state", ContinuousStateIndex(0))
             self.DeclareVectorOutputPort(
                 "pose", 4, self._calc_pose,
                 prerequisites_of_calc={self.all_state_ticket()})
-            self.DeclareVectorOutputPort("velocity", 4, self._calc_velocity)
+            self.DeclareVectorOutputPort(
+                "velocity", 4, self._calc_velocity,
+                prerequisites_of_calc={
+                    self.all_state_ticket(),
+                    self.input_port_ticket(wheels.get_index())})
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.params, converter=converter)

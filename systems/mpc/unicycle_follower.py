@@ -9,15 +9,24 @@ QP (|v +- w d / 2| <= r w_max).
 Adaptation of the thesis' cost (Eq. 5.38-5.47) to what a unicycle can do
 (weights named as in the thesis, entries ours, see the README):
 
-* ``L``: the bearing error g* - g (3);
+* ``L``: the bearing error g* - g in the follower's own frame (3), as the
+  thesis;
 * ``M``: velocity matching, as the leader's planar velocity minus the
   unicycle's v [cos theta, sin theta] (2) and the leader's heading rate
   minus w (1); a unicycle has no vertical velocity to match;
-* ``K``: for an undirected edge (App. D), the leader's bearing to the
-  follower, predicted as g_12 = -Rz(theta - theta_l) g_21 from the
-  follower's state and the leader's communicated heading, against its
-  desired value (3); zero for a directed edge;
-* ``N``: terminal bearing error (3) and ``KN`` terminal leader bearing (3).
+* ``K``: the bearing of the edge seen in the leader's frame (3): the
+  follower's bearing rotated by the relative heading, s Rz(theta - chi) g,
+  with chi the leader's course (direction of its communicated velocity, or
+  its heading when it stands still). For an undirected edge (App. D) this
+  is the leader's own bearing to the follower, g_12 = -Rz(theta - chi) g
+  (s = -1), against its desired value; for a directed edge it is g itself
+  in the leader's frame (s = +1) against g*. Turning on the spot leaves
+  this term unchanged, so it can only be reduced by moving: with the short
+  horizon (80 ms) the own-frame term alone is cheapest to reduce by
+  turning, which leaves the follower heading away from the leader's course
+  where it cannot keep up;
+* ``N``: terminal own-frame bearing error (3) and ``KN`` terminal
+  leader-frame bearing error (3).
 
 The velocity residual is nonlinear in (theta, v): Gauss-Newton linearises
 it every step like the dynamics.
@@ -40,11 +49,11 @@ THESIS_WEIGHTS = {
 }
 
 TUNED_WEIGHTS = {
-    "L": [1000.0] * 3,
-    "M": [50.0, 50.0, 0.5],
-    "K": [0.0] * 3,
-    "N": [2.0e5] * 3,
-    "KN": [0.0] * 3,
+    "L": [100.0] * 3,
+    "M": [2000.0, 2000.0, 0.5],
+    "K": [1000.0] * 3,
+    "N": [1000.0] * 3,
+    "KN": [2.0e5] * 3,
 }
 
 
@@ -71,8 +80,9 @@ class UnicycleFollowerModel:
     nx, nu = 4, 2
     nr, nr_terminal = 9, 6
 
-    def __init__(self, params=None):
+    def __init__(self, params=None, leader_frame_sign=1.0):
         self.params = (params or UnicycleParams()).validate()
+        self.leader_frame_sign = float(leader_frame_sign)
         self.input_matrix = self.params.command_to_wheel_speeds()
         limit = self.params.wheel_speed_limit
         self.input_lower = np.full(2, -limit)
@@ -134,11 +144,12 @@ class UnicycleFollowerModel:
         return A, B
 
     def _leader_bearing(self, g, theta, leader_heading):
-        """Predicted g_12 = -Rz(theta - theta_l) g_21 and its Jacobian."""
-        R = _rz(theta - leader_heading)
-        g12 = -np.einsum("kij,kj->ki", R, g)
-        dtheta = -np.einsum("ij,kjl,kl->ki", S_Z, R, g)
-        return g12, -R, dtheta
+        """s Rz(theta - chi) g (the edge's bearing in the leader's frame)
+        and its Jacobians with respect to g and theta."""
+        R = self.leader_frame_sign * _rz(theta - leader_heading)
+        b = np.einsum("kij,kj->ki", R, g)
+        dtheta = np.einsum("ij,kjl,kl->ki", S_Z, R, g)
+        return b, R, dtheta
 
     def stage_residuals(self, x, u, ref):
         M = x.shape[0]
@@ -195,26 +206,25 @@ class UnicycleFollowerMpc(FollowerMpc):
     frame; ``leader_message = [v (3, world), heading rate, heading]``;
     ``distance`` the d the prediction uses. ``command = [v, w]`` (feeds the
     unicycle's wheel chain). ``reverse_desired_bearing`` (the leader's
-    bearing to the follower, in the leader's frame) switches on the
-    undirected-edge terms K and KN.
+    bearing to the follower, in the leader's frame) makes the edge
+    undirected: the K terms then weigh the leader's bearing to the
+    follower against it (see the module docstring).
     """
 
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52), horizon=80,
                  period=0.001, weights=None, solver="osqp", params=None,
                  reverse_desired_bearing=None, stage_scale=1.0, jacobian_interval=1):
-        defaults = dict(TUNED_WEIGHTS)
-        if reverse_desired_bearing is not None:
-            defaults.update(K=[1000.0] * 3, KN=[2.0e5] * 3)
-        self.weights = diagonal_weights(defaults, weights,
+        self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "unicycle follower")
         w = self.weights
-        model = UnicycleFollowerModel(params)
+        model = UnicycleFollowerModel(
+            params, 1.0 if reverse_desired_bearing is None else -1.0)
         super().__init__(model, horizon, period,
                          np.concatenate([w["L"], w["M"], w["K"]]),
                          np.concatenate([w["N"], w["KN"]]), solver,
                          stage_scale, jacobian_interval)
         self.desired_bearing = normalized_desired_bearing(desired_bearing)
-        self.reverse_desired_bearing = np.zeros(3) \
+        self.leader_frame_bearing = self.desired_bearing \
             if reverse_desired_bearing is None else \
             normalized_desired_bearing(reverse_desired_bearing,
                                        "reverse desired bearing")
@@ -233,14 +243,18 @@ class UnicycleFollowerMpc(FollowerMpc):
         x0 = np.append(bearing, pose[3])
         params = {"leader_velocity": message[None, 0:3],
                   "distance": np.array([[distance]])}
-        # The leader's heading advances at its communicated rate.
-        headings = message[4] + message[3] * h * np.arange(N + 1)
+        # The leader's frame: its course when it moves, else its heading,
+        # held over the (short) horizon.
+        speed = np.hypot(message[0], message[1])
+        course = np.arctan2(message[1], message[0]) if speed > 1e-3 \
+            else message[4]
+        headings = np.full(N + 1, course)
         reference = {"bearing": self.desired_bearing[None],
                      "leader_velocity": message[None, 0:3],
                      "leader_rate": message[None, 3:4],
                      "leader_heading": headings[:N, None],
                      "leader_heading_terminal": headings[N:],
-                     "reverse_bearing": self.reverse_desired_bearing[None]}
+                     "reverse_bearing": self.leader_frame_bearing[None]}
         return x0, params, reference
 
     def read_problem(self, context):
