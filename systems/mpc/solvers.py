@@ -70,7 +70,7 @@ class OsqpBackend:
             self.solver.warm_start(x=z_guess)
         else:
             self.solver.warm_start(x=z_guess, y=y_guess)
-        result = self.solver.solve()
+        result = self.solver.solve(raise_error=False)
         status = str(result.info.status)
         success = result.info.status_val in (1, 2)  # solved (inaccurate)
         return SolveResult(z=np.asarray(result.x, dtype=float).copy(),
@@ -96,7 +96,7 @@ class DrakeQpBackend:
             from pydrake.solvers import SolverOptions
             self.options = SolverOptions()
             for name, value in (("eps_abs", 1e-6), ("eps_rel", 1e-6),
-                                ("max_iter", 4000), ("polish", 0)):
+                                ("max_iter", 20000), ("polishing", 0)):
                 self.options.SetOption(OsqpSolver.id(), name, value)
         else:
             self.options = None
@@ -123,16 +123,18 @@ def _stage_params(params, k, N):
             for key, value in params.items()}
 
 
-def _autodiff_function(evaluate):
+def _autodiff_function(evaluate, scalar=False):
     """Wraps evaluate(values) -> (value, jacobian) for Drake: returns a
-    function that accepts float or AutoDiffXd arrays."""
+    function that accepts float or AutoDiffXd arrays (a scalar for a
+    cost, a vector for a constraint)."""
     def function(v):
         if v.dtype == float:
             return evaluate(v)[0]
         value, jacobian = evaluate(ExtractValue(v).ravel())
-        return InitializeAutoDiff(np.atleast_1d(value),
-                                  np.atleast_2d(jacobian)
-                                  @ ExtractGradient(v)).ravel()
+        result = InitializeAutoDiff(np.atleast_1d(value),
+                                    np.atleast_2d(jacobian)
+                                    @ ExtractGradient(v)).ravel()
+        return result[0] if scalar else result
     return function
 
 
@@ -156,9 +158,10 @@ class NlpBackend:
                 _autodiff_function(self._defect(k)), np.zeros(nx),
                 np.zeros(nx),
                 np.concatenate([self.X[k], self.U[k], self.X[k + 1]]))
-            prog.AddCost(_autodiff_function(self._stage_cost(k)),
+            prog.AddCost(_autodiff_function(self._stage_cost(k), True),
                          np.concatenate([self.X[k], self.U[k]]))
-        prog.AddCost(_autodiff_function(self._terminal_cost), self.X[N])
+        prog.AddCost(_autodiff_function(self._terminal_cost, True),
+                     self.X[N])
         self.solver = SnoptSolver() if solver == "snopt" else IpoptSolver()
 
     def _defect(self, k):

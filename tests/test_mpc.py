@@ -1,0 +1,211 @@
+import numpy as np
+import pytest
+
+from systems.mpc.distance import DistanceEstimator
+from systems.mpc.ocp import MultipleShootingQp, rk4_step
+from systems.mpc.quadrotor_follower import (
+    QuadrotorFollowerModel,
+    QuadrotorFollowerMpc,
+)
+from systems.mpc.solvers import DrakeQpBackend, NlpBackend, OsqpBackend
+from systems.mpc.unicycle_follower import (
+    UnicycleFollowerModel,
+    UnicycleFollowerMpc,
+)
+from systems.bearing import bearing
+
+
+def _random_problem(model, rng, M=4):
+    x = rng.normal(size=(M, model.nx)) * 0.3
+    x[:, :3] /= np.linalg.norm(x[:, :3], axis=1)[:, None]
+    u = rng.normal(size=(M, model.nu)) * 0.3
+    if model.nu == 4:
+        u[:, 3] = 15.0 + rng.normal(size=M)
+    p = {"leader_velocity": rng.normal(size=(M, 3)) * 0.2,
+         "distance": np.full((M, 1), 0.6)}
+    return x, u, p
+
+
+def _numeric_jacobian(f, z, eps=1e-6):
+    columns = []
+    for j in range(z.shape[1]):
+        dz = np.zeros(z.shape[1])
+        dz[j] = eps
+        columns.append((f(z + dz) - f(z - dz)) / (2 * eps))
+    return np.stack(columns, axis=-1)
+
+
+@pytest.mark.parametrize("model", [QuadrotorFollowerModel(),
+                                   UnicycleFollowerModel()])
+def test_prediction_model_jacobians_match_finite_differences(model):
+    rng = np.random.default_rng(7)
+    x, u, p = _random_problem(model, rng)
+    A, B = model.dynamics_jacobians(x, u, p)
+    np.testing.assert_allclose(
+        A, _numeric_jacobian(lambda z: model.dynamics(z, u, p), x),
+        atol=1e-6)
+    np.testing.assert_allclose(
+        B, _numeric_jacobian(lambda z: model.dynamics(x, z, p), u),
+        atol=1e-6)
+    # The declared sparsity covers every nonzero.
+    assert np.all((np.abs(A) > 0) <= model.A_pattern)
+    assert np.all((np.abs(B) > 0) <= model.B_pattern)
+    _, Ad, Bd = rk4_step(model, x, u, p, 0.01)
+    np.testing.assert_allclose(
+        Ad, _numeric_jacobian(lambda z: rk4_step(model, z, u, p, 0.01)[0], x),
+        atol=1e-8)
+    np.testing.assert_allclose(
+        Bd, _numeric_jacobian(lambda z: rk4_step(model, x, z, p, 0.01)[0], u),
+        atol=1e-8)
+
+
+def test_quadrotor_bearing_rate_is_the_spec_formula():
+    model = QuadrotorFollowerModel()
+    rng = np.random.default_rng(2)
+    p_f, p_l = rng.normal(size=3), rng.normal(size=3) + 1
+    v_f, v_l = rng.normal(size=3), rng.normal(size=3)
+    rpy = np.array([0.1, -0.2, 0.7])
+    w = np.array([0.3, -0.1, 0.4])
+    g = bearing(p_f, rpy[2], p_l)
+    x = np.concatenate([g, v_f, w, rpy])[None]
+    d = np.linalg.norm(p_l - p_f)
+    f = model.dynamics(x, np.array([[0, 0, 0, 15.0]]),
+                       {"leader_velocity": v_l[None],
+                        "distance": np.array([[d]])})
+    from systems.bearing import bearing_rate
+    from systems.quadrotor import euler_rates_from_body_rates
+    yaw_rate = euler_rates_from_body_rates(rpy, w)[2]
+    np.testing.assert_allclose(
+        f[0, :3], bearing_rate(p_f, rpy[2], v_f, yaw_rate, p_l, v_l),
+        atol=1e-12)
+
+
+def _fixed_quadrotor_problem(horizon=10):
+    mpc = QuadrotorFollowerMpc(horizon=horizon)
+    state = np.zeros(12)
+    state[6:9] = [0.1, 0.0, -0.3]
+    g = np.array([0.8, 0.3, 0.2])
+    message = np.concatenate([[0.1, 0.02, 0.0], np.zeros(6),
+                              [0, 0, 0, 14.715]])
+    x0, params, reference = mpc.problem(state, g / np.linalg.norm(g),
+                                        message, 0.4)
+    return mpc, x0, params, reference
+
+
+def _fixed_unicycle_problem(horizon=10):
+    mpc = UnicycleFollowerMpc(horizon=horizon)
+    g = np.array([0.3, 0.1, 0.9])
+    x0, params, reference = mpc.problem(
+        np.array([0, 0, 0, 0.2]), g / np.linalg.norm(g),
+        np.array([0.05, 0.01, 0.0, 0.0, 0.0]), 2.5)
+    return mpc, x0, params, reference
+
+
+@pytest.mark.parametrize("make", [_fixed_quadrotor_problem,
+                                  _fixed_unicycle_problem])
+def test_fast_qp_path_matches_drake_mathematical_program(make):
+    mpc, x0, params, reference = make()
+    qp = mpc.qp
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    qp.linearize(x0, X, U, params, reference)
+    z0 = qp.stack(X, U)
+    fast = OsqpBackend(qp, eps_abs=1e-9, eps_rel=1e-9, max_iter=20000) \
+        .solve(z0, None)
+    P = qp.P_layout.csc().toarray()
+    P = P + np.triu(P, 1).T
+
+    def objective(z):
+        return 0.5 * z @ P @ z + qp.q @ z
+    clarabel = DrakeQpBackend(qp, "clarabel").solve(z0, None)
+    drake_osqp = DrakeQpBackend(qp, "drake-osqp").solve(z0, None)
+    assert fast.success and clarabel.success and drake_osqp.success
+    # Interior point (Clarabel) through a MathematicalProgram vs the
+    # persistent OSQP workspace: same minimiser.
+    np.testing.assert_allclose(fast.z, clarabel.z, atol=1e-3)
+    assert objective(fast.z) == pytest.approx(objective(clarabel.z),
+                                              rel=1e-8)
+    # Drake's OsqpSolver stops at a looser tolerance.
+    assert objective(drake_osqp.z) == pytest.approx(objective(clarabel.z),
+                                                    rel=1e-5)
+
+
+@pytest.mark.parametrize("make", [_fixed_quadrotor_problem,
+                                  _fixed_unicycle_problem])
+def test_sqp_to_convergence_agrees_with_the_full_nlp(make):
+    mpc, x0, params, reference = make()
+    qp = mpc.qp
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    backend = OsqpBackend(qp, eps_abs=1e-10, eps_rel=1e-10, max_iter=50000)
+    for _ in range(15):
+        qp.linearize(x0, X, U, params, reference)
+        result = backend.solve(qp.stack(X, U), None)
+        assert result.success
+        X, U = qp.split(result.z)
+    nlp = NlpBackend(qp, "ipopt").solve(qp.stack(X, U) * 0 + qp.stack(
+        *mpc._guess(np.zeros(qp.n + 1), x0, reference)), None, x0, params,
+        reference)
+    assert nlp.success
+    X_nlp, U_nlp = qp.split(nlp.z)
+    np.testing.assert_allclose(U, U_nlp, atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(X, X_nlp, atol=1e-5)
+    assert qp.cost(X, U, reference) == pytest.approx(
+        qp.cost(X_nlp, U_nlp, reference), rel=1e-6)
+
+
+def test_failed_solve_applies_the_shifted_previous_plan():
+    mpc, x0, params, reference = _fixed_unicycle_problem(horizon=20)
+    plan = np.zeros(mpc.qp.n + 1)
+    command, plan = mpc.step(x0, params, reference, plan)
+    _, U = mpc.qp.split(plan[1:])
+    good = mpc.backend.solve
+
+    def failing(z, y):
+        result = good(z, y)
+        result.z[:] = np.nan
+        return result
+    mpc.backend.solve = failing
+    command2, plan2 = mpc.step(x0, params, reference, plan)
+    assert mpc.failures == 1 and mpc.solves == 2
+    np.testing.assert_allclose(command2, U[1])
+    assert np.all(np.isfinite(plan2))
+    assert mpc.statistics()["failures"] == 1
+
+
+def test_distance_estimator_converges_under_relative_motion():
+    estimator = DistanceEstimator(period=0.001, initial_distance=1.0)
+    state = np.array([0.0, 0, 0, 0, 1.0])
+    p_f, p_l = np.zeros(3), np.array([2.0, 1.0, 0.5])
+    v_f, v_l = np.array([0.2, 0.0, 0.0]), np.array([0.0, 0.15, 0.05])
+    heading, heading_rate = 0.3, 0.05
+    for k in range(15000):
+        g = bearing(p_f, heading, p_l)
+        state = estimator.step(state, g, np.append(v_f, heading_rate),
+                               heading, v_l)
+        p_f = p_f + 0.001 * v_f
+        p_l = p_l + 0.001 * v_l
+        heading += 0.001 * heading_rate
+    true = np.linalg.norm(p_l - p_f)
+    assert 1.0 / state[4] == pytest.approx(true, rel=0.02)
+
+
+def test_distance_estimator_holds_without_excitation():
+    estimator = DistanceEstimator(period=0.001, initial_distance=1.3)
+    state = np.array([0.0, 0, 0, 0, 1 / 1.3])
+    g = np.array([1.0, 0.0, 0.0])
+    for _ in range(1000):
+        state = estimator.step(state, g, np.zeros(4), 0.0, np.zeros(3))
+    assert 1.0 / state[4] == pytest.approx(1.3)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"weights": {"Q": [1.0]}}, "unknown weight"),
+    ({"weights": {"C": [1.0, 2.0]}}, "3 entries"),
+    ({"weights": {"F": -1.0}}, "non-negative"),
+    ({"period": 0.0}, "period"),
+    ({"desired_bearing": (0, 0, 0)}, "nonzero"),
+    ({"solver": "cplex"}, "solver"),
+    ({"jacobian_interval": 0}, "jacobian_interval"),
+])
+def test_bad_mpc_settings_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        QuadrotorFollowerMpc(horizon=5, **kwargs)
