@@ -108,7 +108,8 @@ def BearingSensor_(T):
             self._noise = self.DeclareVectorInputPort(
                 "noise", 3 * len(self.neighbors))
             self.DeclareVectorOutputPort(
-                "bearings", 3 * len(self.neighbors), self._calc_bearings)
+                "bearings", 3 * len(self.neighbors), self._calc_bearings,
+                prerequisites_of_calc={self.all_input_ports_ticket()})
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.observer, other.neighbors,

@@ -135,7 +135,9 @@ def test_sqp_to_convergence_agrees_with_the_full_nlp(make):
     mpc, x0, params, reference = make()
     qp = mpc.qp
     X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
-    backend = OsqpBackend(qp, eps_abs=1e-10, eps_rel=1e-10, max_iter=50000)
+    # The QP of every SQP iteration, solved by an interior point method for
+    # accuracy (the OSQP path is checked against it above).
+    backend = DrakeQpBackend(qp, "clarabel")
     for _ in range(15):
         qp.linearize(x0, X, U, params, reference)
         result = backend.solve(qp.stack(X, U), None)

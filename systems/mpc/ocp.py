@@ -8,7 +8,10 @@ least-squares cost (MATMPC's formulation, Eq. 5.1)::
 
 solved by Gauss-Newton SQP with one QP per control step (real-time
 iteration): dynamics and residuals are linearised about the previous plan
-shifted by one interval. The QP's sparsity is fixed once; every step only
+shifted by one interval. The QP's unknowns are the deviations from that
+plan (z = z_bar + dz), so its gradient is the cost gradient at the plan,
+small near convergence; in absolute unknowns the linear term carries
+H z_bar, which with weights of 1e5 inflates OSQP's relative tolerances. The QP's sparsity is fixed once; every step only
 rewrites values (vectorised over the horizon, no Python loop over stages).
 
 A prediction model provides, for stacked stages (arrays of shape (M, ...)):
@@ -162,8 +165,10 @@ class MultipleShootingQp:
         self._build_constraint_layout(C)
         self.lower = np.zeros(m)
         self.upper = np.zeros(m)
-        self.lower[(N + 1) * nx:] = np.tile(model.input_lower, N)
-        self.upper[(N + 1) * nx:] = np.tile(model.input_upper, N)
+        self._C = C
+        self._input_lower = np.tile(model.input_lower, N)
+        self._input_upper = np.tile(model.input_upper, N)
+        self.z_bar = np.zeros(n)
         self.q = np.zeros(n)
         self._jacobians = None
         self.matrices_changed = True
@@ -240,17 +245,21 @@ class MultipleShootingQp:
             rN = model.terminal_residuals(X[N], reference)[0]
             self.matrices_changed = False
         Ad, Bd, J, WJ, JN, WJN = self._jacobians
-        # x_{k+1} - Ad x_k - Bd u_k = F(xb, ub) - Ad xb - Bd ub
-        defect = X_next - np.einsum("kij,kj->ki", Ad, X[:N]) \
-            - np.einsum("kij,kj->ki", Bd, U)
-        self.lower[:nx] = x0
-        self.upper[:nx] = x0
-        self.lower[nx:(N + 1) * nx] = defect.ravel()
-        self.upper[nx:(N + 1) * nx] = defect.ravel()
-        # Gauss-Newton gradient about the plan.
-        Z = np.concatenate([X[:N], U], axis=1)
-        g = np.einsum("kri,kr->ki", WJ, r - np.einsum("kri,ki->kr", J, Z))
-        gN = WJN.T @ (rN - JN @ X[N])
+        # In deviations dz from the plan: dx_0 = x0 - xb_0 and
+        # dx_{k+1} - Ad dx_k - Bd du_k = F(xb_k, ub_k) - xb_{k+1}.
+        self.z_bar = self.stack(X, U)
+        gap = x0 - X[0]
+        self.lower[:nx] = gap
+        self.upper[:nx] = gap
+        defect = (X_next - X[1:]).ravel()
+        self.lower[nx:(N + 1) * nx] = defect
+        self.upper[nx:(N + 1) * nx] = defect
+        applied = (U @ self._C.T).ravel()
+        self.lower[(N + 1) * nx:] = self._input_lower - applied
+        self.upper[(N + 1) * nx:] = self._input_upper - applied
+        # Gauss-Newton gradient at the plan: J^T W r.
+        g = np.einsum("kri,kr->ki", WJ, r)
+        gN = WJN.T @ rN
         q = self.q
         q[:(N + 1) * nx].reshape(N + 1, nx)[:N] = g[:, :nx]
         q[:(N + 1) * nx].reshape(N + 1, nx)[N] = gN

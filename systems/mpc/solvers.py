@@ -50,7 +50,7 @@ class SolveResult:
 class OsqpBackend:
     """Persistent OSQP workspace with primal and dual warm start."""
 
-    def __init__(self, qp, eps_abs=1e-4, eps_rel=1e-4, max_iter=400):
+    def __init__(self, qp, eps_abs=1e-6, eps_rel=1e-6, max_iter=400):
         self.qp = qp
         self.solver = osqp.OSQP()
         self.solver.setup(
@@ -66,14 +66,15 @@ class OsqpBackend:
                                Px=qp.P_layout.data(), Ax=qp.A_layout.data())
         else:  # same KKT matrix: no factorisation
             self.solver.update(q=qp.q, l=qp.lower, u=qp.upper)
+        dz = z_guess - qp.z_bar
         if y_guess is None:
-            self.solver.warm_start(x=z_guess)
+            self.solver.warm_start(x=dz)
         else:
-            self.solver.warm_start(x=z_guess, y=y_guess)
+            self.solver.warm_start(x=dz, y=y_guess)
         result = self.solver.solve(raise_error=False)
         status = str(result.info.status)
         success = result.info.status_val in (1, 2)  # solved (inaccurate)
-        return SolveResult(z=np.asarray(result.x, dtype=float).copy(),
+        return SolveResult(z=qp.z_bar + np.asarray(result.x, dtype=float),
                            y=np.asarray(result.y, dtype=float).copy(),
                            success=success, iterations=int(result.info.iter),
                            status=status)
@@ -111,8 +112,9 @@ class DrakeQpBackend:
             self._full_hessian(), qp.q, 0.0, True)
         self.constraint.evaluator().UpdateCoefficients(
             qp.A_layout.csc(), qp.lower, qp.upper)
-        result = self.solver.Solve(self.prog, z_guess, self.options)
-        z = result.GetSolution(self.z)
+        result = self.solver.Solve(self.prog, z_guess - qp.z_bar,
+                                   self.options)
+        z = qp.z_bar + result.GetSolution(self.z)
         return SolveResult(z=z, y=None, success=result.is_success(),
                            iterations=0,
                            status=str(result.get_solution_result()))
