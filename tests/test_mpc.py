@@ -124,6 +124,11 @@ def test_fast_qp_path_matches_drake_mathematical_program(make):
     np.testing.assert_allclose(fast.z, clarabel.z, atol=1e-3)
     assert objective(fast.z) == pytest.approx(objective(clarabel.z),
                                               rel=1e-8)
+    if make is _fixed_unicycle_problem:
+        from systems.mpc.condensed import CondensedBackend
+        condensed = CondensedBackend(qp).solve(z0, None)
+        assert condensed.success
+        np.testing.assert_allclose(condensed.z, clarabel.z, atol=1e-6)
     # Drake's OsqpSolver stops at a looser tolerance.
     assert objective(drake_osqp.z) == pytest.approx(objective(clarabel.z),
                                                     rel=1e-5)
@@ -152,6 +157,36 @@ def test_sqp_to_convergence_agrees_with_the_full_nlp(make):
     np.testing.assert_allclose(X, X_nlp, atol=1e-5)
     assert qp.cost(X, U, reference) == pytest.approx(
         qp.cost(X_nlp, U_nlp, reference), rel=1e-6)
+
+
+def test_condensed_active_set_matches_clarabel_with_saturated_wheels():
+    from systems.mpc.condensed import CondensedBackend
+    mpc = UnicycleFollowerMpc(horizon=30)
+    # Leader far ahead and to the left: the wheels saturate.
+    g = np.array([0.9, 0.4, 0.1])
+    x0, params, reference = mpc.problem(
+        np.array([0, 0, 0, 0.0]), g / np.linalg.norm(g),
+        np.array([0.3, 0.0, 0.0, 0.0, 0.0]), 0.5)
+    qp = mpc.qp
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    qp.linearize(x0, X, U, params, reference)
+    result = CondensedBackend(qp).solve(qp.z_bar, None)
+    clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
+    assert result.success and clarabel.success
+    _, U_new = qp.split(result.z)
+    wheels = U_new @ qp.model.input_matrix.T
+    assert np.max(np.abs(wheels)) == pytest.approx(20.0, abs=1e-9)
+    P = qp.P_layout.csc().toarray()
+    P = P + np.triu(P, 1).T
+
+    def objective(z):
+        dz = z - qp.z_bar
+        return 0.5 * dz @ P @ dz + qp.q @ dz
+    # The exact active-set solution is at least as good as the interior
+    # point one, and the two agree.
+    assert objective(result.z) <= objective(clarabel.z) + 1e-9 * abs(
+        objective(clarabel.z))
+    np.testing.assert_allclose(result.z, clarabel.z, atol=5e-3)
 
 
 def test_failed_solve_applies_the_shifted_previous_plan():

@@ -1,6 +1,7 @@
 """The LeafSystem shared by the follower MPCs: a periodic real-time
 iteration whose command and plan live in discrete state."""
 
+import os
 import time
 
 import numpy as np
@@ -8,6 +9,29 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from systems.mpc.ocp import MultipleShootingQp
 from systems.mpc.solvers import NLP_SOLVERS, make_backend
+
+
+_BLAS_LIMITED = False
+
+
+def limit_blas_threads():
+    """Limits the BLAS thread pool to one thread (once per process).
+
+    The MPCs multiply and factorise matrices of a few hundred rows, where
+    BLAS threads only add synchronisation: on a 2-core machine with the
+    other core busy, a 160 x 160 Cholesky took 250 ms with OpenBLAS threads
+    and 0.1 ms without. Set BEARING_FORMATION_BLAS_THREADS to choose
+    another count (0 leaves the pool alone).
+    """
+    global _BLAS_LIMITED
+    if _BLAS_LIMITED:
+        return
+    _BLAS_LIMITED = True
+    threads = int(os.environ.get("BEARING_FORMATION_BLAS_THREADS", "1"))
+    if threads > 0:
+        import scipy.linalg  # noqa: F401  (loads SciPy's own BLAS first)
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(threads, user_api="blas")
 
 
 def diagonal_weights(defaults, overrides, name):
@@ -50,13 +74,18 @@ class FollowerMpc(LeafSystem):
     are a solver cache outside the context.
     """
 
+    DEFAULT_SOLVER = "osqp"
+
     def __init__(self, model, horizon, period, stage_weights,
                  terminal_weights, solver="osqp", stage_scale=1.0,
                  jacobian_interval=1):
         super().__init__()
+        limit_blas_threads()
         if not period > 0:
             raise ValueError(f"MPC period must be positive, got {period!r}")
         self.model = model
+        if solver == "auto":
+            solver = self.DEFAULT_SOLVER
         self.solver_name = solver
         self.period = float(period)
         self.qp = MultipleShootingQp(model, horizon, period, stage_weights,

@@ -222,7 +222,7 @@ class QuadrotorFollowerMpc(FollowerMpc):
     """
 
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52915), horizon=80,
-                 period=0.001, weights=None, solver="osqp", params=None,
+                 period=0.001, weights=None, solver="auto", params=None,
                  stage_scale=1.0, jacobian_interval=1):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "quadrotor follower")

@@ -4,6 +4,10 @@
   rewrites q, bounds and the values of P and A (fixed sparsity) and warm
   starts primal and dual from the shifted previous solution. This is the
   fast path.
+* ``condensed``: the states eliminated, a dense box QP in the inputs
+  solved exactly by a primal-dual active-set method (`condensed.py`); for
+  small models, where OSQP converges slowly (the unicycle follower).
+* ``auto``: the follower's own choice (its ``DEFAULT_SOLVER``).
 * ``drake-osqp``, ``clarabel``: the same QP as one Drake
   `MathematicalProgram`, built once and updated in place
   (`UpdateCoefficients`), solved by Drake's `OsqpSolver` or
@@ -33,9 +37,9 @@ from pydrake.solvers import (
 
 from systems.mpc.ocp import rk4_step
 
-QP_SOLVERS = ("osqp", "drake-osqp", "clarabel")
+QP_SOLVERS = ("osqp", "condensed", "drake-osqp", "clarabel")
 NLP_SOLVERS = ("ipopt", "snopt")
-SOLVERS = QP_SOLVERS + NLP_SOLVERS
+SOLVERS = ("auto",) + QP_SOLVERS + NLP_SOLVERS
 
 
 @dataclasses.dataclass
@@ -213,6 +217,9 @@ class NlpBackend:
 def make_backend(qp, solver):
     if solver == "osqp":
         return OsqpBackend(qp)
+    if solver == "condensed":
+        from systems.mpc.condensed import CondensedBackend
+        return CondensedBackend(qp)
     if solver in ("drake-osqp", "clarabel"):
         return DrakeQpBackend(qp, solver)
     if solver in NLP_SOLVERS:

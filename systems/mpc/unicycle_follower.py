@@ -211,8 +211,10 @@ class UnicycleFollowerMpc(FollowerMpc):
     follower against it (see the module docstring).
     """
 
+    DEFAULT_SOLVER = "condensed"
+
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52), horizon=80,
-                 period=0.001, weights=None, solver="osqp", params=None,
+                 period=0.001, weights=None, solver="auto", params=None,
                  reverse_desired_bearing=None, stage_scale=1.0, jacobian_interval=1):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "unicycle follower")
