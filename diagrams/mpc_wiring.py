@@ -86,7 +86,8 @@ def add_mpc_follower(builder, built, follower, leader):
             desired_bearing=spec.desired_bearing, horizon=spec.horizon,
             period=spec.period, weights=spec.weights, solver=spec.solver,
             params=follower.plant.params,
-            jacobian_interval=spec.jacobian_interval)
+            jacobian_interval=spec.jacobian_interval,
+            bearing_velocity_gain=spec.bearing_velocity_gain)
     else:
         message = _unicycle_message(builder, name, leader)
         size = unicycle_follower.MESSAGE_SIZE
@@ -95,7 +96,8 @@ def add_mpc_follower(builder, built, follower, leader):
             period=spec.period, weights=spec.weights, solver=spec.solver,
             params=follower.plant.params,
             reverse_desired_bearing=spec.reverse_desired_bearing,
-            jacobian_interval=spec.jacobian_interval)
+            jacobian_interval=spec.jacobian_interval,
+            bearing_velocity_gain=spec.bearing_velocity_gain)
     sigmas = noise.velocity.get(name)
     if sigmas is not None and max(sigmas) > 0:
         message = _add_noise(

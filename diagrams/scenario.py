@@ -126,6 +126,9 @@ class MpcSpec:
     # MPC steps between refreshes of the Jacobians (and of OSQP's
     # factorisation); 1 is the thesis' full real-time iteration.
     jacobian_interval: int = 10
+    # k [1/s] of the bearing-only law k d (g - g*) added to the leader's
+    # velocity in the velocity-matching term; 0 gives the thesis' cost.
+    bearing_velocity_gain: float = 0.5
     weights: dict = dataclasses.field(default_factory=dict)
     # Bearing of the leader to the follower, in the leader's frame, when the
     # graph is undirected (App. D); None for the directed edge only.
@@ -155,6 +158,8 @@ class MpcSpec:
                 self.jacobian_interval, int) or self.jacobian_interval < 1:
             _fail(f"{path}.jacobian_interval", "must be a positive integer, "
                   f"got {self.jacobian_interval!r}")
+        _number(f"{path}.bearing_velocity_gain", self.bearing_velocity_gain,
+                nonnegative=True)
         from systems.mpc.solvers import SOLVERS
         _choice(f"{path}.solver", self.solver, SOLVERS)
         _choice(f"{path}.distance", self.distance, DISTANCE_MODES)

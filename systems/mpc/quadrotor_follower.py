@@ -4,7 +4,7 @@ actuation, from bearings and communicated leader signals only."""
 
 import numpy as np
 
-from systems.bearing import normalized_desired_bearing
+from systems.bearing import normalized_desired_bearing, rotation_z
 from systems.mpc.follower import FollowerMpc, diagonal_weights
 from systems.quadrotor import QuadrotorParams
 from systems.tracking import wrap_angle
@@ -176,9 +176,9 @@ class QuadrotorFollowerModel:
         return A, B
 
     def stage_residuals(self, x, u, ref):
-        """r = [g* - g, v_l - v, w_l - w, rpy_l - rpy, act_l - u]."""
+        """r = [g* - g, v_ref - v, w_l - w, rpy_l - rpy, act_l - u]."""
         M = x.shape[0]
-        target = np.concatenate([ref["bearing"], ref["leader_velocity"],
+        target = np.concatenate([ref["bearing"], ref["velocity_reference"],
                                  ref["leader_rates"], ref["leader_rpy"]],
                                 axis=1)
         r_x = target - x
@@ -191,7 +191,8 @@ class QuadrotorFollowerModel:
         return r, Jx, Ju
 
     def terminal_residuals(self, x, ref):
-        target = np.concatenate([ref["bearing"][0], ref["leader_velocity"][0],
+        target = np.concatenate([ref["bearing"][0],
+                                 ref["velocity_reference"][0],
                                  ref["leader_rates"][0], ref["leader_rpy"][0]])
         r = target - x
         r[RPY] = wrap_angle(r[RPY])
@@ -223,6 +224,7 @@ class QuadrotorFollowerMpc(FollowerMpc):
 
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52915), horizon=80,
                  period=0.001, weights=None, solver="auto", params=None,
+                 bearing_velocity_gain=0.5,
                  stage_scale=1.0, jacobian_interval=1):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "quadrotor follower")
@@ -234,6 +236,11 @@ class QuadrotorFollowerMpc(FollowerMpc):
             np.concatenate([w["G"], w["H"], w["I"]]), solver, stage_scale,
             jacobian_interval)
         self.desired_bearing = normalized_desired_bearing(desired_bearing)
+        if not bearing_velocity_gain >= 0 or not np.isfinite(
+                bearing_velocity_gain):
+            raise ValueError("bearing_velocity_gain must be finite and "
+                             f"non-negative, got {bearing_velocity_gain!r}")
+        self.bearing_velocity_gain = float(bearing_velocity_gain)
         self.DeclareVectorInputPort("follower_state", 12)
         self.DeclareVectorInputPort("bearing", 3)
         self.DeclareVectorInputPort("leader_message", MESSAGE_SIZE)
@@ -249,8 +256,12 @@ class QuadrotorFollowerMpc(FollowerMpc):
         x0 = np.concatenate([bearing, state[6:9], state[9:12], state[3:6]])
         params = {"leader_velocity": message[None, 0:3],
                   "distance": np.array([[distance]])}
+        # The velocity to match: the leader's plus the bearing-only law of
+        # Eq. 4.24, k d (g - g*) in the world frame (zero at g = g*).
+        correction = self.bearing_velocity_gain * distance * (
+            rotation_z(state[5]) @ (bearing - self.desired_bearing))
         reference = {"bearing": self.desired_bearing[None],
-                     "leader_velocity": message[None, 0:3],
+                     "velocity_reference": (message[0:3] + correction)[None],
                      "leader_rates": message[None, 3:6],
                      "leader_rpy": message[None, 6:9],
                      "leader_actuation": message[None, 9:13]}

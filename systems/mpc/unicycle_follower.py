@@ -34,7 +34,7 @@ it every step like the dynamics.
 
 import numpy as np
 
-from systems.bearing import S_Z, normalized_desired_bearing
+from systems.bearing import S_Z, normalized_desired_bearing, rotation_z
 from systems.mpc.follower import FollowerMpc, diagonal_weights
 from systems.unicycle import UnicycleParams
 
@@ -156,7 +156,7 @@ class UnicycleFollowerModel:
         g, theta = x[:, 0:3], x[:, 3]
         v, w = u[:, 0], u[:, 1]
         c, s = np.cos(theta), np.sin(theta)
-        vl = ref["leader_velocity"]
+        vl = ref["velocity_reference"]
         heading = np.broadcast_to(ref["leader_heading"][:, 0], (M,))
         g12, dg12_dg, dg12_dtheta = self._leader_bearing(g, theta, heading)
         r = np.concatenate([
@@ -215,7 +215,8 @@ class UnicycleFollowerMpc(FollowerMpc):
 
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52), horizon=80,
                  period=0.001, weights=None, solver="auto", params=None,
-                 reverse_desired_bearing=None, stage_scale=1.0, jacobian_interval=1):
+                 reverse_desired_bearing=None, stage_scale=1.0,
+                 jacobian_interval=1, bearing_velocity_gain=0.5):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "unicycle follower")
         w = self.weights
@@ -230,6 +231,11 @@ class UnicycleFollowerMpc(FollowerMpc):
             if reverse_desired_bearing is None else \
             normalized_desired_bearing(reverse_desired_bearing,
                                        "reverse desired bearing")
+        if not bearing_velocity_gain >= 0 or not np.isfinite(
+                bearing_velocity_gain):
+            raise ValueError("bearing_velocity_gain must be finite and "
+                             f"non-negative, got {bearing_velocity_gain!r}")
+        self.bearing_velocity_gain = float(bearing_velocity_gain)
         self.DeclareVectorInputPort("follower_pose", 4)
         self.DeclareVectorInputPort("bearing", 3)
         self.DeclareVectorInputPort("leader_message", MESSAGE_SIZE)
@@ -251,8 +257,16 @@ class UnicycleFollowerMpc(FollowerMpc):
         course = np.arctan2(message[1], message[0]) if speed > 1e-3 \
             else message[4]
         headings = np.full(N + 1, course)
+        # The velocity to match: the leader's plus the bearing-only law of
+        # Eq. 4.24, k d (g_w - g*_w) in the world frame, with g* placed in
+        # the leader's frame (where it is at equilibrium); planar, since a
+        # unicycle only moves in the plane. Zero at g = g*.
+        correction = self.bearing_velocity_gain * distance * (
+            rotation_z(pose[3]) @ bearing
+            - rotation_z(course) @ self.desired_bearing)
+        correction[2] = 0.0
         reference = {"bearing": self.desired_bearing[None],
-                     "leader_velocity": message[None, 0:3],
+                     "velocity_reference": (message[0:3] + correction)[None],
                      "leader_rate": message[None, 3:4],
                      "leader_heading": headings[:N, None],
                      "leader_heading_terminal": headings[N:],
