@@ -153,6 +153,20 @@ def command_graph(args):
     return 0
 
 
+def command_bench(args):
+    from diagrams.bench import format_table, run_bench
+    report = run_bench(steps=args.steps, duration=args.duration,
+                       quick=args.quick)
+    print(format_table(report))
+    if args.json:
+        folder = os.path.dirname(os.path.abspath(args.json))
+        _writable_folder(folder)
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=2)
+        print(f"wrote {args.json}")
+    return 0
+
+
 RIGIDITY_KEYS = ("dimension", "positions", "edges")
 RIGIDITY_OPTIONAL = ("headings", "leaders", "leader_positions")
 
@@ -239,6 +253,17 @@ def make_parser():
                        help="how deep to expand subdiagrams (default 1)")
     graph.add_argument("--quiet", action="store_true")
     graph.set_defaults(handler=command_graph)
+
+    bench = commands.add_parser(
+        "bench", help="time the follower MPCs and the team simulation")
+    bench.add_argument("--json", help="also write the report here")
+    bench.add_argument("--steps", type=_positive_int, default=1000,
+                       help="closed-loop MPC steps to time (default 1000)")
+    bench.add_argument("--duration", type=_positive_float, default=50.0,
+                       help="simulated seconds of the team run (default 50)")
+    bench.add_argument("--quick", action="store_true",
+                       help="500 steps and a 2-s team run (under a minute)")
+    bench.set_defaults(handler=command_bench)
 
     rigidity = commands.add_parser(
         "rigidity", help="check a formation file for bearing rigidity and "

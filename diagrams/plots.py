@@ -140,11 +140,52 @@ def plot_actuators(run, folder):
     return _save(fig, folder, "actuators.png")
 
 
+def plot_mpc_inputs(run, folder):
+    """Each MPC follower's commands with their bounds (Fig. 5.4-5.6)."""
+    followers = [name for name in run.built.mpcs]
+    if not followers:
+        return None
+    rows = len(followers)
+    fig, axes = plt.subplots(rows, 2, figsize=(12, 3.0 * rows),
+                             squeeze=False)
+    for row, name in zip(axes, followers):
+        log = run.agents[name]
+        model = run.built.mpcs[name].model
+        if run.built.agents[name].spec.kind == "quadrotor":
+            for i, label in enumerate(("tau_x", "tau_y", "tau_z")):
+                row[0].plot(log.times, log.command[i], label=label, lw=1)
+            for bound in (model.input_lower[0], model.input_upper[0]):
+                row[0].axhline(bound, color="r", ls="--", lw=1)
+            row[0].set_ylabel("torque [N m]")
+            row[1].plot(log.times, log.command[3], label="T", lw=1)
+            for bound in (model.input_lower[3], model.input_upper[3]):
+                row[1].axhline(bound, color="r", ls="--", lw=1)
+            row[1].set_ylabel("thrust [N]")
+        else:
+            params = run.built.agents[name].plant.params
+            row[0].plot(log.times, log.command[0], label="v", lw=1)
+            for bound in (-params.max_speed, params.max_speed):
+                row[0].axhline(bound, color="r", ls="--", lw=1)
+            row[0].set_ylabel("v [m/s]")
+            row[1].plot(log.times, log.command[1], label="w", lw=1)
+            for bound in (-params.max_turn_rate, params.max_turn_rate):
+                row[1].axhline(bound, color="r", ls="--", lw=1)
+            row[1].set_ylabel("w [rad/s]")
+        for ax in row:
+            ax.set_title(f"{name}: MPC command (dashed: bounds)")
+            ax.grid(True)
+            ax.legend(loc="upper right", fontsize=8)
+            ax.set_xlabel("time [s]")
+    return _save(fig, folder, "mpc_inputs.png")
+
+
 def plot_run(run, folder):
     """Writes every figure into `folder`; returns their paths."""
     from diagrams.formation import FormationRun, plot_formation
     if isinstance(run, FormationRun):
         return plot_formation(run, folder)
     os.makedirs(folder, exist_ok=True)
-    return [plot_trajectories(run, folder), plot_errors(run, folder),
-            plot_velocities(run, folder), plot_actuators(run, folder)]
+    paths = [plot_trajectories(run, folder), plot_errors(run, folder),
+             plot_velocities(run, folder), plot_actuators(run, folder)]
+    inputs = plot_mpc_inputs(run, folder)
+    return paths + ([inputs] if inputs else [])

@@ -100,6 +100,9 @@ class FollowerMpc(LeafSystem):
         self._plan_index = self.DeclareDiscreteState(self.qp.n + 1)
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
         self._y = None
+        # Set to a list to keep every step's (x0, params, reference, plan),
+        # e.g. to replay the same problems in a benchmark.
+        self.record = None
         self.reset_statistics()
 
     def declare_command_output(self, name="command"):
@@ -147,6 +150,9 @@ class FollowerMpc(LeafSystem):
 
     def step(self, x0, params, reference, plan):
         """One real-time iteration; returns (command, new plan)."""
+        if self.record is not None:
+            self.record.append((x0.copy(), dict(params), dict(reference),
+                                plan.copy()))
         start = time.perf_counter()
         X, U = self._guess(plan, x0, reference)
         refresh = self.solves % self.jacobian_interval == 0

@@ -25,8 +25,15 @@ Adaptation of the thesis' cost (Eq. 5.38-5.47) to what a unicycle can do
   horizon (80 ms) the own-frame term alone is cheapest to reduce by
   turning, which leaves the follower heading away from the leader's course
   where it cannot keep up;
+* ``heading``: the heading against the direction of the velocity to match
+  (1): drive forward along it, never backwards into the formation;
 * ``N``: terminal own-frame bearing error (3) and ``KN`` terminal
   leader-frame bearing error (3).
+
+The velocity to match is the leader's plus the bearing-only law of
+Eq. 4.24, k d (g_w - g*_w) (``bearing_velocity_gain`` k): over an 80-ms
+horizon a unicycle cannot see that turning first and driving after would
+fix the bearing, so the direction to drive is given to it.
 
 The velocity residual is nonlinear in (theta, v): Gauss-Newton linearises
 it every step like the dynamics.
@@ -36,6 +43,7 @@ import numpy as np
 
 from systems.bearing import S_Z, normalized_desired_bearing, rotation_z
 from systems.mpc.follower import FollowerMpc, diagonal_weights
+from systems.tracking import wrap_angle
 from systems.unicycle import UnicycleParams
 
 MESSAGE_SIZE = 5  # leader v (3, world), heading rate, heading
@@ -44,15 +52,17 @@ THESIS_WEIGHTS = {
     "L": [1000.0] * 3,
     "M": [0.001, 0.001, 100000.0],  # v_x, v_y, heading rate (Eq. 5.47's M)
     "K": [0.0] * 3,
+    "heading": [0.0],
     "N": [1000.0] * 3,
     "KN": [0.0] * 3,
 }
 
 TUNED_WEIGHTS = {
-    "L": [100.0] * 3,
-    "M": [2000.0, 2000.0, 0.5],
+    "L": [0.0] * 3,
+    "M": [500.0, 500.0, 0.5],
     "K": [1000.0] * 3,
-    "N": [1000.0] * 3,
+    "heading": [50.0],
+    "N": [0.0] * 3,
     "KN": [2.0e5] * 3,
 }
 
@@ -78,7 +88,7 @@ class UnicycleFollowerModel:
     """
 
     nx, nu = 4, 2
-    nr, nr_terminal = 9, 6
+    nr, nr_terminal = 10, 6
 
     def __init__(self, params=None, leader_frame_sign=1.0):
         self.params = (params or UnicycleParams()).validate()
@@ -90,12 +100,13 @@ class UnicycleFollowerModel:
         self.A_pattern = np.array([[1, 1, 1, 1]] * 3 + [[0, 0, 0, 0]],
                                   dtype=bool)
         self.B_pattern = np.array([[1, 1]] * 3 + [[0, 1]], dtype=bool)
-        rx = np.zeros((9, 4), dtype=bool)
+        rx = np.zeros((10, 4), dtype=bool)
         rx[0:3, 0:3] = np.eye(3, dtype=bool)
         rx[3:5, 3] = True
         rx[6:9, 0:4] = True
+        rx[9, 3] = True
         self.residual_x_pattern = rx
-        ru = np.zeros((9, 2), dtype=bool)
+        ru = np.zeros((10, 2), dtype=bool)
         ru[3:5, 0] = True
         ru[5, 1] = True
         self.residual_u_pattern = ru
@@ -163,9 +174,12 @@ class UnicycleFollowerModel:
             ref["bearing"] - g,
             np.stack([vl[:, 0] - v * c, vl[:, 1] - v * s], axis=1),
             (ref["leader_rate"][:, 0] - w)[:, None],
-            ref["reverse_bearing"] - g12], axis=1)
-        Jx = np.zeros((M, 9, 4))
-        Ju = np.zeros((M, 9, 2))
+            ref["reverse_bearing"] - g12,
+            wrap_angle(ref["heading_reference"][:, 0] - theta)[:, None]],
+            axis=1)
+        Jx = np.zeros((M, 10, 4))
+        Ju = np.zeros((M, 10, 2))
+        Jx[:, 9, 3] = -1.0
         Jx[:, 0:3, 0:3] = -np.eye(3)[None]
         Jx[:, 3, 3], Jx[:, 4, 3] = v * s, -v * c
         Ju[:, 3, 0], Ju[:, 4, 0] = -c, -s
@@ -223,7 +237,8 @@ class UnicycleFollowerMpc(FollowerMpc):
         model = UnicycleFollowerModel(
             params, 1.0 if reverse_desired_bearing is None else -1.0)
         super().__init__(model, horizon, period,
-                         np.concatenate([w["L"], w["M"], w["K"]]),
+                         np.concatenate([w["L"], w["M"], w["K"],
+                                         w["heading"]]),
                          np.concatenate([w["N"], w["KN"]]), solver,
                          stage_scale, jacobian_interval)
         self.desired_bearing = normalized_desired_bearing(desired_bearing)
@@ -265,8 +280,12 @@ class UnicycleFollowerMpc(FollowerMpc):
             rotation_z(pose[3]) @ bearing
             - rotation_z(course) @ self.desired_bearing)
         correction[2] = 0.0
-        reference = {"bearing": self.desired_bearing[None],
-                     "velocity_reference": (message[0:3] + correction)[None],
+        velocity = message[0:3] + correction
+        # Drive forward along the velocity to match (when there is one).
+        heading = np.arctan2(velocity[1], velocity[0]) \
+            if np.hypot(velocity[0], velocity[1]) > 1e-3 else pose[3]
+        reference = {"heading_reference": np.array([[heading]]),"bearing": self.desired_bearing[None],
+                     "velocity_reference": velocity[None],
                      "leader_rate": message[None, 3:4],
                      "leader_heading": headings[:N, None],
                      "leader_heading_terminal": headings[N:],

@@ -1,0 +1,41 @@
+import json
+
+from diagrams import bench
+from diagrams.cli import main
+
+
+def test_bench_report_has_the_documented_keys(tmp_path, monkeypatch, capsys):
+    # A tiny run: the keys and the table, not the speed (measured by hand).
+    monkeypatch.setattr(bench, "bench_team", lambda duration: {
+        "sim_s": duration, "wall_s": 1.0, "realtime_factor": duration,
+        "peak_rss_mb": 1.0, "mpc_failures": {}})
+    original = bench.bench_mpc
+    monkeypatch.setattr(bench, "bench_mpc",
+                        lambda steps, baseline_steps: original(30, 3))
+    path = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--json", str(path)]) == 0
+    report = json.loads(path.read_text())
+    for kind in ("quadrotor", "unicycle"):
+        row = report["mpc_step_ms"][kind]
+        for key in ("median", "p95", "max", "linearize_median",
+                    "solve_median", "qp_iterations_median"):
+            assert key in row
+        assert row["steps"] == 30
+        assert row["median"] > 0
+        assert report["baseline_step_ms"][kind]["median"] > 0
+        assert report["speedup_vs_baseline"][kind] > 0
+    assert set(report["team"]) >= {"sim_s", "wall_s", "realtime_factor",
+                                   "peak_rss_mb"}
+    assert report["machine"]["cores"] >= 1
+    assert "speed-up" in capsys.readouterr().out
+
+
+def test_naive_baseline_solves_the_same_problem():
+    from diagrams.build import build
+    from diagrams.library import get_scenario
+    built = build(get_scenario("uav-ugv"))
+    mpc = built.mpcs["ugv_1"]
+    mpc.record = []
+    built.simulate(0.005)
+    assert len(mpc.record) >= 5
+    assert bench.naive_step(mpc, mpc.record[-1])
