@@ -46,8 +46,12 @@ def _writable_folder(path):
 
 
 def _load_scenario(name):
+    """A built-in scenario by name, or a scenario file (.yaml/.yml)."""
     from diagrams.library import get_scenario
     try:
+        if name.endswith((".yaml", ".yml")) or os.path.sep in name:
+            from diagrams.scenario_io import load_scenario
+            return load_scenario(name)
         return get_scenario(name)
     except ValueError as error:
         raise UsageError(str(error)) from None
@@ -124,6 +128,12 @@ def command_run(args):
               f"{run.wall_time:.1f} s")
         for item in written:
             print(f"wrote {item}")
+    return 0
+
+
+def command_export(args):
+    from diagrams.scenario_io import dump_scenario
+    print(dump_scenario(_load_scenario(args.scenario)), end="")
     return 0
 
 
@@ -228,8 +238,8 @@ def make_parser():
 
     run = commands.add_parser("run", help="simulate a scenario; write "
                               "summary.json and plots")
-    run.add_argument("scenario", nargs="?", help="scenario name (default: "
-                     "the full team)")
+    run.add_argument("scenario", nargs="?", help="scenario name or YAML "
+                     "file (default: the full team)")
     run.add_argument("--duration", type=_positive_float,
                      help="simulated seconds (default: the scenario's)")
     run.add_argument("--out", default="out", help="output folder")
@@ -245,6 +255,11 @@ def make_parser():
     run.add_argument("--mpc-period", type=_positive_float,
                      help="MPC shooting interval and update period [s]")
     run.set_defaults(handler=command_run)
+
+    export = commands.add_parser(
+        "export", help="print a scenario as a YAML scenario file")
+    export.add_argument("scenario")
+    export.set_defaults(handler=command_export)
 
     graph = commands.add_parser("graph", help="write the diagram's graph")
     graph.add_argument("scenario")

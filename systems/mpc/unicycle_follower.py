@@ -26,7 +26,7 @@ Adaptation of the thesis' cost (Eq. 5.38-5.47) to what a unicycle can do
   turning, which leaves the follower heading away from the leader's course
   where it cannot keep up;
 * ``heading``: the heading against the direction of the velocity to match
-  (1): drive forward along it, never backwards into the formation;
+  (1), taken forwards or backwards, whichever faces the leader's course;
 * ``N``: terminal own-frame bearing error (3) and ``KN`` terminal
   leader-frame bearing error (3).
 
@@ -281,9 +281,15 @@ class UnicycleFollowerMpc(FollowerMpc):
             - rotation_z(course) @ self.desired_bearing)
         correction[2] = 0.0
         velocity = message[0:3] + correction
-        # Drive forward along the velocity to match (when there is one).
-        heading = np.arctan2(velocity[1], velocity[0]) \
-            if np.hypot(velocity[0], velocity[1]) > 1e-3 else pose[3]
+        # Along the velocity to match, forwards or backwards, whichever
+        # faces the leader's course (a car reverses into a slot rather
+        # than turning round).
+        if np.hypot(velocity[0], velocity[1]) > 1e-3:
+            heading = np.arctan2(velocity[1], velocity[0])
+            if np.cos(heading - course) < 0.0:
+                heading += np.pi
+        else:
+            heading = course
         reference = {"heading_reference": np.array([[heading]]),"bearing": self.desired_bearing[None],
                      "velocity_reference": velocity[None],
                      "leader_rate": message[None, 3:4],

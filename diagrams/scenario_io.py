@@ -1,0 +1,173 @@
+"""Scenarios as YAML files: `load_scenario(path)` and `dump_scenario(s)`.
+
+A file holds the fields of `diagrams.scenario.Scenario` (or, with
+``type: formation``, of `diagrams.formation.FormationScenario`); each
+agent's ``controller`` is a mapping with ``type: tracking | distance |
+mpc`` and that controller's fields. A sensing edge is the follower's
+controller: its ``leader`` and ``desired_bearing``. Errors are one line
+starting with the key path of the bad value.
+"""
+
+import dataclasses
+import math
+
+import yaml
+
+from diagrams.formation import FormationScenario
+from diagrams.scenario import (
+    AgentSpec,
+    DistanceFollowerSpec,
+    MpcSpec,
+    NoiseSpec,
+    ReferenceSpec,
+    Scenario,
+    TrackingSpec,
+)
+
+CONTROLLERS = {"tracking": TrackingSpec, "distance": DistanceFollowerSpec,
+               "mpc": MpcSpec}
+
+
+class ScenarioFileError(ValueError):
+    """A scenario file that cannot be read; the message names the key."""
+
+
+def _plain(value):
+    """Tuples -> lists, recursively, so that YAML stays readable."""
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+def _to_dict(obj):
+    data = {}
+    for field in dataclasses.fields(obj):
+        value = getattr(obj, field.name)
+        if dataclasses.is_dataclass(value):
+            value = _to_dict(value)
+        elif isinstance(value, (list, tuple)) and value and \
+                dataclasses.is_dataclass(value[0]):
+            value = [_to_dict(v) for v in value]
+        data[field.name] = _plain(value)
+    return data
+
+
+def scenario_to_dict(scenario):
+    data = _to_dict(scenario)
+    if isinstance(scenario, FormationScenario):
+        data = {"type": "formation", **data}
+    return data
+
+
+def dump_scenario(scenario):
+    """The scenario as YAML text."""
+    return yaml.safe_dump(scenario_to_dict(scenario), sort_keys=False,
+                          default_flow_style=None, width=79)
+
+
+def _build(cls, data, path, convert=None):
+    """cls(**data) with unknown and missing keys reported by path."""
+    if not isinstance(data, dict):
+        raise ScenarioFileError(f"{path}: must be a mapping, got {data!r}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in names:
+            raise ScenarioFileError(f"{path}.{key}: unknown key (expected "
+                                    f"one of {', '.join(sorted(names))})")
+    required = [f.name for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING
+                and f.default_factory is dataclasses.MISSING]
+    for key in required:
+        if key not in data:
+            raise ScenarioFileError(f"{path}.{key}: missing")
+    values = dict(data)
+    for key, function in (convert or {}).items():
+        if key in values:
+            values[key] = function(values[key], f"{path}.{key}")
+    try:
+        return cls(**values)
+    except ValueError as error:
+        message = str(error)
+        # Dataclass checks report paths relative to their own level.
+        if path and not message.startswith(("agents", "noise", "reference",
+                                             "duration", "log_period")):
+            message = f"{path}: {message}"
+        raise ScenarioFileError(message) from None
+    except TypeError as error:
+        raise ScenarioFileError(f"{path}: {error}") from None
+
+
+def _controller(data, path):
+    if not isinstance(data, dict):
+        raise ScenarioFileError(f"{path}: must be a mapping with a type")
+    kind = data.get("type", "tracking")
+    if kind not in CONTROLLERS:
+        raise ScenarioFileError(f"{path}.type: must be one of "
+                                f"{', '.join(CONTROLLERS)}; got {kind!r}")
+    cls = CONTROLLERS[kind]
+    values = dict(data)
+    if kind == "mpc":
+        weights = values.get("weights", {})
+        if weights is None:
+            values["weights"] = {}
+    return _build(cls, values, path)
+
+
+def _agents(data, path):
+    if not isinstance(data, list) or not data:
+        raise ScenarioFileError(f"{path}: must be a non-empty list of agents")
+    agents = []
+    for k, item in enumerate(data):
+        item_path = f"{path}[{k}]"
+        if isinstance(item, dict) and "position" not in item:
+            raise ScenarioFileError(f"{item_path}.position: missing initial "
+                                    "position")
+        agents.append(_build(AgentSpec, item, item_path,
+                             {"controller": _controller}))
+    return agents
+
+
+def scenario_from_dict(data):
+    if not isinstance(data, dict):
+        raise ScenarioFileError("the file must hold a mapping of scenario "
+                                "fields")
+    data = dict(data)
+    if data.pop("type", "team") == "formation":
+        return _build(FormationScenario, data, "")
+    return _build(Scenario, data, "", {
+        "agents": _agents,
+        "reference": lambda v, p: _build(ReferenceSpec, v, p),
+        "noise": lambda v, p: _build(NoiseSpec, v, p),
+    })
+
+
+def load_scenario(path):
+    """Reads a scenario file; ScenarioFileError (a ValueError) on any
+    problem, naming the key path."""
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f)
+    except OSError as error:
+        raise ScenarioFileError(f"cannot read {path!r}: {error.strerror}") \
+            from None
+    except yaml.YAMLError as error:
+        raise ScenarioFileError(
+            f"{path}: not valid YAML ({str(error).splitlines()[0]})") \
+            from None
+    return scenario_from_dict(data)
+
+
+def equal_scenarios(a, b):
+    """True when two scenarios describe the same runs (floats compared
+    to 1e-12)."""
+    def same(x, y):
+        if isinstance(x, float) or isinstance(y, float):
+            return math.isclose(x, y, rel_tol=1e-12, abs_tol=1e-12)
+        if isinstance(x, (list, tuple)) and isinstance(y, (list, tuple)):
+            return len(x) == len(y) and all(map(same, x, y))
+        if isinstance(x, dict) and isinstance(y, dict):
+            return x.keys() == y.keys() and all(same(x[k], y[k]) for k in x)
+        return x == y
+    return same(scenario_to_dict(a), scenario_to_dict(b))
