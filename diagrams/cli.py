@@ -120,9 +120,13 @@ def command_run(args):
     with open(path, "w") as f:
         json.dump(summary, f, indent=2)
     written = [path]
+    figures = []
     if not args.no_plots:
         from diagrams.plots import plot_run
-        written += plot_run(run, out)
+        figures = plot_run(run, out)
+    from diagrams.report import write_report
+    written += figures + [write_report(summary, scenario.description,
+                                       figures, out)]
     if not args.quiet:
         print(f"{scenario.name}: {duration:g} s simulated in "
               f"{run.wall_time:.1f} s")

@@ -31,6 +31,10 @@ def test_run_writes_summary_and_plots(tmp_path):
     assert len(agent["final_position"]) == 3
     for figure in ("trajectories", "errors", "velocities", "actuators"):
         assert (out / f"{figure}.png").stat().st_size > 10000
+    report = (out / "report.md").read_text()
+    assert report.startswith("# ugv-distance-lf")
+    assert "| ugv_follower -> ugv_leader |" in report
+    assert "![trajectories.png](trajectories.png)" in report
 
 
 def test_run_without_plots_and_of_a_formation_scenario(tmp_path):

@@ -26,14 +26,15 @@ Adaptation of the thesis' cost (Eq. 5.38-5.47) to what a unicycle can do
   turning, which leaves the follower heading away from the leader's course
   where it cannot keep up;
 * ``heading``: the heading against the direction of the velocity to match
-  (1), taken forwards or backwards, whichever faces the leader's course;
+  (1);
 * ``N``: terminal own-frame bearing error (3) and ``KN`` terminal
   leader-frame bearing error (3).
 
-The velocity to match is the leader's plus the bearing-only law of
-Eq. 4.24, k d (g_w - g*_w) (``bearing_velocity_gain`` k): over an 80-ms
-horizon a unicycle cannot see that turning first and driving after would
-fix the bearing, so the direction to drive is given to it.
+The velocity to match is the leader's plus k times the planar offset to the
+formation point, computed from the bearing and d (``bearing_velocity_gain``
+k, see `UnicycleFollowerMpc.problem`): over an 80-ms horizon a unicycle
+cannot see that turning first and driving after would fix the bearing, so
+the direction to drive is given to it.
 
 The velocity residual is nonlinear in (theta, v): Gauss-Newton linearises
 it every step like the dynamics.
@@ -272,25 +273,31 @@ class UnicycleFollowerMpc(FollowerMpc):
         course = np.arctan2(message[1], message[0]) if speed > 1e-3 \
             else message[4]
         headings = np.full(N + 1, course)
-        # The velocity to match: the leader's plus the bearing-only law of
-        # Eq. 4.24, k d (g_w - g*_w) in the world frame, with g* placed in
-        # the leader's frame (where it is at equilibrium); planar, since a
-        # unicycle only moves in the plane. Zero at g = g*.
-        correction = self.bearing_velocity_gain * distance * (
-            rotation_z(pose[3]) @ bearing
-            - rotation_z(course) @ self.desired_bearing)
-        correction[2] = 0.0
-        velocity = message[0:3] + correction
-        # Along the velocity to match, forwards or backwards, whichever
-        # faces the leader's course (a car reverses into a slot rather
-        # than turning round).
-        if np.hypot(velocity[0], velocity[1]) > 1e-3:
-            heading = np.arctan2(velocity[1], velocity[0])
-            if np.cos(heading - course) < 0.0:
-                heading += np.pi
+        # The velocity to match: the leader's plus k times the planar offset
+        # to the formation point, from bearings and d only: the follower
+        # belongs where the leader is seen along g* placed in the leader's
+        # frame, at the ground distance the leader's height allows,
+        # d g_z / g*_z (a unicycle cannot change its height). Saturated at
+        # the unicycle's top speed; zero at g = g*.
+        g_w = rotation_z(pose[3]) @ bearing
+        g_star_w = rotation_z(course) @ self.desired_bearing
+        if abs(g_star_w[2]) > 1e-6 and abs(g_w[2]) > 1e-6:
+            scale = g_w[2] / g_star_w[2]
         else:
-            heading = course
-        reference = {"heading_reference": np.array([[heading]]),"bearing": self.desired_bearing[None],
+            scale = 1.0
+        offset = distance * (g_w - scale * g_star_w)
+        offset[2] = 0.0
+        correction = self.bearing_velocity_gain * offset
+        top = self.model.params.max_speed
+        size = np.linalg.norm(correction)
+        if size > top:
+            correction *= top / size
+        velocity = message[0:3] + correction
+        # Drive along the velocity to match.
+        heading = np.arctan2(velocity[1], velocity[0]) \
+            if np.hypot(velocity[0], velocity[1]) > 1e-3 else course
+        reference = {"heading_reference": np.array([[heading]]),
+                     "bearing": self.desired_bearing[None],
                      "velocity_reference": velocity[None],
                      "leader_rate": message[None, 3:4],
                      "leader_heading": headings[:N, None],
