@@ -97,7 +97,8 @@ def add_mpc_follower(builder, built, follower, leader):
             params=follower.plant.params,
             reverse_desired_bearing=spec.reverse_desired_bearing,
             jacobian_interval=spec.jacobian_interval,
-            bearing_velocity_gain=spec.bearing_velocity_gain)
+            bearing_velocity_gain=spec.bearing_velocity_gain,
+            leader_velocity_filter=spec.leader_velocity_filter)
     sigmas = noise.velocity.get(name)
     if sigmas is not None and max(sigmas) > 0:
         message = _add_noise(

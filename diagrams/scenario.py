@@ -129,6 +129,9 @@ class MpcSpec:
     # k [1/s] of the bearing-only law k d (g - g*) added to the leader's
     # velocity in the velocity-matching term; 0 gives the thesis' cost.
     bearing_velocity_gain: float = 0.5
+    # Unicycle followers: time constant [s] of the low-pass filter on the
+    # leader velocity they receive.
+    leader_velocity_filter: float = 0.2
     weights: dict = dataclasses.field(default_factory=dict)
     # Bearing of the leader to the follower, in the leader's frame, when the
     # graph is undirected (App. D); None for the directed edge only.
@@ -160,6 +163,8 @@ class MpcSpec:
                   f"got {self.jacobian_interval!r}")
         _number(f"{path}.bearing_velocity_gain", self.bearing_velocity_gain,
                 nonnegative=True)
+        _number(f"{path}.leader_velocity_filter",
+                self.leader_velocity_filter, positive=True)
         from systems.mpc.solvers import SOLVERS
         _choice(f"{path}.solver", self.solver, SOLVERS)
         _choice(f"{path}.distance", self.distance, DISTANCE_MODES)

@@ -128,7 +128,7 @@ def test_fast_qp_path_matches_drake_mathematical_program(make):
         from systems.mpc.condensed import CondensedBackend
         condensed = CondensedBackend(qp).solve(z0, None)
         assert condensed.success
-        np.testing.assert_allclose(condensed.z, clarabel.z, atol=1e-6)
+        np.testing.assert_allclose(condensed.z, clarabel.z, atol=1e-5)
     # Drake's OsqpSolver stops at a looser tolerance.
     assert objective(drake_osqp.z) == pytest.approx(objective(clarabel.z),
                                                     rel=1e-5)

@@ -196,7 +196,11 @@ class FollowerMpc(LeafSystem):
             return self.model.input_lower, self.model.input_upper
         return np.full(C.shape[1], -np.inf), np.full(C.shape[1], np.inf)
 
+    def update_extra_state(self, context, discrete_state):
+        """Subclasses' own discrete state, updated before each step."""
+
     def _update(self, context, discrete_state):
+        self.update_extra_state(context, discrete_state)
         x0, params, reference = self.read_problem(context)
         plan = context.get_discrete_state(self._plan_index).get_value()
         command, new_plan = self.step(x0, params, reference, plan)

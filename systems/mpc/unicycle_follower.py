@@ -12,8 +12,8 @@ Adaptation of the thesis' cost (Eq. 5.38-5.47) to what a unicycle can do
 * ``L``: the bearing error g* - g in the follower's own frame (3), as the
   thesis;
 * ``M``: velocity matching, as the leader's planar velocity minus the
-  unicycle's v [cos theta, sin theta] (2) and the leader's heading rate
-  minus w (1); a unicycle has no vertical velocity to match;
+  unicycle's v [cos theta, sin theta] (2) and the rate of the leader's
+  course minus w (1); a unicycle has no vertical velocity to match;
 * ``K``: the bearing of the edge seen in the leader's frame (3): the
   follower's bearing rotated by the relative heading, s Rz(theta - chi) g,
   with chi the leader's course (direction of its communicated velocity, or
@@ -220,7 +220,9 @@ class UnicycleFollowerMpc(FollowerMpc):
     ``bearing`` the measured g to the leader in the follower's heading
     frame; ``leader_message = [v (3, world), heading rate, heading]``;
     ``distance`` the d the prediction uses. ``command = [v, w]`` (feeds the
-    unicycle's wheel chain). ``reverse_desired_bearing`` (the leader's
+    unicycle's wheel chain). The leader velocity is low-pass filtered
+    (``leader_velocity_filter`` [s]) before use, which matters when it
+    arrives noisy. ``reverse_desired_bearing`` (the leader's
     bearing to the follower, in the leader's frame) makes the edge
     undirected: the K terms then weigh the leader's bearing to the
     follower against it (see the module docstring).
@@ -231,7 +233,8 @@ class UnicycleFollowerMpc(FollowerMpc):
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52), horizon=80,
                  period=0.001, weights=None, solver="auto", params=None,
                  reverse_desired_bearing=None, stage_scale=1.0,
-                 jacobian_interval=1, bearing_velocity_gain=0.5):
+                 jacobian_interval=1, bearing_velocity_gain=0.5,
+                 leader_velocity_filter=0.2):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "unicycle follower")
         w = self.weights
@@ -252,13 +255,21 @@ class UnicycleFollowerMpc(FollowerMpc):
             raise ValueError("bearing_velocity_gain must be finite and "
                              f"non-negative, got {bearing_velocity_gain!r}")
         self.bearing_velocity_gain = float(bearing_velocity_gain)
+        if not leader_velocity_filter > 0 or not np.isfinite(
+                leader_velocity_filter):
+            raise ValueError("leader_velocity_filter must be positive, got "
+                             f"{leader_velocity_filter!r}")
+        self.leader_velocity_filter = float(leader_velocity_filter)
+        self._leader_index = self.DeclareDiscreteState(6)
         self.DeclareVectorInputPort("follower_pose", 4)
         self.DeclareVectorInputPort("bearing", 3)
         self.DeclareVectorInputPort("leader_message", MESSAGE_SIZE)
         self.DeclareVectorInputPort("distance", 1)
         self.declare_command_output()
 
-    def problem(self, pose, bearing, message, distance):
+    def problem(self, pose, bearing, message, distance, course_rate=0.0):
+        """(x0, params, reference); `course_rate` is the estimated rate of
+        the leader's course (see `update_extra_state`)."""
         if not distance > 0 or not np.isfinite(distance):
             raise RuntimeError(
                 f"{self.get_name()}: distance input must be positive and "
@@ -272,7 +283,7 @@ class UnicycleFollowerMpc(FollowerMpc):
         speed = np.hypot(message[0], message[1])
         course = np.arctan2(message[1], message[0]) if speed > 1e-3 \
             else message[4]
-        headings = np.full(N + 1, course)
+        headings = course + course_rate * h * np.arange(N + 1)
         # The velocity to match: the leader's plus k times the planar offset
         # to the formation point, from bearings and d only: the follower
         # belongs where the leader is seen along g* placed in the leader's
@@ -287,28 +298,64 @@ class UnicycleFollowerMpc(FollowerMpc):
             scale = 1.0
         offset = distance * (g_w - scale * g_star_w)
         offset[2] = 0.0
+        # Feed-forward: the formation point turns with the leader's course,
+        # at d* (-g*_w) from the leader.
+        arm = -distance * scale * g_star_w
+        feedforward = course_rate * np.array([-arm[1], arm[0], 0.0])
         correction = self.bearing_velocity_gain * offset
         top = self.model.params.max_speed
         size = np.linalg.norm(correction)
         if size > top:
             correction *= top / size
-        velocity = message[0:3] + correction
+        velocity = message[0:3] + feedforward + correction
         # Drive along the velocity to match.
         heading = np.arctan2(velocity[1], velocity[0]) \
             if np.hypot(velocity[0], velocity[1]) > 1e-3 else course
         reference = {"heading_reference": np.array([[heading]]),
                      "bearing": self.desired_bearing[None],
                      "velocity_reference": velocity[None],
-                     "leader_rate": message[None, 3:4],
+                     "leader_rate": np.array([[course_rate]]),
                      "leader_heading": headings[:N, None],
                      "leader_heading_terminal": headings[N:],
                      "reverse_bearing": self.leader_frame_bearing[None]}
         return x0, params, reference
 
     def read_problem(self, context):
-        return self.problem(*(self.get_input_port(i).Eval(context)
-                              for i in range(3)),
-                            float(self.get_input_port(3).Eval(context)[0]))
+        _, vx, vy, vz, _, course_rate = context.get_discrete_state(
+            self._leader_index).get_value()
+        message = self.get_input_port(2).Eval(context).copy()
+        message[0:3] = [vx, vy, vz]  # the filtered leader velocity
+        return self.problem(self.get_input_port(0).Eval(context),
+                            self.get_input_port(1).Eval(context), message,
+                            float(self.get_input_port(3).Eval(context)[0]),
+                            course_rate)
+
+    def update_extra_state(self, context, discrete_state):
+        """Low-pass filters the communicated leader velocity (time
+        constant ``leader_velocity_filter``) and estimates the rate of the
+        leader's course from it: a quadrotor leader reports no turn rate,
+        its yaw stays put while its path curves. State: [initialised,
+        v (3), course, course rate]."""
+        message = self.get_input_port(2).Eval(context)
+        state = context.get_discrete_state(self._leader_index).get_value()
+        initialised, velocity, course, rate = \
+            state[0], state[1:4], state[4], state[5]
+        tau, h = self.leader_velocity_filter, self.period
+        if not initialised:
+            velocity = message[0:3].copy()
+        else:
+            velocity = velocity + h / (tau + h) * (message[0:3] - velocity)
+        if np.hypot(velocity[0], velocity[1]) > 1e-3:
+            new_course = np.arctan2(velocity[1], velocity[0])
+            if initialised:
+                raw = wrap_angle(new_course - course) / h
+                rate = rate + h / (tau + h) * (raw - rate)
+            course = new_course
+        else:
+            rate = 0.0
+        discrete_state.set_value(self._leader_index,
+                                 np.concatenate([[1.0], velocity,
+                                                 [course, rate]]))
 
     def initial_input(self, reference):
         return np.zeros(2)
