@@ -124,6 +124,13 @@ def command_run(args):
     if not args.no_plots:
         from diagrams.plots import plot_run
         figures = plot_run(run, out)
+    if args.animate:
+        from diagrams.animation import write_animation
+        if not hasattr(run, "built") or not hasattr(run.built, "agents"):
+            raise UsageError("--animate works for the robot scenarios, not "
+                             "the kinematic formations of Ch. 4")
+        written.append(write_animation(run, os.path.join(out,
+                                                         "animation.html")))
     from diagrams.report import write_report
     written += figures + [write_report(summary, scenario.description,
                                        figures, out)]
@@ -249,6 +256,8 @@ def make_parser():
     run.add_argument("--out", default="out", help="output folder")
     run.add_argument("--seed", type=int, help="random seed for the noise")
     run.add_argument("--no-plots", action="store_true")
+    run.add_argument("--animate", action="store_true",
+                     help="also write animation.html (Meshcat replay)")
     run.add_argument("--quiet", action="store_true",
                      help="no progress bar and no messages")
     run.add_argument("--distance", choices=("true", "nominal", "estimated"),
