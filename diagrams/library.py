@@ -1,5 +1,6 @@
 """The built-in scenarios of SPEC 4, by name."""
 
+import dataclasses
 import math
 
 from diagrams.formation import FORMATION_SCENARIOS
@@ -121,11 +122,16 @@ def team():
 
 
 def team_noise():
+    # The noise (1 m/s per 1-ms sample) is 20 times the leader's speed: the
+    # unicycles average the velocity they receive over 5 s.
+    agents = [dataclasses.replace(a, controller=dataclasses.replace(
+        a.controller, leader_velocity_filter=5.0))
+        if a.name in THESIS_NOISE.velocity else a for a in team().agents]
     return team().replace(
         name="team-noise",
         description="The team with white noise on the leader velocity the "
                     "unicycles receive (Sec. 5.5).",
-        noise=THESIS_NOISE)
+        agents=agents, noise=THESIS_NOISE)
 
 
 SCENARIOS = {

@@ -85,7 +85,7 @@ def summarize(run):
                                         axis=0)
         edge = {"from": observer, "to": target}
         if desired is not None:
-            g_star = normalized_desired_bearing(desired)
+            g_star = normalized_desired_bearing(desired, warn=False)
             error = np.linalg.norm(
                 g_star[:, None] - _bearings(a.pose, b.pose), axis=0)
             final, late = _final_and_max_after(times, error, 20.0)

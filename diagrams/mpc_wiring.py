@@ -69,6 +69,13 @@ def _add_noise(builder, name, clean, noise):
     return adder.get_output_port()
 
 
+def _gain(spec):
+    """The bearing guidance gain, when the scenario sets one."""
+    if spec.bearing_velocity_gain is None:
+        return {}
+    return {"bearing_velocity_gain": spec.bearing_velocity_gain}
+
+
 def add_mpc_follower(builder, built, follower, leader):
     """Adds the MPC of `follower` (AgentHandles) following `leader`."""
     spec = follower.spec.controller
@@ -87,7 +94,7 @@ def add_mpc_follower(builder, built, follower, leader):
             period=spec.period, weights=spec.weights, solver=spec.solver,
             params=follower.plant.params,
             jacobian_interval=spec.jacobian_interval,
-            bearing_velocity_gain=spec.bearing_velocity_gain)
+            **_gain(spec))
     else:
         message = _unicycle_message(builder, name, leader)
         size = unicycle_follower.MESSAGE_SIZE
@@ -97,8 +104,8 @@ def add_mpc_follower(builder, built, follower, leader):
             params=follower.plant.params,
             reverse_desired_bearing=spec.reverse_desired_bearing,
             jacobian_interval=spec.jacobian_interval,
-            bearing_velocity_gain=spec.bearing_velocity_gain,
-            leader_velocity_filter=spec.leader_velocity_filter)
+            leader_velocity_filter=spec.leader_velocity_filter,
+            **_gain(spec))
     sigmas = noise.velocity.get(name)
     if sigmas is not None and max(sigmas) > 0:
         message = _add_noise(

@@ -76,7 +76,7 @@ def plot_errors(run, folder):
         a, b = run.agents[observer], run.agents[target]
         if desired is not None:
             g = _bearings(a.pose, b.pose)
-            g_star = normalized_desired_bearing(desired)
+            g_star = normalized_desired_bearing(desired, warn=False)
             for i, axis in enumerate("xyz"):
                 axes[k].plot(a.times, g_star[i] - g[i], label=f"e_g{axis}")
             axes[k].plot(a.times, np.linalg.norm(g_star[:, None] - g,

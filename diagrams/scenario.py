@@ -126,9 +126,10 @@ class MpcSpec:
     # MPC steps between refreshes of the Jacobians (and of OSQP's
     # factorisation); 1 is the thesis' full real-time iteration.
     jacobian_interval: int = 10
-    # k [1/s] of the bearing-only law k d (g - g*) added to the leader's
-    # velocity in the velocity-matching term; 0 gives the thesis' cost.
-    bearing_velocity_gain: float = 0.5
+    # k [1/s] of the bearing-only guidance added to the leader's velocity
+    # in the velocity-matching term; 0 gives the thesis' cost; None takes
+    # the follower's default (0 for a quadrotor, 0.5 for a unicycle).
+    bearing_velocity_gain: Optional[float] = None
     # Unicycle followers: time constant [s] of the low-pass filter on the
     # leader velocity they receive.
     leader_velocity_filter: float = 0.2
@@ -161,8 +162,9 @@ class MpcSpec:
                 self.jacobian_interval, int) or self.jacobian_interval < 1:
             _fail(f"{path}.jacobian_interval", "must be a positive integer, "
                   f"got {self.jacobian_interval!r}")
-        _number(f"{path}.bearing_velocity_gain", self.bearing_velocity_gain,
-                nonnegative=True)
+        if self.bearing_velocity_gain is not None:
+            _number(f"{path}.bearing_velocity_gain",
+                    self.bearing_velocity_gain, nonnegative=True)
         _number(f"{path}.leader_velocity_filter",
                 self.leader_velocity_filter, positive=True)
         from systems.mpc.solvers import SOLVERS

@@ -49,7 +49,7 @@ def bearing_rate(p_i, heading_i, v_i, heading_rate_i, p_j, v_j):
         / distance - heading_rate_i * (S_Z @ g)
 
 
-def normalized_desired_bearing(g, name="desired bearing"):
+def normalized_desired_bearing(g, name="desired bearing", warn=True):
     """Returns g / ||g||; raises on a non-finite or zero g and warns when g
     was not a unit vector (the thesis' (0.6, 0.6, 0.52) has norm 0.995)."""
     g = np.asarray(g, dtype=float)
@@ -58,7 +58,7 @@ def normalized_desired_bearing(g, name="desired bearing"):
     norm = np.linalg.norm(g)
     if norm < 1e-9:
         raise ValueError(f"{name} must be nonzero, got {g.tolist()!r}")
-    if abs(norm - 1.0) > 1e-6:
+    if warn and abs(norm - 1.0) > 1e-6:
         warnings.warn(f"{name} {g.tolist()!r} has norm {norm:.6g}; "
                       "normalising it", stacklevel=2)
     return g / norm

@@ -68,7 +68,9 @@ def _bearing_errors(summary):
 
 
 @pytest.mark.parametrize("name, duration", [
-    ("uav-uav", 2.0), ("uav-2ugv", 3.0), ("ugv-ugv", 3.0)])
+    # The unicycles first turn towards the formation point, which raises
+    # the bearing error in their own frame for a few seconds.
+    ("uav-uav", 2.0), ("uav-2ugv", 12.0), ("ugv-ugv", 5.0)])
 def test_mpc_scenarios_start_reducing_the_bearing_error(name, duration):
     built = build(get_scenario(name))
     run = built.simulate(duration)

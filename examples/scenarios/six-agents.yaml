@@ -1,0 +1,35 @@
+# One quadrotor leader, two quadrotor followers and three unicycle
+# followers, one MPC each, in one diagram. The followers' desired bearings
+# place the quadrotors behind the leader on either side and the unicycles
+# in a fan below it.
+name: six-agents
+description: A quadrotor leader with two quadrotor and three unicycle followers.
+duration: 50.0
+reference: {speed: 0.05, turn_rates: [[0.0, 0.0], [10.0, 0.02], [20.0, 0.0], [30.0, -0.02], [40.0, 0.0]], altitude: 2.0}
+agents:
+- {name: uav_leader, kind: quadrotor, role: leader, position: [0.0, 0.0, 1.0], velocity: [0.1, 0.0, 0.0]}
+- name: uav_left
+  kind: quadrotor
+  role: follower
+  position: [-0.3, 0.3, 1.0]
+  controller: {type: mpc, leader: uav_leader, desired_bearing: [0.7, -0.7, 0.14]}
+- name: uav_right
+  kind: quadrotor
+  role: follower
+  position: [-0.3, -0.3, 1.0]
+  controller: {type: mpc, leader: uav_leader, desired_bearing: [0.7, 0.7, 0.14]}
+- name: ugv_left
+  kind: unicycle
+  role: follower
+  position: [-1.0, 1.0, 0.0]
+  controller: {type: mpc, leader: uav_leader, desired_bearing: [0.6, -0.6, 0.52]}
+- name: ugv_centre
+  kind: unicycle
+  role: follower
+  position: [-1.5, 0.0, 0.0]
+  controller: {type: mpc, leader: uav_leader, desired_bearing: [0.85, 0.0, 0.52]}
+- name: ugv_right
+  kind: unicycle
+  role: follower
+  position: [-1.0, -1.0, 0.0]
+  controller: {type: mpc, leader: uav_leader, desired_bearing: [0.6, 0.6, 0.52]}

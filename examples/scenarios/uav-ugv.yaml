@@ -1,0 +1,47 @@
+name: uav-ugv
+description: Unicycle follower with a bearing MPC below the quadrotor leader (Sec.
+  5.2).
+agents:
+- name: uav_leader
+  kind: quadrotor
+  role: leader
+  position: [0.0, 0.0, 1.0]
+  heading: 0.0
+  velocity: [0.1, 0.0, 0.0]
+  controller: {type: tracking}
+- name: ugv_1
+  kind: unicycle
+  role: follower
+  position: [-0.3, 0.0, 0.0]
+  heading: 0.0
+  velocity: [0.0, 0.0, 0.0]
+  controller:
+    leader: uav_leader
+    desired_bearing: [0.6, 0.6, 0.52]
+    horizon: 80
+    period: 0.001
+    solver: auto
+    distance: 'true'
+    nominal_distance: 1.0
+    jacobian_interval: 10
+    bearing_velocity_gain: null
+    leader_velocity_filter: 0.2
+    weights: {}
+    reverse_desired_bearing: null
+    type: mpc
+reference:
+  speed: 0.05
+  turn_rates:
+  - [0.0, 0.0]
+  - [10.0, 0.02]
+  - [20.0, 0.0]
+  - [30.0, -0.02]
+  - [40.0, 0.0]
+  altitude: 2.0
+  start: [0.0, 0.0, 0.0]
+duration: 50.0
+noise:
+  velocity: {}
+  bearing: 0.0
+  period: 0.001
+log_period: 0.01

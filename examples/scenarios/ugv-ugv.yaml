@@ -1,0 +1,47 @@
+name: ugv-ugv
+description: Unicycle follower with a bearing MPC behind a unicycle leader, undirected
+  edge (App. D).
+agents:
+- name: ugv_leader
+  kind: unicycle
+  role: leader
+  position: [0.0, 0.0, 0.0]
+  heading: 0.0
+  velocity: [0.0, 0.0, 0.0]
+  controller: {type: tracking}
+- name: ugv_follower
+  kind: unicycle
+  role: follower
+  position: [0.15, 0.15, 0.0]
+  heading: 0.0
+  velocity: [0.0, 0.0, 0.0]
+  controller:
+    leader: ugv_leader
+    desired_bearing: [0.7071067811865475, 0.7071067811865475, 0.0]
+    horizon: 80
+    period: 0.001
+    solver: auto
+    distance: 'true'
+    nominal_distance: 1.0
+    jacobian_interval: 10
+    bearing_velocity_gain: null
+    leader_velocity_filter: 0.2
+    weights: {}
+    reverse_desired_bearing: [-0.7071067811865475, -0.7071067811865475, -0.0]
+    type: mpc
+reference:
+  speed: 0.05
+  turn_rates:
+  - [0.0, 0.0]
+  - [10.0, 0.02]
+  - [20.0, 0.0]
+  - [30.0, -0.02]
+  - [40.0, 0.0]
+  altitude: 2.0
+  start: [0.0, 0.0, 0.0]
+duration: 50.0
+noise:
+  velocity: {}
+  bearing: 0.0
+  period: 0.001
+log_period: 0.01
