@@ -68,30 +68,37 @@ def _bearing_errors(summary):
 
 
 @pytest.mark.parametrize("name, duration", [
-    # The unicycles first turn towards the formation point, which raises
-    # the bearing error in their own frame for a few seconds.
-    ("uav-uav", 2.0), ("uav-2ugv", 12.0), ("ugv-ugv", 5.0)])
+    ("uav-uav", 2.0), ("uav-2ugv", 8.0), ("ugv-ugv", 5.0)])
 def test_mpc_scenarios_start_reducing_the_bearing_error(name, duration):
+    from diagrams.metrics import _bearings, edges_of
+    from systems.bearing import normalized_desired_bearing
     built = build(get_scenario(name))
     run = built.simulate(duration)
     summary = summarize(run)
-    initial = {}
-    for observer, target, desired, _ in __import__(
-            "diagrams.metrics", fromlist=["edges_of"]).edges_of(
-            built.scenario):
+    for observer, target, desired, _ in edges_of(built.scenario):
         a, b = run.agents[observer], run.agents[target]
-        from diagrams.metrics import _bearings
-        from systems.bearing import normalized_desired_bearing
-        g = _bearings(a.pose[:, :1], b.pose[:, :1])[:, 0]
-        initial[(observer, target)] = np.linalg.norm(
-            normalized_desired_bearing(desired) - g)
-    for edge, final in _bearing_errors(summary).items():
-        assert final < 0.8 * initial[edge], edge
-    for name_, agent in summary["agents"].items():
+        g_star = normalized_desired_bearing(desired, warn=False)
+        g = _bearings(a.pose, b.pose)
+        if a.pose[2, 0] == 0.0 and b.pose[2, 0] > 0.0:
+            # A unicycle below a quadrotor first turns towards its place,
+            # which raises the error in its own frame for a few seconds;
+            # the elevation, which only the distance sets, falls at once.
+            error = np.abs(g[2] - g_star[2])
+        else:
+            error = np.linalg.norm(g_star[:, None] - g, axis=0)
+        assert error[-1] < 0.8 * error[0], (observer, target)
+    for agent in summary["agents"].values():
         assert agent["actuator_peak"] <= agent["actuator_limit"] + 1e-9
     for stats in summary["mpc"].values():
         assert stats["solves"] == pytest.approx(duration / 0.001, abs=2)
-        assert stats["step_time_s"]["median"] > 0
+        assert stats["failures"] == 0
+    for name_, mpc in built.mpcs.items():
+        # Every command respected the MPC's input bounds.
+        command = run.agents[name_].command
+        values = mpc.model.input_matrix @ command
+        tol = 1e-9 + 1e-6 * np.abs(mpc.model.input_upper)[:, None]
+        assert np.all(values <= mpc.model.input_upper[:, None] + tol)
+        assert np.all(values >= mpc.model.input_lower[:, None] - tol)
 
 
 def test_team_runs_in_one_diagram_and_the_seed_makes_noise_repeatable():
@@ -166,3 +173,64 @@ def test_bad_mpc_weights_in_a_scenario_are_rejected_at_build():
         if a.name == "ugv_1" else a for a in scenario.agents]
     with pytest.raises(ValueError, match="weights.L"):
         build(scenario.replace(agents=agents))
+
+
+# ---- the 50-s MPC runs (pytest -m slow; minutes each) ------------------
+def _edge(summary, observer):
+    return next(e for e in summary["edges"] if e["from"] == observer)
+
+
+@pytest.mark.slow
+def test_uav_uav_meets_its_targets_over_50_s():
+    _, summary = _run("uav-uav")
+    edge = _edge(summary, "uav_follower")
+    assert edge["bearing_error"]["final"] < 0.01
+    assert edge["bearing_error"]["max_after_20s"] < 0.05
+    assert edge["velocity_error_mps"]["max_after_20s"] < 0.02
+    follower = summary["agents"]["uav_follower"]
+    assert follower["max_abs_yaw_rad"] < 0.1
+    assert follower["actuator_peak"] <= 1100.0 + 1e-9
+    assert summary["mpc"]["uav_follower"]["failures"] == 0
+
+
+@pytest.mark.slow
+def test_ugv_ugv_meets_its_target_over_50_s():
+    _, summary = _run("ugv-ugv")
+    assert _edge(summary, "ugv_follower")["bearing_error"]["final"] < 0.02
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("distance", ["true", "estimated"])
+def test_team_meets_the_reachable_targets_over_50_s(distance):
+    scenario = get_scenario("team")
+    agents = [dataclasses.replace(a, controller=dataclasses.replace(
+        a.controller, distance=distance))
+        if isinstance(a.controller, MpcSpec) else a for a in scenario.agents]
+    summary = summarize(build(scenario.replace(agents=agents)).simulate())
+    uav = _edge(summary, "uav_follower")
+    assert uav["bearing_error"]["final"] < 0.01
+    assert uav["bearing_error"]["max_after_20s"] < 0.05
+    assert uav["velocity_error_mps"]["max_after_20s"] < 0.02
+    assert summary["agents"]["uav_follower"]["max_abs_yaw_rad"] < 0.1
+    for ugv in ("ugv_1", "ugv_2"):
+        assert _edge(summary, ugv)["bearing_error"]["final"] < 0.02
+        assert summary["agents"][ugv]["actuator_peak"] <= 20.0 + 1e-9
+    assert summary["min_separation_m"] > 0.05
+    assert all(s["failures"] == 0 for s in summary["mpc"].values())
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "out of reach for a unicycle: while the leader turns (30-40 s) no "
+    "formation keeps the leader at g* in the unicycle's own frame with its "
+    "heading along its path (see the README, 'What is out of reach')"))
+def test_ugv_bearing_error_stays_below_0_05_after_20_s():
+    _, summary = _run("uav-ugv")
+    assert _edge(summary, "ugv_1")["bearing_error"]["max_after_20s"] < 0.05
+
+
+@pytest.mark.slow
+def test_team_noise_keeps_every_follower_near_its_bearing():
+    _, summary = _run("team-noise", seed=1)
+    for edge in summary["edges"]:
+        assert edge["bearing_error"]["final"] < 0.1, edge["from"]

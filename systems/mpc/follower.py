@@ -118,11 +118,17 @@ class FollowerMpc(LeafSystem):
 
     # ---- the real-time iteration ------------------------------------
     def reset(self, context):
-        """Clears the plan and the statistics (call before a run)."""
+        """Clears the plan and the statistics and sets the command to the
+        initial guess of the first solve (call before a run, once the
+        agents' initial states are in the context)."""
         self.reset_statistics()
         self._y = None
         context.SetDiscreteState(self._plan_index,
                                  np.zeros(self.qp.n + 1))
+        _, _, reference = self.read_problem(context)
+        context.SetDiscreteState(
+            self._command_index,
+            np.clip(self.initial_input(reference), *self._box()))
 
     def reset_statistics(self):
         self.step_times, self.linearize_times = [], []
