@@ -105,6 +105,19 @@ class FollowerMpc(LeafSystem):
         self.record = None
         self.reset_statistics()
 
+    def set_bearing_velocity_gain(self, gain):
+        """k of the bearing guidance added to the velocity to match."""
+        if not gain >= 0 or not np.isfinite(gain):
+            raise ValueError("bearing_velocity_gain must be finite and "
+                             f"non-negative, got {gain!r}")
+        self.bearing_velocity_gain = float(gain)
+
+    def check_distance(self, distance):
+        if not distance > 0 or not np.isfinite(distance):
+            raise RuntimeError(
+                f"{self.get_name()}: distance input must be positive and "
+                f"finite, got {distance!r}")
+
     def declare_command_output(self, name="command"):
         return self.DeclareStateOutputPort(name, self._command_index)
 

@@ -76,21 +76,34 @@ class QuadrotorFollowerModel:
         self.residual_u_pattern[12:, :] = np.eye(4, dtype=bool)
         self.terminal_x_pattern = np.eye(12, dtype=bool)
 
-    def dynamics(self, x, u, p):
+    def _common(self, x, p):
+        """Trigonometry and relative quantities both functions need."""
+        M = x.shape[0]
         g, v, w, rpy = x[:, G], x[:, V], x[:, W], x[:, RPY]
-        sr, cr = np.sin(rpy[:, 0]), np.cos(rpy[:, 0])
-        sp, cp = np.sin(rpy[:, 1]), np.cos(rpy[:, 1])
-        sy, cy = np.sin(rpy[:, 2]), np.cos(rpy[:, 2])
-        tp = sp / cp
-        wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
+        c = dict(g=g, w=w, M=M)
+        c["sr"], c["cr"] = np.sin(rpy[:, 0]), np.cos(rpy[:, 0])
+        c["sp"], c["cp"] = np.sin(rpy[:, 1]), np.cos(rpy[:, 1])
+        c["sy"], c["cy"] = np.sin(rpy[:, 2]), np.cos(rpy[:, 2])
+        c["tp"] = c["sp"] / c["cp"]
         dv = p["leader_velocity"] - v
-        d = p["distance"][:, 0]
-        a = np.stack([(cy * dv[:, 0] + sy * dv[:, 1]) / d,
-                      (-sy * dv[:, 0] + cy * dv[:, 1]) / d,
-                      dv[:, 2] / d], axis=1)
-        yaw_rate = (sr * wy + cr * wz) / cp
-        ga = np.sum(g * a, axis=1)
-        Sg = np.stack([-g[:, 1], g[:, 0], np.zeros_like(ga)], axis=1)
+        d = np.broadcast_to(p["distance"][:, 0], (M,))
+        cy, sy = c["cy"], c["sy"]
+        c["d"] = d
+        c["a"] = np.stack([(cy * dv[:, 0] + sy * dv[:, 1]) / d,
+                           (-sy * dv[:, 0] + cy * dv[:, 1]) / d,
+                           dv[:, 2] / d], axis=1)
+        c["yaw_rate"] = (c["sr"] * w[:, 1] + c["cr"] * w[:, 2]) / c["cp"]
+        c["ga"] = np.sum(g * c["a"], axis=1)
+        c["Sg"] = np.stack([-g[:, 1], g[:, 0], np.zeros(M)], axis=1)
+        return c
+
+    def dynamics(self, x, u, p):
+        c = self._common(x, p)
+        g, w, a, ga, Sg = c["g"], c["w"], c["a"], c["ga"], c["Sg"]
+        sr, cr, sp, cp, sy, cy, tp = (c[k] for k in (
+            "sr", "cr", "sp", "cp", "sy", "cy", "tp"))
+        yaw_rate = c["yaw_rate"]
+        wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
         g_dot = a - g * ga[:, None] - yaw_rate[:, None] * Sg
         thrust = u[:, 3] / self.params.mass
         b = np.stack([cr * sp * cy + sr * sy, cr * sp * sy - sr * cy,
@@ -107,22 +120,14 @@ class QuadrotorFollowerModel:
         return np.concatenate([g_dot, v_dot, w_dot, rpy_dot], axis=1)
 
     def dynamics_jacobians(self, x, u, p):
-        M = x.shape[0]
-        g, v, w, rpy = x[:, G], x[:, V], x[:, W], x[:, RPY]
-        sr, cr = np.sin(rpy[:, 0]), np.cos(rpy[:, 0])
-        sp, cp = np.sin(rpy[:, 1]), np.cos(rpy[:, 1])
-        sy, cy = np.sin(rpy[:, 2]), np.cos(rpy[:, 2])
-        tp = sp / cp
+        c = self._common(x, p)
+        M, g, w, a, ga, Sg, d = (c[k] for k in (
+            "M", "g", "w", "a", "ga", "Sg", "d"))
+        sr, cr, sp, cp, sy, cy, tp = (c[k] for k in (
+            "sr", "cr", "sp", "cp", "sy", "cy", "tp"))
+        yaw_rate = c["yaw_rate"]
         wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
-        dv = p["leader_velocity"] - v
-        d = np.broadcast_to(p["distance"][:, 0], (M,))
-        a = np.stack([(cy * dv[:, 0] + sy * dv[:, 1]) / d,
-                      (-sy * dv[:, 0] + cy * dv[:, 1]) / d,
-                      dv[:, 2] / d], axis=1)
-        yaw_rate = (sr * wy + cr * wz) / cp
-        ga = np.sum(g * a, axis=1)
         zero = np.zeros(M)
-        Sg = np.stack([-g[:, 1], g[:, 0], zero], axis=1)
         eye3 = np.eye(3)[None]
         S = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
         P = eye3 - g[:, :, None] * g[:, None, :]
@@ -238,11 +243,7 @@ class QuadrotorFollowerMpc(FollowerMpc):
             np.concatenate([w["G"], w["H"], w["I"]]), solver, stage_scale,
             jacobian_interval)
         self.desired_bearing = normalized_desired_bearing(desired_bearing)
-        if not bearing_velocity_gain >= 0 or not np.isfinite(
-                bearing_velocity_gain):
-            raise ValueError("bearing_velocity_gain must be finite and "
-                             f"non-negative, got {bearing_velocity_gain!r}")
-        self.bearing_velocity_gain = float(bearing_velocity_gain)
+        self.set_bearing_velocity_gain(bearing_velocity_gain)
         self.DeclareVectorInputPort("follower_state", 12)
         self.DeclareVectorInputPort("bearing", 3)
         self.DeclareVectorInputPort("leader_message", MESSAGE_SIZE)
@@ -251,10 +252,7 @@ class QuadrotorFollowerMpc(FollowerMpc):
 
     def problem(self, state, bearing, message, distance):
         """(x0, params, reference) from the input values."""
-        if not distance > 0 or not np.isfinite(distance):
-            raise RuntimeError(
-                f"{self.get_name()}: distance input must be positive and "
-                f"finite, got {distance!r}")
+        self.check_distance(distance)
         x0 = np.concatenate([bearing, state[6:9], state[9:12], state[3:6]])
         params = {"leader_velocity": message[None, 0:3],
                   "distance": np.array([[distance]])}

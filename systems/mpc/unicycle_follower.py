@@ -250,11 +250,7 @@ class UnicycleFollowerMpc(FollowerMpc):
             if reverse_desired_bearing is None else \
             normalized_desired_bearing(reverse_desired_bearing,
                                        "reverse desired bearing")
-        if not bearing_velocity_gain >= 0 or not np.isfinite(
-                bearing_velocity_gain):
-            raise ValueError("bearing_velocity_gain must be finite and "
-                             f"non-negative, got {bearing_velocity_gain!r}")
-        self.bearing_velocity_gain = float(bearing_velocity_gain)
+        self.set_bearing_velocity_gain(bearing_velocity_gain)
         if not leader_velocity_filter > 0 or not np.isfinite(
                 leader_velocity_filter):
             raise ValueError("leader_velocity_filter must be positive, got "
@@ -270,10 +266,7 @@ class UnicycleFollowerMpc(FollowerMpc):
     def problem(self, pose, bearing, message, distance, course_rate=0.0):
         """(x0, params, reference); `course_rate` is the estimated rate of
         the leader's course (see `update_extra_state`)."""
-        if not distance > 0 or not np.isfinite(distance):
-            raise RuntimeError(
-                f"{self.get_name()}: distance input must be positive and "
-                f"finite, got {distance!r}")
+        self.check_distance(distance)
         N, h = self.qp.N, self.qp.h
         x0 = np.append(bearing, pose[3])
         params = {"leader_velocity": message[None, 0:3],
