@@ -110,7 +110,10 @@ def command_run(args):
     scenario = _load_scenario(args.scenario or DEFAULT_SCENARIO)
     scenario = _apply_overrides(scenario, args)
     out = _writable_folder(args.out)
-    built = build(scenario)
+    try:
+        built = build(scenario)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
     duration = args.duration or scenario.duration
     show_progress = not args.quiet and sys.stderr.isatty() and duration > 2
     run = built.simulate(duration, seed=args.seed,

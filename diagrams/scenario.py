@@ -177,6 +177,19 @@ class MpcSpec:
                   f"must be a mapping of weight names, got {self.weights!r}")
 
 
+def _check_weights(kind, weights, path):
+    """Weight overrides against the follower's weight names and sizes."""
+    from systems.mpc.follower import diagonal_weights
+    if kind == "quadrotor":
+        from systems.mpc.quadrotor_follower import TUNED_WEIGHTS
+    else:
+        from systems.mpc.unicycle_follower import TUNED_WEIGHTS
+    try:
+        diagonal_weights(TUNED_WEIGHTS, weights, f"{kind} follower")
+    except ValueError as error:
+        _fail(path, str(error))
+
+
 ControllerSpec = Union[TrackingSpec, DistanceFollowerSpec, MpcSpec]
 
 
@@ -215,6 +228,8 @@ class AgentSpec:
             controller.check(f"{path}.controller")
         elif isinstance(controller, MpcSpec):
             controller.check(f"{path}.controller")
+            _check_weights(self.kind, controller.weights,
+                           f"{path}.controller")
         elif not isinstance(controller, TrackingSpec):
             _fail(f"{path}.controller", f"unknown controller {controller!r}")
         if self.role == "follower" and isinstance(controller, TrackingSpec):

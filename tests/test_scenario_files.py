@@ -1,0 +1,102 @@
+import pathlib
+
+import pytest
+
+from diagrams.build import build
+from diagrams.cli import main
+from diagrams.library import get_scenario, scenario_names
+from diagrams.metrics import summarize
+from diagrams.scenario_io import (
+    ScenarioFileError,
+    dump_scenario,
+    equal_scenarios,
+    load_scenario,
+    scenario_from_dict,
+)
+
+EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
+
+
+@pytest.mark.parametrize("name", scenario_names())
+def test_export_then_load_gives_the_same_scenario(name, tmp_path):
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(dump_scenario(get_scenario(name)))
+    assert equal_scenarios(load_scenario(path), get_scenario(name))
+    # The shipped example files are those exports.
+    assert equal_scenarios(load_scenario(EXAMPLES / "scenarios" /
+                                         f"{name}.yaml"), get_scenario(name))
+
+
+def test_running_an_export_reproduces_the_built_in_run(tmp_path, capsys):
+    assert main(["export", "team-noise"]) == 0
+    path = tmp_path / "team-noise.yaml"
+    path.write_text(capsys.readouterr().out)
+    runs = []
+    for scenario in (get_scenario("team-noise"), load_scenario(path)):
+        summary = summarize(build(scenario).simulate(0.2, seed=7))
+        summary.pop("wall_time_s")
+        summary.pop("mpc")
+        runs.append(summary)
+    assert runs[0] == runs[1]
+
+
+def test_the_new_example_formations_load_and_start():
+    six = load_scenario(EXAMPLES / "scenarios" / "six-agents.yaml")
+    kinds = [a.kind for a in six.agents]
+    assert kinds.count("quadrotor") == 3 and kinds.count("unicycle") == 3
+    run = build(six).simulate(0.05)
+    assert set(run.agents) == {a.name for a in six.agents}
+    convoy = load_scenario(EXAMPLES / "scenarios" / "ugv-convoy.yaml")
+    assert len(build(convoy).mpcs) == 2
+
+
+BASE = """
+name: x
+description: x
+agents:
+- name: uav_leader
+  kind: quadrotor
+  role: leader
+  position: [0, 0, 1]
+"""
+
+
+@pytest.mark.parametrize("text, message", [
+    (BASE.replace("kind: quadrotor", "kind: boat"),
+     "agents[0].kind: must be one of"),
+    (BASE.replace("  position: [0, 0, 1]\n", ""),
+     "agents[0].position: missing initial position"),
+    (BASE + "- {name: f, kind: unicycle, role: follower, position: [0, 0, 0],"
+     " controller: {type: mpc, leader: ghost}}\n",
+     "agents[1].controller.leader: unknown agent 'ghost'"),
+    (BASE + "- {name: f, kind: unicycle, role: follower, position: [0, 0, 0],"
+     " controller: {type: mpc, leader: uav_leader, desired_bearing: [0, 0, 0]}}"
+     "\n", "agents[1].controller.desired_bearing: must be nonzero"),
+    (BASE + "- {name: f, kind: unicycle, role: follower, position: [0, 0, 0],"
+     " controller: {type: mpc, leader: uav_leader, weights: {L: [1, -1, 1]}}}"
+     "\n", "weights.L must be finite and non-negative"),
+    (BASE + "- {name: f, kind: unicycle, role: follower, position: [0, 0, 0],"
+     " controller: {type: mpc, leader: uav_leader, weights: {L: [1, 1]}}}"
+     "\n", "weights.L must have 3 entries"),
+    (BASE + "- {name: f, kind: unicycle, role: follower, position: [0, 0, 0],"
+     " controller: {type: teleport}}\n", "agents[1].controller.type"),
+    (BASE + "colour: red\n", ".colour: unknown key"),
+    ("- just a list\n", "must hold a mapping"),
+    ("name: [unclosed\n", "not valid YAML"),
+])
+def test_invalid_files_give_one_line_naming_the_key(text, message, tmp_path,
+                                                    capsys):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    assert main(["run", str(path), "--duration", "0.01", "--out",
+                 str(tmp_path / "out"), "--quiet", "--no-plots"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert message in err
+
+
+def test_missing_file_is_a_usage_error(tmp_path):
+    with pytest.raises(ScenarioFileError, match="cannot read"):
+        load_scenario(tmp_path / "none.yaml")
+    with pytest.raises(ScenarioFileError, match="must hold a mapping"):
+        scenario_from_dict([1, 2])
