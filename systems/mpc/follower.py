@@ -136,6 +136,10 @@ class FollowerMpc(LeafSystem):
         agents' initial states are in the context)."""
         self.reset_statistics()
         self._y = None
+        # A fresh solver: OSQP's step size and the active set adapt during a
+        # run, and the same seed must give the same run.
+        self.qp.reset()
+        self.backend = make_backend(self.qp, self.solver_name)
         context.SetDiscreteState(self._plan_index,
                                  np.zeros(self.qp.n + 1))
         _, _, reference = self.read_problem(context)

@@ -110,6 +110,7 @@ class _SparseLayout:
         matrix.sort_indices()
         self.order = matrix.data.astype(int) - 1  # CSC position -> slot
         self.values = np.concatenate(self.initial)
+        self.initial_values = self.values.copy()
         self.matrix = matrix
         return self
 
@@ -172,6 +173,7 @@ class MultipleShootingQp:
         self.q = np.zeros(n)
         self._jacobians = None
         self.matrices_changed = True
+        self._initial_bounds = (self.lower.copy(), self.upper.copy())
 
     # ---- structure ---------------------------------------------------
     def _build_hessian_layout(self):
@@ -223,6 +225,17 @@ class MultipleShootingQp:
         self.A_layout = layout.finish()
 
     # ---- values --------------------------------------------------------
+    def reset(self):
+        """Back to the state after construction (for repeatable runs: a
+        solver set up on it scales the problem the same way)."""
+        for layout in (self.P_layout, self.A_layout):
+            layout.values[:] = layout.initial_values
+        self.q[:] = 0.0
+        self.z_bar[:] = 0.0
+        self.lower[:], self.upper[:] = self._initial_bounds
+        self._jacobians = None
+        self.matrices_changed = True
+
     def linearize(self, x0, X, U, params, reference, update_matrices=True):
         """Rewrites the QP about the plan (X (N+1, nx), U (N, nu)).
 
