@@ -100,6 +100,21 @@ def test_rigidity_reports_json(tmp_path, capsys):
     assert report["lambda_min_Bff"] > 0
 
 
+def test_rigidity_with_headings(tmp_path, capsys):
+    path = tmp_path / "h.yaml"
+    path.write_text("dimension: 2\n"
+                    "positions: [[0, 0], [1, 0], [1, 1], [0, 1]]\n"
+                    "edges: [[0, 1], [1, 2], [2, 3], [3, 0]]\n"
+                    "headings: [0.0, 0.3, -0.5, 1.0]\n")
+    assert main(["rigidity", str(path)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    # 4 directed edges give 8 rows; rigidity needs 3 n - 4 = 8 but the
+    # 4-cycle leaves a non-trivial motion.
+    assert report["with_headings"] is True
+    assert report["expected_rank"] == 8
+    assert report["rank"] < 8 and not report["infinitesimally_rigid"]
+
+
 @pytest.mark.parametrize("text, message", [
     ("dimension: 2\nedges: [[0, 1]]\n", "missing key 'positions'"),
     ("dimension: 2\npositions: [[0, 0], [1, 0]]\nedges: [[0, 5]]\n",

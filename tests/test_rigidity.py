@@ -88,9 +88,11 @@ def test_rigidity_matrix_is_the_jacobian_of_the_bearing_function(seed):
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_heading_rigidity_matrix_is_the_jacobian_of_own_frame_bearings(seed):
+@pytest.mark.parametrize("d", [2, 3])
+def test_heading_rigidity_matrix_is_the_jacobian_of_own_frame_bearings(seed,
+                                                                       d):
     rng = np.random.default_rng(seed)
-    p = rng.normal(size=(4, 3))
+    p = rng.normal(size=(4, d))
     psi = rng.uniform(-2, 2, size=4)
     edges = [[i, j] for i in range(4) for j in range(4) if i != j]
     J = R.heading_rigidity_matrix(p, psi, edges)
@@ -98,13 +100,16 @@ def test_heading_rigidity_matrix_is_the_jacobian_of_own_frame_bearings(seed):
     h = 1e-7
 
     def f(q):
-        return R.heading_bearings(q[:12].reshape(4, 3), q[12:], edges).ravel()
+        return R.heading_bearings(q[:4 * d].reshape(4, d), q[4 * d:],
+                                  edges).ravel()
     numeric = np.column_stack([(f(q + h * e) - f(q - h * e)) / (2 * h)
                                for e in np.eye(q.size)])
     np.testing.assert_allclose(J, numeric, atol=1e-6)
+    # Translations, scaling and a common rotation about z are trivial.
     np.testing.assert_allclose(J @ R.heading_trivial_motions(p), 0.0,
                                atol=1e-12)
-    assert R.rank(J) == R.heading_expected_rank(4, 3) == 11
+    # The complete graph is rigid: (d + 1) n - d - 2 = 8 in 2-D, 11 in 3-D.
+    assert R.rank(J) == R.heading_expected_rank(4, d) == {2: 8, 3: 11}[d]
 
 
 def test_bearing_laplacian_is_symmetric_psd_with_translations_in_its_kernel():
