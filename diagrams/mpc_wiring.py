@@ -35,6 +35,30 @@ def _quadrotor_message(builder, name, leader):
     return mux.get_output_port()
 
 
+def _level_leader_message(builder, name, leader, hover_thrust):
+    """[v, w, rpy, tau, T] for a leader without attitude or thrust (a
+    unicycle): level, turning at its heading rate, hovering thrust."""
+    mux = builder.AddNamedSystem(f"{name}_leader_signals", Multiplexer([4, 4]))
+    builder.Connect(leader.system.GetOutputPort("velocity"),
+                    mux.get_input_port(0))
+    builder.Connect(leader.system.GetOutputPort("pose"), mux.get_input_port(1))
+    select = np.zeros((9, 8))
+    select[0:3, 0:3] = np.eye(3)  # v
+    select[5, 3] = 1.0  # w_z = heading rate
+    select[8, 7] = 1.0  # yaw = heading
+    gain = builder.AddNamedSystem(f"{name}_leader_state_message",
+                                  MatrixGain(select))
+    builder.Connect(mux.get_output_port(), gain.get_input_port())
+    hover = builder.AddNamedSystem(
+        f"{name}_leader_hover_wrench",
+        ConstantVectorSource([0.0, 0.0, 0.0, hover_thrust]))
+    message = builder.AddNamedSystem(f"{name}_leader_message",
+                                     Multiplexer([9, 4]))
+    builder.Connect(gain.get_output_port(), message.get_input_port(0))
+    builder.Connect(hover.get_output_port(), message.get_input_port(1))
+    return message.get_output_port()
+
+
 def _unicycle_message(builder, name, leader):
     """[v (3), heading rate, heading] of any leader."""
     mux = builder.AddNamedSystem(f"{name}_leader_signals", Multiplexer([4, 4]))
@@ -82,12 +106,13 @@ def add_mpc_follower(builder, built, follower, leader):
     name = follower.spec.name
     noise = built.scenario.noise
     if follower.spec.kind == "quadrotor":
-        if leader.spec.kind != "quadrotor":
-            raise ValueError(
-                f"{name}: a quadrotor follower MPC needs a quadrotor leader "
-                f"(it matches the leader's attitude and thrust), got "
-                f"{leader.spec.kind} {leader.spec.name!r}")
-        message = _quadrotor_message(builder, name, leader)
+        if leader.spec.kind == "quadrotor":
+            message = _quadrotor_message(builder, name, leader)
+        else:
+            # The MPC matches the leader's attitude and actuation: a ground
+            # leader stands for a level, hovering one.
+            message = _level_leader_message(builder, name, leader,
+                                            follower.plant.params.hover_thrust)
         size = quadrotor_follower.MESSAGE_SIZE
         mpc = QuadrotorFollowerMpc(
             desired_bearing=spec.desired_bearing, horizon=spec.horizon,

@@ -155,15 +155,22 @@ def test_noise_for_an_unknown_agent_is_rejected():
                  noise=NoiseSpec(velocity={"ghost": (1.0, 0.0, 0.0)}))
 
 
-def test_quadrotor_follower_needs_a_quadrotor_leader():
+def test_quadrotor_follower_of_a_unicycle_leader_hovers_level():
     scenario = Scenario(
         name="x", description="x",
         agents=[_agent(role="leader"),
                 _agent(name="q", kind="quadrotor", role="follower",
-                       position=(0.0, 0.0, 1.0),
-                       controller=MpcSpec(leader="ugv"))])
-    with pytest.raises(ValueError, match="quadrotor leader"):
-        build(scenario)
+                       position=(-0.5, 0.0, 1.0),
+                       controller=MpcSpec(leader="ugv",
+                                          desired_bearing=(0.9, 0.0, -0.4)))])
+    built = build(scenario)
+    run = built.simulate(1.0)
+    summary = summarize(run)
+    assert summary["mpc"]["q"]["failures"] == 0
+    # It holds its height (thrust near hover) while it starts to follow.
+    assert abs(run.agents["q"].pose[2, -1] - 1.0) < 0.3
+    np.testing.assert_allclose(run.agents["q"].command[3, -1], 14.715,
+                               rtol=0.2)
 
 
 def test_bad_mpc_weights_in_a_scenario_are_rejected_at_build():
