@@ -48,6 +48,12 @@ def test_the_new_example_formations_load_and_start():
     assert set(run.agents) == {a.name for a in six.agents}
     convoy = load_scenario(EXAMPLES / "scenarios" / "ugv-convoy.yaml")
     assert len(build(convoy).mpcs) == 2
+    ground_leader = load_scenario(EXAMPLES / "scenarios" /
+                                  "ugv-leads-uav.yaml")
+    assert ground_leader.agent("ugv_leader").kind == "unicycle"
+    assert ground_leader.agent("uav_follower").kind == "quadrotor"
+    assert set(build(ground_leader).mpcs) == {"uav_follower",
+                                              "ugv_follower"}
 
 
 BASE = """
