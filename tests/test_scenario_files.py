@@ -106,3 +106,15 @@ def test_missing_file_is_a_usage_error(tmp_path):
         load_scenario(tmp_path / "none.yaml")
     with pytest.raises(ScenarioFileError, match="must hold a mapping"):
         scenario_from_dict([1, 2])
+
+
+@pytest.mark.slow
+def test_six_agent_formation_converges_over_50_s():
+    scenario = load_scenario(EXAMPLES / "scenarios" / "six-agents.yaml")
+    summary = summarize(build(scenario).simulate())
+    for edge in summary["edges"]:
+        kind = summary["agents"][edge["from"]]["kind"]
+        limit = 0.01 if kind == "quadrotor" else 0.02
+        assert edge["bearing_error"]["final"] < limit, edge["from"]
+    assert all(s["failures"] == 0 for s in summary["mpc"].values())
+    assert summary["min_separation_m"] > 0.05

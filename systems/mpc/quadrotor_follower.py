@@ -27,9 +27,9 @@ THESIS_WEIGHTS = {
 
 # Ours (README, "MPC tuning"): the thesis weights velocity matching far
 # above the bearing, which converges too slowly (bearing error 0.23 at
-# 20 s); a terminal bearing weight G of 6e4 meets the targets (0.018 at
-# 20 s, 0.001 at 50 s), while 4e5 makes the follower oscillate.
-TUNED_WEIGHTS = dict(THESIS_WEIGHTS, G=[6.0e4] * 3)
+# 20 s); a terminal bearing weight G of 7e4 meets the targets with the true
+# and the estimated distance, while 4e5 makes the follower oscillate.
+TUNED_WEIGHTS = dict(THESIS_WEIGHTS, G=[7.0e4] * 3)
 
 
 class QuadrotorFollowerModel:
