@@ -51,7 +51,6 @@ class BuiltScenario:
     reference: UnicycleReference  # the one the tracker or leader follows
     mpcs: dict = dataclasses.field(default_factory=dict)
     distance_estimators: dict = dataclasses.field(default_factory=dict)
-    extra_loggers: dict = dataclasses.field(default_factory=dict)
 
     def set_initial_conditions(self, context):
         """Writes every agent's initial state from the scenario into the
@@ -129,9 +128,6 @@ class Run:
                 velocity=logs["velocity"].data().copy(),
                 actuator=actuator.copy(),
                 command=logs["command"].data().copy())
-        self.extra = {key: (logger.FindLog(context).sample_times().copy(),
-                            logger.FindLog(context).data().copy())
-                      for key, logger in built.extra_loggers.items()}
         self.mpc_stats = {name: mpc.statistics()
                           for name, mpc in built.mpcs.items()}
 

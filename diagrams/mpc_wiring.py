@@ -35,20 +35,26 @@ def _quadrotor_message(builder, name, leader):
     return mux.get_output_port()
 
 
-def _level_leader_message(builder, name, leader, hover_thrust):
-    """[v, w, rpy, tau, T] for a leader without attitude or thrust (a
-    unicycle): level, turning at its heading rate, hovering thrust."""
+def _velocity_and_pose(builder, name, leader):
+    """The leader's [velocity (4), pose (4)], what messages select from."""
     mux = builder.AddNamedSystem(f"{name}_leader_signals", Multiplexer([4, 4]))
     builder.Connect(leader.system.GetOutputPort("velocity"),
                     mux.get_input_port(0))
     builder.Connect(leader.system.GetOutputPort("pose"), mux.get_input_port(1))
+    return mux.get_output_port()
+
+
+def _level_leader_message(builder, name, leader, hover_thrust):
+    """[v, w, rpy, tau, T] for a leader without attitude or thrust (a
+    unicycle): level, turning at its heading rate, hovering thrust."""
+    signals = _velocity_and_pose(builder, name, leader)
     select = np.zeros((9, 8))
     select[0:3, 0:3] = np.eye(3)  # v
     select[5, 3] = 1.0  # w_z = heading rate
     select[8, 7] = 1.0  # yaw = heading
     gain = builder.AddNamedSystem(f"{name}_leader_state_message",
                                   MatrixGain(select))
-    builder.Connect(mux.get_output_port(), gain.get_input_port())
+    builder.Connect(signals, gain.get_input_port())
     hover = builder.AddNamedSystem(
         f"{name}_leader_hover_wrench",
         ConstantVectorSource([0.0, 0.0, 0.0, hover_thrust]))
@@ -61,15 +67,12 @@ def _level_leader_message(builder, name, leader, hover_thrust):
 
 def _unicycle_message(builder, name, leader):
     """[v (3), heading rate, heading] of any leader."""
-    mux = builder.AddNamedSystem(f"{name}_leader_signals", Multiplexer([4, 4]))
-    builder.Connect(leader.system.GetOutputPort("velocity"),
-                    mux.get_input_port(0))
-    builder.Connect(leader.system.GetOutputPort("pose"), mux.get_input_port(1))
+    signals = _velocity_and_pose(builder, name, leader)
     select = np.zeros((5, 8))
     select[0:4, 0:4] = np.eye(4)
     select[4, 7] = 1.0
     gain = builder.AddNamedSystem(f"{name}_leader_message", MatrixGain(select))
-    builder.Connect(mux.get_output_port(), gain.get_input_port())
+    builder.Connect(signals, gain.get_input_port())
     return gain.get_output_port()
 
 
