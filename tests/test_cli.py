@@ -136,3 +136,23 @@ def test_rigidity_rejects_bad_files(tmp_path, capsys, text, message):
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert main(["rigidity", str(tmp_path / "missing.yaml")]) == 2
+
+
+def test_progress_bar_shows_time_and_real_time_factor(capsys):
+    from diagrams.cli import _progress_printer
+    assert _progress_printer(False) is None
+    show = _progress_printer(True)
+    show(5.0, 10.0, 2.5)
+    show(10.0, 10.0, 5.0)
+    err = capsys.readouterr().err
+    assert "5.0/10.0 s" in err and "real-time factor  2.00" in err
+    assert err.endswith("\n")
+
+
+def test_run_is_quiet_when_not_on_a_terminal(tmp_path, capsys):
+    # pytest's stderr is not a terminal: no progress bar even for > 2 s.
+    assert main(["run", "ugv-tracking", "--duration", "3", "--out",
+                 str(tmp_path), "--no-plots"]) == 0
+    captured = capsys.readouterr()
+    assert "real-time factor" not in captured.err
+    assert "wrote" in captured.out
