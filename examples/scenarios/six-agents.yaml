@@ -1,7 +1,7 @@
 # One quadrotor leader, two quadrotor followers and three unicycle
 # followers, one MPC each, in one diagram. The followers' desired bearings
-# place the quadrotors behind the leader on either side and the unicycles
-# in a fan below it.
+# place the quadrotors behind and below the leader on either side (the
+# thesis' bearing and its mirror) and the unicycles in a fan below it.
 name: six-agents
 description: A quadrotor leader with two quadrotor and three unicycle followers.
 duration: 50.0
@@ -11,13 +11,13 @@ agents:
 - name: uav_left
   kind: quadrotor
   role: follower
-  position: [-0.3, 0.3, 1.0]
-  controller: {type: mpc, leader: uav_leader, desired_bearing: [0.7, -0.7, 0.14]}
+  position: [-0.15, 0.1, 1.04]
+  controller: {type: mpc, leader: uav_leader, desired_bearing: [0.6, -0.6, 0.52915]}
 - name: uav_right
   kind: quadrotor
   role: follower
-  position: [-0.3, -0.3, 1.0]
-  controller: {type: mpc, leader: uav_leader, desired_bearing: [0.7, 0.7, 0.14]}
+  position: [-0.15, -0.1, 1.04]
+  controller: {type: mpc, leader: uav_leader, desired_bearing: [0.6, 0.6, 0.52915]}
 - name: ugv_left
   kind: unicycle
   role: follower
