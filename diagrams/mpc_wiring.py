@@ -108,6 +108,12 @@ def add_mpc_follower(builder, built, follower, leader):
     spec = follower.spec.controller
     name = follower.spec.name
     noise = built.scenario.noise
+    # What both follower MPCs take from the scenario.
+    settings = dict(
+        desired_bearing=spec.desired_bearing, horizon=spec.horizon,
+        period=spec.period, weights=spec.weights, solver=spec.solver,
+        params=follower.plant.params,
+        jacobian_interval=spec.jacobian_interval, **_gain(spec))
     if follower.spec.kind == "quadrotor":
         if leader.spec.kind == "quadrotor":
             message = _quadrotor_message(builder, name, leader)
@@ -117,23 +123,13 @@ def add_mpc_follower(builder, built, follower, leader):
             message = _level_leader_message(builder, name, leader,
                                             follower.plant.params.hover_thrust)
         size = quadrotor_follower.MESSAGE_SIZE
-        mpc = QuadrotorFollowerMpc(
-            desired_bearing=spec.desired_bearing, horizon=spec.horizon,
-            period=spec.period, weights=spec.weights, solver=spec.solver,
-            params=follower.plant.params,
-            jacobian_interval=spec.jacobian_interval,
-            **_gain(spec))
+        mpc = QuadrotorFollowerMpc(**settings)
     else:
         message = _unicycle_message(builder, name, leader)
         size = unicycle_follower.MESSAGE_SIZE
         mpc = UnicycleFollowerMpc(
-            desired_bearing=spec.desired_bearing, horizon=spec.horizon,
-            period=spec.period, weights=spec.weights, solver=spec.solver,
-            params=follower.plant.params,
             reverse_desired_bearing=spec.reverse_desired_bearing,
-            jacobian_interval=spec.jacobian_interval,
-            leader_velocity_filter=spec.leader_velocity_filter,
-            **_gain(spec))
+            leader_velocity_filter=spec.leader_velocity_filter, **settings)
     sigmas = noise.velocity.get(name)
     if sigmas is not None and max(sigmas) > 0:
         message = _add_noise(

@@ -16,6 +16,8 @@ import numpy as np
 from pydrake.systems.framework import LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
+from systems.rigidity import projection
+
 S_Z = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
 
 
@@ -24,12 +26,6 @@ def rotation_z(angle):
     c, s = np.cos(angle), np.sin(angle)
     zero = 0.0 * c
     return np.array([[c, -s, zero], [s, c, zero], [zero, zero, zero + 1.0]])
-
-
-def projection(g):
-    """P = I - g g^T, the projector onto the plane orthogonal to unit g."""
-    g = np.asarray(g)
-    return np.eye(len(g)) - np.outer(g, g)
 
 
 def bearing(p_i, heading_i, p_j):

@@ -106,7 +106,9 @@ def laplacian_matrix(n, edges, directed=False):
 
 # ---- bearings -----------------------------------------------------------
 def projection(g):
-    g = np.asarray(g, dtype=float)
+    """P = I - g g^T, the projector onto the plane orthogonal to unit g
+    (any scalar type)."""
+    g = np.asarray(g)
     return np.eye(g.size) - np.outer(g, g)
 
 

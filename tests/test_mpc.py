@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from systems.mpc.distance import DistanceEstimator
-from systems.mpc.ocp import MultipleShootingQp, rk4_step
+from systems.mpc.ocp import rk4_step
 from systems.mpc.quadrotor_follower import (
     QuadrotorFollowerModel,
     QuadrotorFollowerMpc,

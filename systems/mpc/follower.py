@@ -5,7 +5,7 @@ import os
 import time
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import LeafSystem
 
 from systems.mpc.ocp import MultipleShootingQp
 from systems.mpc.solvers import NLP_SOLVERS, make_backend

@@ -206,7 +206,7 @@ class MultipleShootingQp:
 
     def _build_constraint_layout(self, C):
         model, N = self.model, self.N
-        nx, nu = model.nx, model.nu
+        nx = model.nx
         Ad_pattern, Bd_pattern = rk4_pattern(model.A_pattern, model.B_pattern)
         self.Ad_pattern, self.Bd_pattern = Ad_pattern, Bd_pattern
         layout = _SparseLayout((self.m, self.n))
