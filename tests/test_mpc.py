@@ -124,11 +124,10 @@ def test_fast_qp_path_matches_drake_mathematical_program(make):
     np.testing.assert_allclose(fast.z, clarabel.z, atol=1e-3)
     assert objective(fast.z) == pytest.approx(objective(clarabel.z),
                                               rel=1e-8)
-    if make is _fixed_unicycle_problem:
-        from systems.mpc.condensed import CondensedBackend
-        condensed = CondensedBackend(qp).solve(z0, None)
-        assert condensed.success
-        np.testing.assert_allclose(condensed.z, clarabel.z, atol=1e-5)
+    from systems.mpc.condensed import CondensedBackend
+    condensed = CondensedBackend(qp).solve(z0, None)
+    assert condensed.success
+    np.testing.assert_allclose(condensed.z, clarabel.z, atol=1e-5)
     # Drake's OsqpSolver stops at a looser tolerance.
     assert objective(drake_osqp.z) == pytest.approx(objective(clarabel.z),
                                                     rel=1e-5)
@@ -184,6 +183,40 @@ def test_condensed_active_set_matches_clarabel_with_saturated_wheels():
         return 0.5 * dz @ P @ dz + qp.q @ dz
     # The exact active-set solution is at least as good as the interior
     # point one, and the two agree.
+    assert objective(result.z) <= objective(clarabel.z) + 1e-9 * abs(
+        objective(clarabel.z))
+    np.testing.assert_allclose(result.z, clarabel.z, atol=5e-3)
+
+
+def test_condensed_active_set_matches_clarabel_with_saturated_rotors():
+    from systems.mpc.condensed import CondensedBackend
+    mpc = QuadrotorFollowerMpc(horizon=30)
+    state = np.zeros(12)
+    g = np.array([0.8, 0.3, 0.2])
+    # The leader climbs fast: the thrust hits its limit.
+    message = np.concatenate([[2.0, -1.0, 3.0], np.zeros(6),
+                              [0, 0, 0, 14.715]])
+    x0, params, reference = mpc.problem(state, g / np.linalg.norm(g),
+                                        message, 0.4)
+    qp = mpc.qp
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    qp.linearize(x0, X, U, params, reference)
+    result = CondensedBackend(qp).solve(qp.z_bar, None)
+    clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
+    assert result.success and clarabel.success
+    _, U_new = qp.split(result.z)
+    upper = qp.model.input_upper
+    lower = qp.model.input_lower
+    at_limit = np.isclose(U_new, upper, atol=1e-9) | np.isclose(
+        U_new, lower, atol=1e-9)
+    assert at_limit[:, 3].any() and not at_limit[:, 3].all()
+    assert np.all(U_new <= upper + 1e-9) and np.all(U_new >= lower - 1e-9)
+    P = qp.P_layout.csc().toarray()
+    P = P + np.triu(P, 1).T
+
+    def objective(z):
+        dz = z - qp.z_bar
+        return 0.5 * dz @ P @ dz + qp.q @ dz
     assert objective(result.z) <= objective(clarabel.z) + 1e-9 * abs(
         objective(clarabel.z))
     np.testing.assert_allclose(result.z, clarabel.z, atol=5e-3)

@@ -74,7 +74,7 @@ class FollowerMpc(LeafSystem):
     are a solver cache outside the context.
     """
 
-    DEFAULT_SOLVER = "osqp"
+    DEFAULT_SOLVER = "condensed"
 
     def __init__(self, model, horizon, period, stage_weights,
                  terminal_weights, solver="osqp", stage_scale=1.0,

@@ -271,7 +271,7 @@ class MultipleShootingQp:
         self.lower[(N + 1) * nx:] = self._input_lower - applied
         self.upper[(N + 1) * nx:] = self._input_upper - applied
         # Gauss-Newton gradient at the plan: J^T W r.
-        g = np.einsum("kri,kr->ki", WJ, r)
+        g = (r[:, None, :] @ WJ)[:, 0, :]
         gN = WJN.T @ rN
         q = self.q
         q[:(N + 1) * nx].reshape(N + 1, nx)[:N] = g[:, :nx]
@@ -288,7 +288,7 @@ class MultipleShootingQp:
     def _set_cost_matrices(self, J, JN):
         nx, nu = self.model.nx, self.model.nu
         WJ = self.W[None, :, None] * J
-        H = np.einsum("kri,krj->kij", J, WJ) \
+        H = J.transpose(0, 2, 1) @ WJ \
             + self.REGULARIZATION * np.eye(nx + nu)[None]
         slots, lr, lc = self._stage_hess
         self.P_layout.values[slots] = H[:, lr, lc].ravel()

@@ -228,7 +228,6 @@ class UnicycleFollowerMpc(FollowerMpc):
     follower against it (see the module docstring).
     """
 
-    DEFAULT_SOLVER = "condensed"
 
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52), horizon=80,
                  period=0.001, weights=None, solver="auto", params=None,
