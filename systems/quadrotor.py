@@ -96,11 +96,11 @@ def euler_rates_from_body_rates(rpy, w):
     sr, cr = np.sin(roll), np.cos(roll)
     cp, tp = np.cos(pitch), np.tan(pitch)
     wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
-    return np.stack([
-        wx + sr * tp * wy + cr * tp * wz,
-        cr * wy - sr * wz,
-        (sr * wy + cr * wz) / cp,
-    ], axis=-1)
+    rates = [wx + sr * tp * wy + cr * tp * wz, cr * wy - sr * wz,
+             (sr * wy + cr * wz) / cp]
+    if np.ndim(rpy) == 1:  # one attitude (the plant's hot path): no stack
+        return np.array(rates)
+    return np.stack(rates, axis=-1)
 
 
 @TemplateSystem.define("QuadrotorPlant_")
@@ -180,8 +180,12 @@ def QuadrotorPlant_(T):
             R = RollPitchYaw_[T](rpy).ToRotationMatrix().matrix()
             acceleration = (R[:, 2] * wrench[0] + force) / params.mass \
                 - np.array([0.0, 0.0, params.gravity])
-            Jw = self._J * w
-            w_dot = (wrench[1:] - np.cross(w, Jw)) / self._J
+            J = self._J
+            # w x J w, written out (np.cross costs more than the plant).
+            gyroscopic = np.array([(J[2] - J[1]) * w[1] * w[2],
+                                   (J[0] - J[2]) * w[2] * w[0],
+                                   (J[1] - J[0]) * w[0] * w[1]])
+            w_dot = (wrench[1:] - gyroscopic) / J
             rpy_dot = euler_rates_from_body_rates(rpy, w)
             derivatives.get_mutable_vector().SetFromVector(
                 np.concatenate([v, rpy_dot, acceleration, w_dot]))

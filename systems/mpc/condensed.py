@@ -86,7 +86,7 @@ class CondensedBackend:
             Hc = (right.transpose(0, 2, 3, 1) @ self.C_inv).transpose(
                 0, 3, 1, 2).reshape(N * nu, N * nu)
         self._Hxx, self._Hxu, self._HN = Hxx, Hxu, HN
-        self._Ad = Ad
+        self._Ad = list(Ad)
         self._Gamma = Gamma.reshape((N + 1) * nx, N * nu)
         self._H = Hc  # symmetric by construction
         self._factor = None
@@ -106,9 +106,12 @@ class CondensedBackend:
         defects = qp.lower[nx:(N + 1) * nx].reshape(N, nx)
         m = np.empty((N + 1, nx))
         m[0] = qp.lower[:nx]
-        Ad = self._Ad
-        for k in range(N):
-            m[k + 1] = Ad[k] @ m[k] + defects[k]
+        m[1:] = defects
+        # m_{k+1} = A_k m_k + d_k, in place on row views (the one loop over
+        # stages a step needs).
+        rows = list(m)
+        for A, previous, row in zip(self._Ad, rows, rows[1:]):
+            row += A @ previous
         gx = qp.q[:(N + 1) * nx].reshape(N + 1, nx)
         gu = qp.q[(N + 1) * nx:].reshape(N, nu)
         lin_x = np.empty((N + 1, nx))
