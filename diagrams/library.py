@@ -123,9 +123,11 @@ def team():
 
 def team_noise():
     # The noise (1 m/s per 1-ms sample) is 20 times the leader's speed: the
-    # unicycles average the velocity they receive over 5 s.
+    # unicycles are told how noisy their link is and fuse it with the leader
+    # position they see (`LeaderVelocityFusion`).
     agents = [dataclasses.replace(a, controller=dataclasses.replace(
-        a.controller, leader_velocity_filter=5.0))
+        a.controller,
+        leader_velocity_noise=THESIS_NOISE.velocity[a.name]))
         if a.name in THESIS_NOISE.velocity else a for a in team().agents]
     return team().replace(
         name="team-noise",

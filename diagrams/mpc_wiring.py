@@ -129,7 +129,8 @@ def add_mpc_follower(builder, built, follower, leader):
         size = unicycle_follower.MESSAGE_SIZE
         mpc = UnicycleFollowerMpc(
             reverse_desired_bearing=spec.reverse_desired_bearing,
-            leader_velocity_filter=spec.leader_velocity_filter, **settings)
+            leader_velocity_filter=spec.leader_velocity_filter,
+            leader_velocity_noise=spec.leader_velocity_noise, **settings)
     sigmas = noise.velocity.get(name)
     if sigmas is not None and max(sigmas) > 0:
         message = _add_noise(

@@ -133,6 +133,10 @@ class MpcSpec:
     # Unicycle followers: time constant [s] of the low-pass filter on the
     # leader velocity they receive.
     leader_velocity_filter: float = 0.2
+    # Unicycle followers: sigma per axis [m/s] of the noise on the leader
+    # velocity they receive; given, they fuse it with the leader position
+    # they see (own position + d times the bearing) in a Kalman filter.
+    leader_velocity_noise: Optional[tuple] = None
     weights: dict = dataclasses.field(default_factory=dict)
     # Bearing of the leader to the follower, in the leader's frame, when the
     # graph is undirected (App. D); None for the directed edge only.
@@ -167,6 +171,12 @@ class MpcSpec:
                     self.bearing_velocity_gain, nonnegative=True)
         _number(f"{path}.leader_velocity_filter",
                 self.leader_velocity_filter, positive=True)
+        if self.leader_velocity_noise is not None:
+            sigma = _vector(f"{path}.leader_velocity_noise",
+                            self.leader_velocity_noise, 3)
+            if min(sigma) < 0:
+                _fail(f"{path}.leader_velocity_noise",
+                      f"must be non-negative, got {sigma!r}")
         from systems.mpc.solvers import SOLVERS
         _choice(f"{path}.solver", self.solver, SOLVERS)
         _choice(f"{path}.distance", self.distance, DISTANCE_MODES)
@@ -230,6 +240,10 @@ class AgentSpec:
             controller.check(f"{path}.controller")
             _check_weights(self.kind, controller.weights,
                            f"{path}.controller")
+            if self.kind != "unicycle" and \
+                    controller.leader_velocity_noise is not None:
+                _fail(f"{path}.controller.leader_velocity_noise",
+                      "only unicycle followers fuse the leader velocity")
         elif not isinstance(controller, TrackingSpec):
             _fail(f"{path}.controller", f"unknown controller {controller!r}")
         if self.role == "follower" and isinstance(controller, TrackingSpec):

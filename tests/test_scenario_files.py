@@ -86,6 +86,14 @@ agents:
      "\n", "weights.L must have 3 entries"),
     (BASE + "- {name: f, kind: unicycle, role: follower, position: [0, 0, 0],"
      " controller: {type: teleport}}\n", "agents[1].controller.type"),
+    (BASE + "- {name: f, kind: unicycle, role: follower, position: [0, 0, 0],"
+     " controller: {type: mpc, leader: uav_leader,"
+     " leader_velocity_noise: [1, -1, 0]}}\n",
+     "agents[1].controller.leader_velocity_noise: must be non-negative"),
+    (BASE + "- {name: f, kind: quadrotor, role: follower, position: [0, 0, 1],"
+     " controller: {type: mpc, leader: uav_leader,"
+     " leader_velocity_noise: [1, 1, 0]}}\n",
+     "agents[1].controller.leader_velocity_noise: only unicycle followers"),
     (BASE + "colour: red\n", ".colour: unknown key"),
     ("- just a list\n", "must hold a mapping"),
     ("name: [unclosed\n", "not valid YAML"),

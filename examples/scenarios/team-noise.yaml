@@ -26,6 +26,7 @@ agents:
     jacobian_interval: 10
     bearing_velocity_gain: null
     leader_velocity_filter: 0.2
+    leader_velocity_noise: null
     weights: {}
     reverse_desired_bearing: null
     type: mpc
@@ -45,7 +46,8 @@ agents:
     nominal_distance: 1.0
     jacobian_interval: 10
     bearing_velocity_gain: null
-    leader_velocity_filter: 5.0
+    leader_velocity_filter: 0.2
+    leader_velocity_noise: [1.0, 0.0, 0.0]
     weights: {}
     reverse_desired_bearing: null
     type: mpc
@@ -65,7 +67,8 @@ agents:
     nominal_distance: 1.0
     jacobian_interval: 10
     bearing_velocity_gain: null
-    leader_velocity_filter: 5.0
+    leader_velocity_filter: 0.2
+    leader_velocity_noise: [1.0, 1.0, 0.0]
     weights: {}
     reverse_desired_bearing: null
     type: mpc

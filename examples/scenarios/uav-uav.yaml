@@ -26,6 +26,7 @@ agents:
     jacobian_interval: 10
     bearing_velocity_gain: null
     leader_velocity_filter: 0.2
+    leader_velocity_noise: null
     weights: {}
     reverse_desired_bearing: null
     type: mpc

@@ -172,6 +172,7 @@ class MultipleShootingQp:
         self.z_bar = np.zeros(n)
         self.q = np.zeros(n)
         self._jacobians = None
+        self._layouts_stale = False
         self.matrices_changed = True
         self._initial_bounds = (self.lower.copy(), self.upper.copy())
 
@@ -202,7 +203,7 @@ class MultipleShootingQp:
         self._terminal_hess = (
             layout.add(self.x_offsets[N] + term_r, self.x_offsets[N] + term_c),
             term_r, term_c)
-        self.P_layout = layout.finish()
+        self._P_layout = layout.finish()
 
     def _build_constraint_layout(self, C):
         model, N = self.model, self.N
@@ -222,14 +223,15 @@ class MultipleShootingQp:
         pattern = C != 0
         rows, cols, lr, lc = _block_indices(con_rows, self.u_offsets, pattern)
         layout.add(rows, cols, np.tile(C[lr, lc], N))
-        self.A_layout = layout.finish()
+        self._A_layout = layout.finish()
 
     # ---- values --------------------------------------------------------
     def reset(self):
         """Back to the state after construction (for repeatable runs: a
         solver set up on it scales the problem the same way)."""
-        for layout in (self.P_layout, self.A_layout):
+        for layout in (self._P_layout, self._A_layout):
             layout.values[:] = layout.initial_values
+        self._layouts_stale = False
         self.q[:] = 0.0
         self.z_bar[:] = 0.0
         self.lower[:], self.upper[:] = self._initial_bounds
@@ -247,10 +249,9 @@ class MultipleShootingQp:
         model, N, nx = self.model, self.N, self.model.nx
         if update_matrices or self._jacobians is None:
             X_next, Ad, Bd = rk4_step(model, X[:N], U, params, self.h)
-            self._set_dynamics_matrices(Ad, Bd)
             r, Jx, Ju = model.stage_residuals(X[:N], U, reference)
             rN, JN = model.terminal_residuals(X[N], reference)
-            self._set_cost_matrices(np.concatenate([Jx, Ju], axis=2), JN)
+            self._set_matrices(Ad, Bd, np.concatenate([Jx, Ju], axis=2), JN)
             self.matrices_changed = True
         else:
             X_next = rk4_values(model, X[:N], U, params, self.h)
@@ -278,26 +279,42 @@ class MultipleShootingQp:
         q[:(N + 1) * nx].reshape(N + 1, nx)[N] = gN
         q[(N + 1) * nx:] = g[:, nx:].ravel()
 
-    def _set_dynamics_matrices(self, Ad, Bd):
-        self.A_layout.values[self._Ad_slots] = -Ad[:, self._Ad_r,
-                                                   self._Ad_c].ravel()
-        self.A_layout.values[self._Bd_slots] = -Bd[:, self._Bd_r,
-                                                   self._Bd_c].ravel()
-        self._pending = (Ad, Bd)
-
-    def _set_cost_matrices(self, J, JN):
-        nx, nu = self.model.nx, self.model.nu
+    def _set_matrices(self, Ad, Bd, J, JN):
         WJ = self.W[None, :, None] * J
+        WJN = self.WN[:, None] * JN
+        self._jacobians = (Ad, Bd, J, WJ, JN, WJN)
+        # The sparse values are written when a sparse backend reads them
+        # (the condensed backend never does).
+        self._layouts_stale = True
+
+    def _write_layouts(self):
+        Ad, Bd, J, WJ, JN, WJN = self._jacobians
+        A_values = self._A_layout.values
+        A_values[self._Ad_slots] = -Ad[:, self._Ad_r, self._Ad_c].ravel()
+        A_values[self._Bd_slots] = -Bd[:, self._Bd_r, self._Bd_c].ravel()
+        nx, nu = self.model.nx, self.model.nu
         H = J.transpose(0, 2, 1) @ WJ \
             + self.REGULARIZATION * np.eye(nx + nu)[None]
         slots, lr, lc = self._stage_hess
-        self.P_layout.values[slots] = H[:, lr, lc].ravel()
-        WJN = self.WN[:, None] * JN
+        self._P_layout.values[slots] = H[:, lr, lc].ravel()
         HN = JN.T @ WJN + self.REGULARIZATION * np.eye(nx)
         slots, lr, lc = self._terminal_hess
-        self.P_layout.values[slots] = HN[lr, lc]
-        Ad, Bd = self._pending
-        self._jacobians = (Ad, Bd, J, WJ, JN, WJN)
+        self._P_layout.values[slots] = HN[lr, lc]
+        self._layouts_stale = False
+
+    @property
+    def P_layout(self):
+        """Upper triangle of the QP Hessian (fixed sparsity)."""
+        if self._layouts_stale:
+            self._write_layouts()
+        return self._P_layout
+
+    @property
+    def A_layout(self):
+        """Constraint matrix: gap, dynamics, input limits (fixed sparsity)."""
+        if self._layouts_stale:
+            self._write_layouts()
+        return self._A_layout
 
     def split(self, z):
         """(X (N+1, nx), U (N, nu)) from the stacked decision vector."""

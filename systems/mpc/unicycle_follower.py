@@ -44,6 +44,7 @@ import numpy as np
 
 from systems.bearing import S_Z, normalized_desired_bearing, rotation_z
 from systems.mpc.follower import FollowerMpc, diagonal_weights
+from systems.mpc.leader_estimate import LeaderVelocityFusion
 from systems.tracking import wrap_angle
 from systems.unicycle import UnicycleParams
 
@@ -216,13 +217,15 @@ class UnicycleFollowerMpc(FollowerMpc):
         output_ports:
         - command
 
-    ``follower_pose = [x, y, z, theta]`` (only theta is used);
+    ``follower_pose = [x, y, z, theta]`` (the position only to see where
+    the leader is, with ``leader_velocity_noise``);
     ``bearing`` the measured g to the leader in the follower's heading
     frame; ``leader_message = [v (3, world), heading rate, heading]``;
     ``distance`` the d the prediction uses. ``command = [v, w]`` (feeds the
     unicycle's wheel chain). The leader velocity is low-pass filtered
-    (``leader_velocity_filter`` [s]) before use, which matters when it
-    arrives noisy. ``reverse_desired_bearing`` (the leader's
+    (``leader_velocity_filter`` [s]) before use or, given the noise of the
+    link (``leader_velocity_noise``, sigma per axis [m/s]), fused with the
+    leader position the follower sees (see `update_extra_state`). ``reverse_desired_bearing`` (the leader's
     bearing to the follower, in the leader's frame) makes the edge
     undirected: the K terms then weigh the leader's bearing to the
     follower against it (see the module docstring).
@@ -233,7 +236,7 @@ class UnicycleFollowerMpc(FollowerMpc):
                  period=0.001, weights=None, solver="auto", params=None,
                  reverse_desired_bearing=None, stage_scale=1.0,
                  jacobian_interval=1, bearing_velocity_gain=0.5,
-                 leader_velocity_filter=0.2):
+                 leader_velocity_filter=0.2, leader_velocity_noise=None):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "unicycle follower")
         w = self.weights
@@ -255,7 +258,10 @@ class UnicycleFollowerMpc(FollowerMpc):
             raise ValueError("leader_velocity_filter must be positive, got "
                              f"{leader_velocity_filter!r}")
         self.leader_velocity_filter = float(leader_velocity_filter)
-        self._leader_index = self.DeclareDiscreteState(6)
+        self.fusion = None if leader_velocity_noise is None else \
+            LeaderVelocityFusion(period, leader_velocity_noise)
+        # [initialised, v (3), course, course rate, p (3)] of the leader.
+        self._leader_index = self.DeclareDiscreteState(9)
         self.DeclareVectorInputPort("follower_pose", 4)
         self.DeclareVectorInputPort("bearing", 3)
         self.DeclareVectorInputPort("leader_message", MESSAGE_SIZE)
@@ -314,7 +320,7 @@ class UnicycleFollowerMpc(FollowerMpc):
 
     def read_problem(self, context):
         _, vx, vy, vz, _, course_rate = context.get_discrete_state(
-            self._leader_index).get_value()
+            self._leader_index).get_value()[:6]
         message = self.get_input_port(2).Eval(context).copy()
         message[0:3] = [vx, vy, vz]  # the filtered leader velocity
         return self.problem(self.get_input_port(0).Eval(context),
@@ -323,18 +329,36 @@ class UnicycleFollowerMpc(FollowerMpc):
                             course_rate)
 
     def update_extra_state(self, context, discrete_state):
-        """Low-pass filters the communicated leader velocity (time
-        constant ``leader_velocity_filter``) and estimates the rate of the
-        leader's course from it: a quadrotor leader reports no turn rate,
-        its yaw stays put while its path curves. State: [initialised,
-        v (3), course, course rate]."""
+        """Estimates the leader's velocity and the rate of its course (a
+        quadrotor leader reports no turn rate: its yaw stays put while its
+        path curves).
+
+        Without ``leader_velocity_noise`` the communicated velocity is low-
+        pass filtered (time constant ``leader_velocity_filter``). With it,
+        the velocity comes from `LeaderVelocityFusion`: the leader's
+        position the follower sees, p_f + d Rz(theta) g, fused with the
+        communicated velocity of that noise. The course rate is the
+        filtered rate of change of the estimated course either way.
+        """
         message = self.get_input_port(2).Eval(context)
         state = context.get_discrete_state(self._leader_index).get_value()
-        initialised, velocity, course, rate = \
-            state[0], state[1:4], state[4], state[5]
+        initialised, velocity, course, rate, position = \
+            state[0], state[1:4], state[4], state[5], state[6:9]
         tau, h = self.leader_velocity_filter, self.period
+        seen = None
+        if self.fusion is not None:
+            pose = self.get_input_port(0).Eval(context)
+            distance = float(self.get_input_port(3).Eval(context)[0])
+            self.check_distance(distance)
+            seen = pose[0:3] + distance * (
+                rotation_z(pose[3]) @ self.get_input_port(1).Eval(context))
         if not initialised:
             velocity = message[0:3].copy()
+            if seen is not None:
+                position = seen
+        elif seen is not None:
+            position, velocity = self.fusion.update(position, velocity, seen,
+                                                    message[0:3])
         else:
             velocity = velocity + h / (tau + h) * (message[0:3] - velocity)
         if np.hypot(velocity[0], velocity[1]) > 1e-3:
@@ -347,7 +371,7 @@ class UnicycleFollowerMpc(FollowerMpc):
             rate = 0.0
         discrete_state.set_value(self._leader_index,
                                  np.concatenate([[1.0], velocity,
-                                                 [course, rate]]))
+                                                 [course, rate], position]))
 
     def initial_input(self, reference):
         return np.zeros(2)
