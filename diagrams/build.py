@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 from pydrake.common import RandomGenerator
-from pydrake.systems.analysis import Simulator
+from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
@@ -75,6 +75,7 @@ class BuiltScenario:
         if not np.isfinite(duration) or duration <= 0:
             raise ValueError(f"duration must be positive, got {duration!r}")
         simulator = Simulator(self.diagram)
+        ApplySimulatorConfig(self.scenario.simulator.config(), simulator)
         context = simulator.get_mutable_context()
         # Random sources draw from the context: seed before the initial
         # state is set, so that the same seed gives the same run.

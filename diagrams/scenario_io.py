@@ -21,6 +21,7 @@ from diagrams.scenario import (
     NoiseSpec,
     ReferenceSpec,
     Scenario,
+    SimulatorSpec,
     TrackingSpec,
 )
 
@@ -92,7 +93,8 @@ def _build(cls, data, path, convert=None):
         message = str(error)
         # Dataclass checks report paths relative to their own level.
         if path and not message.startswith(("agents", "noise", "reference",
-                                             "duration", "log_period")):
+                                             "simulator", "duration",
+                                             "log_period")):
             message = f"{path}: {message}"
         raise ScenarioFileError(message) from None
     except TypeError as error:
@@ -140,6 +142,7 @@ def scenario_from_dict(data):
         "agents": _agents,
         "reference": lambda v, p: _build(ReferenceSpec, v, p),
         "noise": lambda v, p: _build(NoiseSpec, v, p),
+        "simulator": lambda v, p: _build(SimulatorSpec, v, p),
     })
 
 

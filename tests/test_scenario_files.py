@@ -94,6 +94,10 @@ agents:
      " controller: {type: mpc, leader: uav_leader,"
      " leader_velocity_noise: [1, 1, 0]}}\n",
      "agents[1].controller.leader_velocity_noise: only unicycle followers"),
+    (BASE + "simulator: {integration_scheme: euler_forward}\n",
+     "simulator.integration_scheme: must be one of"),
+    (BASE + "simulator: {max_step_size: 0}\n",
+     "simulator.max_step_size: must be positive"),
     (BASE + "colour: red\n", ".colour: unknown key"),
     ("- just a list\n", "must hold a mapping"),
     ("name: [unclosed\n", "not valid YAML"),
