@@ -188,6 +188,35 @@ def test_condensed_active_set_matches_clarabel_with_saturated_wheels():
     np.testing.assert_allclose(result.z, clarabel.z, atol=5e-3)
 
 
+def _unicycle_in_formation(horizon=10):
+    """A unicycle follower near its formation: no wheel at its limit."""
+    mpc = UnicycleFollowerMpc(horizon=horizon)
+    x0, params, reference = mpc.problem(
+        np.array([0, 0, 0, 0.05]), mpc.desired_bearing + [0.01, -0.01, 0],
+        np.array([0.05, 0.0, 0.0, 0.0, 0.0]), 3.0)
+    return mpc, x0, params, reference
+
+
+@pytest.mark.parametrize("make", [_fixed_quadrotor_problem,
+                                  _unicycle_in_formation])
+def test_riccati_path_equals_the_active_set_path_when_no_limit_binds(make):
+    from systems.mpc.condensed import CondensedBackend
+    mpc, x0, params, reference = make(horizon=20)
+    qp = mpc.qp
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    qp.linearize(x0, X, U, params, reference)
+    backend = CondensedBackend(qp)
+    riccati = backend.solve(qp.z_bar, None)
+    assert backend.path == {"riccati": 1, "active_set": 0}
+    # The same QP through the condensed active-set method.
+    qp.matrices_changed = False
+    backend._riccati = None
+    dense = backend.solve(qp.z_bar, None)
+    assert backend.path == {"riccati": 1, "active_set": 1}
+    assert riccati.success and dense.success
+    np.testing.assert_allclose(riccati.z, dense.z, rtol=1e-8, atol=1e-9)
+
+
 def test_condensed_active_set_matches_clarabel_with_saturated_rotors():
     from systems.mpc.condensed import CondensedBackend
     mpc = QuadrotorFollowerMpc(horizon=30)
@@ -201,7 +230,9 @@ def test_condensed_active_set_matches_clarabel_with_saturated_rotors():
     qp = mpc.qp
     X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
     qp.linearize(x0, X, U, params, reference)
-    result = CondensedBackend(qp).solve(qp.z_bar, None)
+    backend = CondensedBackend(qp)
+    result = backend.solve(qp.z_bar, None)
+    assert backend.path["active_set"] == 1
     clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
     assert result.success and clarabel.success
     _, U_new = qp.split(result.z)

@@ -3,6 +3,7 @@ leader at g* while matching the leader's velocities, attitude and
 actuation, from bearings and communicated leader signals only."""
 
 import numpy as np
+from numba import njit
 
 from systems.bearing import normalized_desired_bearing, rotation_z
 from systems.mpc.follower import FollowerMpc, diagonal_weights
@@ -32,6 +33,124 @@ THESIS_WEIGHTS = {
 TUNED_WEIGHTS = dict(THESIS_WEIGHTS, G=[7.0e4] * 3)
 
 
+@njit(cache=True)
+def _dynamics(x, u, leader_velocity, distance, constants):
+    """The prediction model's right-hand side, per stage (compiled)."""
+    mass, gravity, J0, J1, J2 = constants
+    out = np.empty_like(x)
+    for k in range(x.shape[0]):
+        g0, g1, g2 = x[k, 0], x[k, 1], x[k, 2]
+        wx, wy, wz = x[k, 6], x[k, 7], x[k, 8]
+        sr, cr = np.sin(x[k, 9]), np.cos(x[k, 9])
+        sp, cp = np.sin(x[k, 10]), np.cos(x[k, 10])
+        sy, cy = np.sin(x[k, 11]), np.cos(x[k, 11])
+        tp = sp / cp
+        d = distance[k]
+        dv0 = leader_velocity[k, 0] - x[k, 3]
+        dv1 = leader_velocity[k, 1] - x[k, 4]
+        dv2 = leader_velocity[k, 2] - x[k, 5]
+        a0 = (cy * dv0 + sy * dv1) / d
+        a1 = (-sy * dv0 + cy * dv1) / d
+        a2 = dv2 / d
+        yaw_rate = (sr * wy + cr * wz) / cp
+        ga = g0 * a0 + g1 * a1 + g2 * a2
+        out[k, 0] = a0 - g0 * ga + yaw_rate * g1
+        out[k, 1] = a1 - g1 * ga - yaw_rate * g0
+        out[k, 2] = a2 - g2 * ga
+        thrust = u[k, 3] / mass
+        out[k, 3] = (cr * sp * cy + sr * sy) * thrust
+        out[k, 4] = (cr * sp * sy - sr * cy) * thrust
+        out[k, 5] = cr * cp * thrust - gravity
+        out[k, 6] = (u[k, 0] - (J2 - J1) * wy * wz) / J0
+        out[k, 7] = (u[k, 1] - (J0 - J2) * wz * wx) / J1
+        out[k, 8] = (u[k, 2] - (J1 - J0) * wx * wy) / J2
+        out[k, 9] = wx + sr * tp * wy + cr * tp * wz
+        out[k, 10] = cr * wy - sr * wz
+        out[k, 11] = yaw_rate
+    return out
+
+
+@njit(cache=True)
+def _dynamics_jacobians(x, u, leader_velocity, distance, constants):
+    """(A, B) = d f / d(x, u) of `_dynamics`, per stage (compiled)."""
+    mass, gravity, J0, J1, J2 = constants
+    M = x.shape[0]
+    A = np.zeros((M, 12, 12))
+    B = np.zeros((M, 12, 4))
+    for k in range(M):
+        g = x[k, 0:3]
+        wx, wy, wz = x[k, 6], x[k, 7], x[k, 8]
+        sr, cr = np.sin(x[k, 9]), np.cos(x[k, 9])
+        sp, cp = np.sin(x[k, 10]), np.cos(x[k, 10])
+        sy, cy = np.sin(x[k, 11]), np.cos(x[k, 11])
+        tp = sp / cp
+        d = distance[k]
+        dv0 = leader_velocity[k, 0] - x[k, 3]
+        dv1 = leader_velocity[k, 1] - x[k, 4]
+        dv2 = leader_velocity[k, 2] - x[k, 5]
+        a = np.array([(cy * dv0 + sy * dv1) / d,
+                      (-sy * dv0 + cy * dv1) / d, dv2 / d])
+        yaw_rate = (sr * wy + cr * wz) / cp
+        ga = g[0] * a[0] + g[1] * a[1] + g[2] * a[2]
+        Sg = np.array([-g[1], g[0], 0.0])
+        # g' = P Rz^T (v_l - v) / d - yaw_rate S g, P = I - g g^T.
+        for i in range(3):
+            for j in range(3):
+                A[k, i, j] = -g[i] * a[j]
+            A[k, i, i] -= ga
+        A[k, 0, 1] += yaw_rate
+        A[k, 1, 0] -= yaw_rate
+        R_T = np.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])
+        da_dyaw = np.array([a[1], -a[0], 0.0])
+        dyaw_dw = np.array([0.0, sr / cp, cr / cp])
+        dyaw_droll = (cr * wy - sr * wz) / cp
+        dyaw_dpitch = yaw_rate * tp
+        for i in range(3):
+            for j in range(3):
+                P_ij = (1.0 if i == j else 0.0) - g[i] * g[j]
+                for n in range(3):
+                    A[k, i, 3 + n] -= P_ij * R_T[j, n] / d
+                A[k, i, 11] += P_ij * da_dyaw[j]
+                A[k, i, 6 + j] = -Sg[i] * dyaw_dw[j]
+            A[k, i, 9] = -Sg[i] * dyaw_droll
+            A[k, i, 10] = -Sg[i] * dyaw_dpitch
+        # v' = R e_z T / m - gravity e_z.
+        thrust = u[k, 3] / mass
+        db_droll = (-sr * sp * cy + cr * sy, -sr * sp * sy - cr * cy,
+                    -sr * cp)
+        db_dpitch = (cr * cp * cy, cr * cp * sy, -cr * sp)
+        db_dyaw = (-cr * sp * sy + sr * cy, cr * sp * cy + sr * sy, 0.0)
+        b = (cr * sp * cy + sr * sy, cr * sp * sy - sr * cy, cr * cp)
+        for i in range(3):
+            A[k, 3 + i, 9] = db_droll[i] * thrust
+            A[k, 3 + i, 10] = db_dpitch[i] * thrust
+            A[k, 3 + i, 11] = db_dyaw[i] * thrust
+            B[k, 3 + i, 3] = b[i] / mass
+        # w' = J^-1 (tau - w x J w).
+        A[k, 6, 7] = -(J2 - J1) * wz / J0
+        A[k, 6, 8] = -(J2 - J1) * wy / J0
+        A[k, 7, 6] = -(J0 - J2) * wz / J1
+        A[k, 7, 8] = -(J0 - J2) * wx / J1
+        A[k, 8, 6] = -(J1 - J0) * wy / J2
+        A[k, 8, 7] = -(J1 - J0) * wx / J2
+        B[k, 6, 0] = 1.0 / J0
+        B[k, 7, 1] = 1.0 / J1
+        B[k, 8, 2] = 1.0 / J2
+        # rpy' = E(rpy)^-1 w.
+        A[k, 9, 9] = cr * tp * wy - sr * tp * wz
+        A[k, 9, 10] = (sr * wy + cr * wz) / cp**2
+        A[k, 9, 6] = 1.0
+        A[k, 9, 7] = sr * tp
+        A[k, 9, 8] = cr * tp
+        A[k, 10, 9] = -sr * wy - cr * wz
+        A[k, 10, 7] = cr
+        A[k, 10, 8] = -sr
+        A[k, 11, 9] = dyaw_droll
+        A[k, 11, 10] = dyaw_dpitch
+        A[k, 11, 6:9] = dyaw_dw
+    return A, B
+
+
 class QuadrotorFollowerModel:
     """Prediction model: bearing rate (SPEC 1) + quadrotor dynamics.
 
@@ -51,6 +170,9 @@ class QuadrotorFollowerModel:
                  max_thrust=35.0):
         self.params = (params or QuadrotorParams()).validate()
         self.J = np.asarray(self.params.inertia, dtype=float)
+        # [m, gravity, Jx, Jy, Jz] for the compiled model.
+        self._constants = np.concatenate([[self.params.mass,
+                                           self.params.gravity], self.J])
         top = min(max_thrust, self.params.max_total_thrust)
         if not min_thrust < top:
             raise ValueError(f"min_thrust {min_thrust!r} must be below the "
@@ -76,111 +198,21 @@ class QuadrotorFollowerModel:
         self.residual_u_pattern[12:, :] = np.eye(4, dtype=bool)
         self.terminal_x_pattern = np.eye(12, dtype=bool)
 
-    def _common(self, x, p):
-        """Trigonometry and relative quantities both functions need."""
+    def _arguments(self, x, u, p):
         M = x.shape[0]
-        g, v, w, rpy = x[:, G], x[:, V], x[:, W], x[:, RPY]
-        c = dict(g=g, w=w, M=M)
-        c["sr"], c["cr"] = np.sin(rpy[:, 0]), np.cos(rpy[:, 0])
-        c["sp"], c["cp"] = np.sin(rpy[:, 1]), np.cos(rpy[:, 1])
-        c["sy"], c["cy"] = np.sin(rpy[:, 2]), np.cos(rpy[:, 2])
-        c["tp"] = c["sp"] / c["cp"]
-        dv = p["leader_velocity"] - v
-        d = np.broadcast_to(p["distance"][:, 0], (M,))
-        cy, sy = c["cy"], c["sy"]
-        c["d"] = d
-        c["a"] = np.stack([(cy * dv[:, 0] + sy * dv[:, 1]) / d,
-                           (-sy * dv[:, 0] + cy * dv[:, 1]) / d,
-                           dv[:, 2] / d], axis=1)
-        c["yaw_rate"] = (c["sr"] * w[:, 1] + c["cr"] * w[:, 2]) / c["cp"]
-        c["ga"] = np.sum(g * c["a"], axis=1)
-        c["Sg"] = np.stack([-g[:, 1], g[:, 0], np.zeros(M)], axis=1)
-        return c
+        return (np.ascontiguousarray(x, dtype=float),
+                np.ascontiguousarray(u, dtype=float),
+                np.ascontiguousarray(np.broadcast_to(
+                    p["leader_velocity"], (M, 3)), dtype=float),
+                np.ascontiguousarray(np.broadcast_to(
+                    p["distance"][:, 0], (M,)), dtype=float),
+                self._constants)
 
     def dynamics(self, x, u, p):
-        c = self._common(x, p)
-        g, w, a, ga, Sg = c["g"], c["w"], c["a"], c["ga"], c["Sg"]
-        sr, cr, sp, cp, sy, cy, tp = (c[k] for k in (
-            "sr", "cr", "sp", "cp", "sy", "cy", "tp"))
-        yaw_rate = c["yaw_rate"]
-        wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
-        g_dot = a - g * ga[:, None] - yaw_rate[:, None] * Sg
-        thrust = u[:, 3] / self.params.mass
-        b = np.stack([cr * sp * cy + sr * sy, cr * sp * sy - sr * cy,
-                      cr * cp], axis=1)
-        v_dot = b * thrust[:, None]
-        v_dot[:, 2] -= self.params.gravity
-        J = self.J
-        w_dot = np.stack([
-            (u[:, 0] - (J[2] - J[1]) * wy * wz) / J[0],
-            (u[:, 1] - (J[0] - J[2]) * wz * wx) / J[1],
-            (u[:, 2] - (J[1] - J[0]) * wx * wy) / J[2]], axis=1)
-        rpy_dot = np.stack([wx + sr * tp * wy + cr * tp * wz,
-                            cr * wy - sr * wz, yaw_rate], axis=1)
-        return np.concatenate([g_dot, v_dot, w_dot, rpy_dot], axis=1)
+        return _dynamics(*self._arguments(x, u, p))
 
     def dynamics_jacobians(self, x, u, p):
-        c = self._common(x, p)
-        M, g, w, a, ga, Sg, d = (c[k] for k in (
-            "M", "g", "w", "a", "ga", "Sg", "d"))
-        sr, cr, sp, cp, sy, cy, tp = (c[k] for k in (
-            "sr", "cr", "sp", "cp", "sy", "cy", "tp"))
-        yaw_rate = c["yaw_rate"]
-        wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
-        zero = np.zeros(M)
-        eye3 = np.eye(3)[None]
-        S = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-        P = eye3 - g[:, :, None] * g[:, None, :]
-        A = np.zeros((M, 12, 12))
-        B = np.zeros((M, 12, 4))
-        # Bearing rows.
-        A[:, G, G] = -ga[:, None, None] * eye3 - g[:, :, None] * a[:, None, :] \
-            - yaw_rate[:, None, None] * S[None]
-        R_T = np.zeros((M, 3, 3))
-        R_T[:, 0, 0], R_T[:, 0, 1] = cy, sy
-        R_T[:, 1, 0], R_T[:, 1, 1] = -sy, cy
-        R_T[:, 2, 2] = 1.0
-        A[:, G, V] = -(P @ R_T) / d[:, None, None]
-        dyaw_dw = np.stack([zero, sr / cp, cr / cp], axis=1)
-        dyaw_droll = (cr * wy - sr * wz) / cp
-        dyaw_dpitch = yaw_rate * tp
-        A[:, G, W] = -Sg[:, :, None] * dyaw_dw[:, None, :]
-        da_dyaw = np.stack([a[:, 1], -a[:, 0], zero], axis=1)
-        A[:, G, RPY.start] = -Sg * dyaw_droll[:, None]
-        A[:, G, RPY.start + 1] = -Sg * dyaw_dpitch[:, None]
-        A[:, G, RPY.start + 2] = np.einsum("kij,kj->ki", P, da_dyaw)
-        # Translational rows.
-        thrust = u[:, 3] / self.params.mass
-        db_droll = np.stack([-sr * sp * cy + cr * sy, -sr * sp * sy - cr * cy,
-                             -sr * cp], axis=1)
-        db_dpitch = np.stack([cr * cp * cy, cr * cp * sy, -cr * sp], axis=1)
-        db_dyaw = np.stack([-cr * sp * sy + sr * cy, cr * sp * cy + sr * sy,
-                            zero], axis=1)
-        A[:, V, RPY.start] = db_droll * thrust[:, None]
-        A[:, V, RPY.start + 1] = db_dpitch * thrust[:, None]
-        A[:, V, RPY.start + 2] = db_dyaw * thrust[:, None]
-        B[:, V, 3] = np.stack([cr * sp * cy + sr * sy, cr * sp * sy - sr * cy,
-                               cr * cp], axis=1) / self.params.mass
-        # Rotational rows.
-        J = self.J
-        A[:, W.start, W.start + 1] = -(J[2] - J[1]) * wz / J[0]
-        A[:, W.start, W.start + 2] = -(J[2] - J[1]) * wy / J[0]
-        A[:, W.start + 1, W.start] = -(J[0] - J[2]) * wz / J[1]
-        A[:, W.start + 1, W.start + 2] = -(J[0] - J[2]) * wx / J[1]
-        A[:, W.start + 2, W.start] = -(J[1] - J[0]) * wy / J[2]
-        A[:, W.start + 2, W.start + 1] = -(J[1] - J[0]) * wx / J[2]
-        B[:, W, 0:3] = np.diag(1.0 / J)[None]
-        # Euler-rate rows.
-        r0, r1, r2 = RPY.start, RPY.start + 1, RPY.start + 2
-        A[:, r0, r0] = cr * tp * wy - sr * tp * wz
-        A[:, r0, r1] = (sr * wy + cr * wz) / cp**2
-        A[:, r0, W] = np.stack([np.ones(M), sr * tp, cr * tp], axis=1)
-        A[:, r1, r0] = -sr * wy - cr * wz
-        A[:, r1, W] = np.stack([zero, cr, -sr], axis=1)
-        A[:, r2, r0] = dyaw_droll
-        A[:, r2, r1] = dyaw_dpitch
-        A[:, r2, W] = dyaw_dw
-        return A, B
+        return _dynamics_jacobians(*self._arguments(x, u, p))
 
     def stage_residuals(self, x, u, ref):
         """r = [g* - g, v_ref - v, w_l - w, rpy_l - rpy, act_l - u]."""

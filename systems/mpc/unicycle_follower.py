@@ -41,6 +41,7 @@ it every step like the dynamics.
 """
 
 import numpy as np
+from numba import njit
 
 from systems.bearing import S_Z, normalized_desired_bearing, rotation_z
 from systems.mpc.follower import FollowerMpc, diagonal_weights
@@ -77,6 +78,60 @@ def _rz(angle):
     R[..., 1, 0], R[..., 1, 1] = s, c
     R[..., 2, 2] = 1.0
     return R
+
+
+@njit(cache=True)
+def _dynamics(x, u, leader_velocity, distance):
+    """The prediction model's right-hand side, per stage (compiled)."""
+    out = np.empty_like(x)
+    for k in range(x.shape[0]):
+        g0, g1, g2 = x[k, 0], x[k, 1], x[k, 2]
+        c, s = np.cos(x[k, 3]), np.sin(x[k, 3])
+        v, w, d = u[k, 0], u[k, 1], distance[k]
+        vl = leader_velocity[k]
+        # a = (Rz(theta)^T v_l - v e_x) / d
+        a0 = (c * vl[0] + s * vl[1] - v) / d
+        a1 = (-s * vl[0] + c * vl[1]) / d
+        a2 = vl[2] / d
+        ga = g0 * a0 + g1 * a1 + g2 * a2
+        out[k, 0] = a0 - g0 * ga + w * g1
+        out[k, 1] = a1 - g1 * ga - w * g0
+        out[k, 2] = a2 - g2 * ga
+        out[k, 3] = w
+    return out
+
+
+@njit(cache=True)
+def _dynamics_jacobians(x, u, leader_velocity, distance):
+    """(A, B) = d f / d(x, u) of `_dynamics`, per stage (compiled)."""
+    M = x.shape[0]
+    A = np.zeros((M, 4, 4))
+    B = np.zeros((M, 4, 2))
+    for k in range(M):
+        g = x[k, 0:3]
+        c, s = np.cos(x[k, 3]), np.sin(x[k, 3])
+        v, w, d = u[k, 0], u[k, 1], distance[k]
+        vl = leader_velocity[k]
+        b0 = c * vl[0] + s * vl[1]
+        b1 = -s * vl[0] + c * vl[1]
+        a = np.array([(b0 - v) / d, b1 / d, vl[2] / d])
+        ga = g[0] * a[0] + g[1] * a[1] + g[2] * a[2]
+        da_dtheta = np.array([b1 / d, -b0 / d, 0.0])
+        Sg = np.array([-g[1], g[0], 0.0])
+        for i in range(3):
+            total = 0.0
+            for j in range(3):
+                A[k, i, j] = -g[i] * a[j]
+                P_ij = (1.0 if i == j else 0.0) - g[i] * g[j]
+                total += P_ij * da_dtheta[j]
+            A[k, i, i] -= ga
+            A[k, i, 3] = total
+            B[k, i, 0] = -((1.0 if i == 0 else 0.0) - g[i] * g[0]) / d
+            B[k, i, 1] = -Sg[i]
+        A[k, 0, 1] += w
+        A[k, 1, 0] -= w
+        B[k, 3, 1] = 1.0
+    return A, B
 
 
 class UnicycleFollowerModel:
@@ -117,44 +172,20 @@ class UnicycleFollowerModel:
         tx[3:6, :] = True
         self.terminal_x_pattern = tx
 
-    def _relative(self, x, u, p):
-        g, theta = x[:, 0:3], x[:, 3]
-        c, s = np.cos(theta), np.sin(theta)
-        vl = p["leader_velocity"]
-        b = np.stack([c * vl[:, 0] + s * vl[:, 1],
-                      -s * vl[:, 0] + c * vl[:, 1],
-                      np.broadcast_to(vl[:, 2], theta.shape)], axis=1)
-        d = p["distance"][:, 0]
-        a = b.copy()
-        a[:, 0] -= u[:, 0]
-        a /= d[:, None]
-        return g, b, a, d
+    def _arguments(self, x, u, p):
+        M = x.shape[0]
+        return (np.ascontiguousarray(x, dtype=float),
+                np.ascontiguousarray(u, dtype=float),
+                np.ascontiguousarray(np.broadcast_to(
+                    p["leader_velocity"], (M, 3)), dtype=float),
+                np.ascontiguousarray(np.broadcast_to(
+                    p["distance"][:, 0], (M,)), dtype=float))
 
     def dynamics(self, x, u, p):
-        g, _, a, _ = self._relative(x, u, p)
-        w = u[:, 1]
-        Sg = np.stack([-g[:, 1], g[:, 0], np.zeros_like(w)], axis=1)
-        g_dot = a - g * np.sum(g * a, axis=1)[:, None] - w[:, None] * Sg
-        return np.concatenate([g_dot, w[:, None]], axis=1)
+        return _dynamics(*self._arguments(x, u, p))
 
     def dynamics_jacobians(self, x, u, p):
-        M = x.shape[0]
-        g, b, a, d = self._relative(x, u, p)
-        d = np.broadcast_to(d, (M,))
-        w = u[:, 1]
-        ga = np.sum(g * a, axis=1)
-        P = np.eye(3)[None] - g[:, :, None] * g[:, None, :]
-        A = np.zeros((M, 4, 4))
-        B = np.zeros((M, 4, 2))
-        A[:, 0:3, 0:3] = -ga[:, None, None] * np.eye(3)[None] \
-            - g[:, :, None] * a[:, None, :] - w[:, None, None] * S_Z[None]
-        da_dtheta = np.stack([b[:, 1], -b[:, 0], np.zeros(M)], axis=1) \
-            / d[:, None]
-        A[:, 0:3, 3] = np.einsum("kij,kj->ki", P, da_dtheta)
-        B[:, 0:3, 0] = -P[:, :, 0] / d[:, None]
-        B[:, 0:3, 1] = -np.stack([-g[:, 1], g[:, 0], np.zeros(M)], axis=1)
-        B[:, 3, 1] = 1.0
-        return A, B
+        return _dynamics_jacobians(*self._arguments(x, u, p))
 
     def _leader_bearing(self, g, theta, leader_heading):
         """s Rz(theta - chi) g (the edge's bearing in the leader's frame)

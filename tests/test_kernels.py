@@ -1,0 +1,113 @@
+"""The compiled horizon sweeps against their dense definitions."""
+
+import numpy as np
+import pytest
+
+from systems.mpc.kernels import (
+    adjoint_sweep,
+    condensed_hessian,
+    cost_to_go_sweep,
+    forward_sweep,
+    input_sensitivities,
+    riccati_factor,
+    riccati_solve,
+)
+
+N, NX, NU = 6, 3, 2
+
+
+@pytest.fixture
+def lq():
+    rng = np.random.default_rng(11)
+    Ad = np.eye(NX) + 0.1 * rng.normal(size=(N, NX, NX))
+    Bd = rng.normal(size=(N, NX, NU))
+    blocks = []
+    for _ in range(N):
+        R = rng.normal(size=(NX + NU, NX + NU))
+        blocks.append(R @ R.T + 0.5 * np.eye(NX + NU))
+    H = np.array(blocks)
+    R = rng.normal(size=(NX, NX))
+    HN = R @ R.T + np.eye(NX)
+    return dict(Ad=Ad, Bd=Bd, Hxx=H[:, :NX, :NX].copy(),
+                Hxu=H[:, :NX, NX:].copy(), Huu=H[:, NX:, NX:].copy(), HN=HN,
+                gap=rng.normal(size=NX), defects=rng.normal(size=(N, NX)),
+                gx=rng.normal(size=(N + 1, NX)), gu=rng.normal(size=(N, NU)),
+                rng=rng)
+
+
+def _dense_gamma(Ad, Bd):
+    """d dx / d du by explicit products (the definition)."""
+    gamma = np.zeros((N + 1, NX, N * NU))
+    for k in range(N):
+        for j in range(k + 1):
+            block = Bd[j]
+            for i in range(j + 1, k + 1):
+                block = Ad[i] @ block
+            gamma[k + 1, :, j * NU:(j + 1) * NU] = block
+    return gamma
+
+
+def test_sweeps_match_the_dense_sensitivities(lq):
+    Ad, Bd = lq["Ad"], lq["Bd"]
+    gamma = _dense_gamma(Ad, Bd)
+    np.testing.assert_allclose(input_sensitivities(Ad, Bd), gamma,
+                               atol=1e-12)
+    du = lq["rng"].normal(size=(N, NU))
+    free = forward_sweep(Ad, Bd, lq["gap"], lq["defects"], np.zeros((N, NU)))
+    dx = forward_sweep(Ad, Bd, lq["gap"], lq["defects"], du)
+    np.testing.assert_allclose(dx - free,
+                               (gamma @ du.ravel()), atol=1e-12)
+    # The adjoint sweep is the transpose: grad = Gamma^T lin_x + lin_u.
+    grad = adjoint_sweep(Ad, Bd, lq["gx"], lq["gu"])
+    expected = np.einsum("kia,ki->a", gamma, lq["gx"]) + lq["gu"].ravel()
+    np.testing.assert_allclose(grad.ravel(), expected, atol=1e-12)
+
+
+def _dense_problem(lq):
+    """Hessian and gradient of the LQ cost in du (states eliminated)."""
+    Ad, Bd = lq["Ad"], lq["Bd"]
+    gamma = _dense_gamma(Ad, Bd)
+    free = forward_sweep(Ad, Bd, lq["gap"], lq["defects"], np.zeros((N, NU)))
+    H = np.zeros((N * NU, N * NU))
+    f = lq["gu"].ravel().copy()
+    for k in range(N + 1):
+        G = gamma[k]
+        Q = lq["HN"] if k == N else lq["Hxx"][k]
+        H += G.T @ Q @ G
+        f += G.T @ (Q @ free[k] + lq["gx"][k])
+        if k < N:
+            E = np.zeros((NU, N * NU))
+            E[:, k * NU:(k + 1) * NU] = np.eye(NU)
+            cross = G.T @ lq["Hxu"][k] @ E
+            H += cross + cross.T + E.T @ lq["Huu"][k] @ E
+            f += E.T @ (lq["Hxu"][k].T @ free[k])
+    return H, f
+
+
+def test_condensed_hessian_is_gamma_t_q_gamma(lq):
+    Ad, Bd = lq["Ad"], lq["Bd"]
+    H, _ = _dense_problem(lq)
+    Y, D = cost_to_go_sweep(Ad, Bd, lq["Hxx"], lq["Hxu"], lq["Huu"],
+                            lq["HN"])
+    np.testing.assert_allclose(
+        condensed_hessian(input_sensitivities(Ad, Bd), Y, D), H,
+        rtol=1e-10, atol=1e-10)
+
+
+def test_riccati_solves_the_unconstrained_problem(lq):
+    H, f = _dense_problem(lq)
+    expected = np.linalg.solve(H, -f)
+    factor = riccati_factor(lq["Ad"], lq["Bd"], lq["Hxx"], lq["Hxu"],
+                            lq["Huu"], lq["HN"])
+    dx, du = riccati_solve(lq["Ad"], lq["Bd"], *factor, lq["gx"], lq["gu"],
+                           lq["gap"], lq["defects"])
+    np.testing.assert_allclose(du.ravel(), expected, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(
+        dx, forward_sweep(lq["Ad"], lq["Bd"], lq["gap"], lq["defects"], du),
+        atol=1e-12)
+
+
+def test_riccati_reports_a_singular_input_hessian(lq):
+    with pytest.raises(np.linalg.LinAlgError):
+        riccati_factor(lq["Ad"], np.zeros_like(lq["Bd"]), lq["Hxx"],
+                       lq["Hxu"] * 0, lq["Huu"] * 0, lq["HN"])
