@@ -102,9 +102,14 @@ def bench_team(duration):
     run = built.simulate(duration)
     wall = time.perf_counter() - start
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    # Every step of every follower MPC over the whole run.
+    steps = {name: {key: 1e3 * value
+                    for key, value in stats["step_time_s"].items()}
+             for name, stats in run.mpc_stats.items()}
     return {"sim_s": float(duration), "wall_s": float(wall),
             "realtime_factor": float(duration / wall),
             "peak_rss_mb": float(peak_kb / 1024.0),
+            "mpc_step_ms": steps,
             "mpc_failures": {n: s["failures"]
                              for n, s in run.mpc_stats.items()}}
 
@@ -140,6 +145,9 @@ def format_table(report):
                  f"{team['wall_s']:.1f} s (real-time factor "
                  f"{team['realtime_factor']:.2f}), peak memory "
                  f"{team['peak_rss_mb']:.0f} MB")
+    lines.append("  every MPC step of that run [ms]: " + "; ".join(
+        f"{name} median {row['median']:.3f}, p95 {row['p95']:.3f}, "
+        f"max {row['max']:.1f}" for name, row in team["mpc_step_ms"].items()))
     m = report["machine"]
     lines.append(f"machine: {m['cpu']}, {m['cores']} cores; "
                  + ", ".join(f"{k} {v}" for k, v in m["versions"].items()))

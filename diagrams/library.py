@@ -124,10 +124,14 @@ def team():
 def team_noise():
     # The noise (1 m/s per 1-ms sample) is 20 times the leader's speed: the
     # unicycles are told how noisy their link is and fuse it with the leader
-    # position they see (`LeaderVelocityFusion`).
+    # position they see (`LeaderVelocityFusion`), trusted to 0.1 mm (the
+    # bearings are exact here). The course rate they derive from it drives
+    # a feed-forward of the arm's length (about 3 m): it is filtered over
+    # 1 s, not 0.2 s, which leaves ugv_2 wobbling by 0.02-0.04 (README).
     agents = [dataclasses.replace(a, controller=dataclasses.replace(
         a.controller,
-        leader_velocity_noise=THESIS_NOISE.velocity[a.name]))
+        leader_velocity_noise=THESIS_NOISE.velocity[a.name],
+        leader_position_sigma=1e-4, leader_velocity_filter=1.0))
         if a.name in THESIS_NOISE.velocity else a for a in team().agents]
     return team().replace(
         name="team-noise",

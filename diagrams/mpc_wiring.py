@@ -130,7 +130,8 @@ def add_mpc_follower(builder, built, follower, leader):
         mpc = UnicycleFollowerMpc(
             reverse_desired_bearing=spec.reverse_desired_bearing,
             leader_velocity_filter=spec.leader_velocity_filter,
-            leader_velocity_noise=spec.leader_velocity_noise, **settings)
+            leader_velocity_noise=spec.leader_velocity_noise,
+            leader_position_sigma=spec.leader_position_sigma, **settings)
     sigmas = noise.velocity.get(name)
     if sigmas is not None and max(sigmas) > 0:
         message = _add_noise(

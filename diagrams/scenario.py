@@ -137,6 +137,8 @@ class MpcSpec:
     # velocity they receive; given, they fuse it with the leader position
     # they see (own position + d times the bearing) in a Kalman filter.
     leader_velocity_noise: Optional[tuple] = None
+    # ... and sigma [m] of the leader position they see, for that filter.
+    leader_position_sigma: float = 0.001
     weights: dict = dataclasses.field(default_factory=dict)
     # Bearing of the leader to the follower, in the leader's frame, when the
     # graph is undirected (App. D); None for the directed edge only.
@@ -177,6 +179,8 @@ class MpcSpec:
             if min(sigma) < 0:
                 _fail(f"{path}.leader_velocity_noise",
                       f"must be non-negative, got {sigma!r}")
+        _number(f"{path}.leader_position_sigma", self.leader_position_sigma,
+                positive=True)
         from systems.mpc.solvers import SOLVERS
         _choice(f"{path}.solver", self.solver, SOLVERS)
         _choice(f"{path}.distance", self.distance, DISTANCE_MODES)

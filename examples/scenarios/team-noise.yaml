@@ -27,6 +27,7 @@ agents:
     bearing_velocity_gain: null
     leader_velocity_filter: 0.2
     leader_velocity_noise: null
+    leader_position_sigma: 0.001
     weights: {}
     reverse_desired_bearing: null
     type: mpc
@@ -46,8 +47,9 @@ agents:
     nominal_distance: 1.0
     jacobian_interval: 10
     bearing_velocity_gain: null
-    leader_velocity_filter: 0.2
+    leader_velocity_filter: 1.0
     leader_velocity_noise: [1.0, 0.0, 0.0]
+    leader_position_sigma: 0.0001
     weights: {}
     reverse_desired_bearing: null
     type: mpc
@@ -67,8 +69,9 @@ agents:
     nominal_distance: 1.0
     jacobian_interval: 10
     bearing_velocity_gain: null
-    leader_velocity_filter: 0.2
+    leader_velocity_filter: 1.0
     leader_velocity_noise: [1.0, 1.0, 0.0]
+    leader_position_sigma: 0.0001
     weights: {}
     reverse_desired_bearing: null
     type: mpc

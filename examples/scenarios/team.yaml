@@ -27,6 +27,7 @@ agents:
     bearing_velocity_gain: null
     leader_velocity_filter: 0.2
     leader_velocity_noise: null
+    leader_position_sigma: 0.001
     weights: {}
     reverse_desired_bearing: null
     type: mpc
@@ -48,6 +49,7 @@ agents:
     bearing_velocity_gain: null
     leader_velocity_filter: 0.2
     leader_velocity_noise: null
+    leader_position_sigma: 0.001
     weights: {}
     reverse_desired_bearing: null
     type: mpc
@@ -69,6 +71,7 @@ agents:
     bearing_velocity_gain: null
     leader_velocity_filter: 0.2
     leader_velocity_noise: null
+    leader_position_sigma: 0.001
     weights: {}
     reverse_desired_bearing: null
     type: mpc

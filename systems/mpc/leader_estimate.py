@@ -28,13 +28,15 @@ class LeaderVelocityFusion:
 
     ``period`` [s] is the update period h; ``velocity_sigma`` (3 entries,
     m/s) the standard deviation per axis of the communicated velocity per
-    sample; ``position_sigma`` [m] that of the seen position;
+    sample; ``position_sigma`` [m] that of the seen position (1 mm: a
+    bearing good to 3e-4 rad at 3 m; the course rate the unicycle follower
+    derives from the estimate is five times noisier at 1 cm);
     ``acceleration_sigma`` [m/s^2] how fast the leader's velocity may
     change (the model's white acceleration). The gains come from the
     discrete algebraic Riccati equation, once.
     """
 
-    def __init__(self, period, velocity_sigma, position_sigma=0.01,
+    def __init__(self, period, velocity_sigma, position_sigma=1e-3,
                  acceleration_sigma=0.5):
         h = self.period = _positive("period", period)
         sigma_v = np.asarray(velocity_sigma, dtype=float)

@@ -256,7 +256,8 @@ class UnicycleFollowerMpc(FollowerMpc):
     unicycle's wheel chain). The leader velocity is low-pass filtered
     (``leader_velocity_filter`` [s]) before use or, given the noise of the
     link (``leader_velocity_noise``, sigma per axis [m/s]), fused with the
-    leader position the follower sees (see `update_extra_state`). ``reverse_desired_bearing`` (the leader's
+    leader position the follower sees, trusted to
+    ``leader_position_sigma`` [m] (see `update_extra_state`). ``reverse_desired_bearing`` (the leader's
     bearing to the follower, in the leader's frame) makes the edge
     undirected: the K terms then weigh the leader's bearing to the
     follower against it (see the module docstring).
@@ -267,7 +268,8 @@ class UnicycleFollowerMpc(FollowerMpc):
                  period=0.001, weights=None, solver="auto", params=None,
                  reverse_desired_bearing=None, stage_scale=1.0,
                  jacobian_interval=1, bearing_velocity_gain=0.5,
-                 leader_velocity_filter=0.2, leader_velocity_noise=None):
+                 leader_velocity_filter=0.2, leader_velocity_noise=None,
+                 leader_position_sigma=1e-3):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "unicycle follower")
         w = self.weights
@@ -290,7 +292,8 @@ class UnicycleFollowerMpc(FollowerMpc):
                              f"{leader_velocity_filter!r}")
         self.leader_velocity_filter = float(leader_velocity_filter)
         self.fusion = None if leader_velocity_noise is None else \
-            LeaderVelocityFusion(period, leader_velocity_noise)
+            LeaderVelocityFusion(period, leader_velocity_noise,
+                                 leader_position_sigma)
         # [initialised, v (3), course, course rate, p (3)] of the leader.
         self._leader_index = self.DeclareDiscreteState(9)
         self.DeclareVectorInputPort("follower_pose", 4)
