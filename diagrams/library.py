@@ -127,7 +127,7 @@ def team_noise():
     # position they see (`LeaderVelocityFusion`), trusted to 0.1 mm (the
     # bearings are exact here). The course rate they derive from it drives
     # a feed-forward of the arm's length (about 3 m): it is filtered over
-    # 1 s, not 0.2 s, which leaves ugv_2 wobbling by 0.02-0.04 (README).
+    # 1 s (over 0.2 s ugv_2 wobbles by 0.02-0.04 in bearing).
     agents = [dataclasses.replace(a, controller=dataclasses.replace(
         a.controller,
         leader_velocity_noise=THESIS_NOISE.velocity[a.name],
