@@ -80,6 +80,42 @@ def test_quadrotor_bearing_rate_is_the_spec_formula():
         atol=1e-12)
 
 
+@pytest.mark.parametrize("make_mpc", [
+    lambda: QuadrotorFollowerMpc(horizon=5),
+    lambda: UnicycleFollowerMpc(horizon=5),
+    lambda: UnicycleFollowerMpc(horizon=5,
+                                reverse_desired_bearing=(-0.6, -0.6, -0.5))])
+def test_residual_jacobians_match_finite_differences(make_mpc):
+    mpc = make_mpc()
+    model = mpc.model
+    rng = np.random.default_rng(5)
+    x, u, _ = _random_problem(model, rng, M=5)
+    if model.nx == 12:
+        _, _, reference = mpc.problem(
+            np.zeros(12), x[0, :3],
+            np.concatenate([[0.1, 0.0, 0.02], np.zeros(6), [0, 0, 0, 15.0]]),
+            0.5)
+    else:
+        _, _, reference = mpc.problem(
+            np.array([0, 0, 0, 0.2]), x[0, :3],
+            np.array([0.05, 0.01, 0.0, 0.0, 0.3]), 2.0, course_rate=0.02)
+    r, Jx, Ju = model.stage_residuals(x, u, reference)
+    assert r.shape == (5, model.nr)
+    np.testing.assert_allclose(
+        Jx, _numeric_jacobian(
+            lambda z: model.stage_residuals(z, u, reference)[0], x),
+        atol=1e-7)
+    np.testing.assert_allclose(
+        Ju, _numeric_jacobian(
+            lambda z: model.stage_residuals(x, z, reference)[0], u),
+        atol=1e-7)
+    rN, JN = model.terminal_residuals(x[0], reference)
+    np.testing.assert_allclose(
+        JN, _numeric_jacobian(
+            lambda z: np.array([model.terminal_residuals(zi, reference)[0]
+                                for zi in z]), x[:1])[0], atol=1e-7)
+
+
 def _fixed_quadrotor_problem(horizon=10):
     mpc = QuadrotorFollowerMpc(horizon=horizon)
     state = np.zeros(12)
@@ -158,6 +194,20 @@ def test_sqp_to_convergence_agrees_with_the_full_nlp(make):
         qp.cost(X_nlp, U_nlp, reference), rel=1e-6)
 
 
+def _assert_at_least_as_good_as(qp, result, clarabel):
+    """The exact active-set solution is at least as good as the interior
+    point one, and the two agree."""
+    P = qp.P_layout.csc().toarray()
+    P = P + np.triu(P, 1).T
+
+    def objective(z):
+        dz = z - qp.z_bar
+        return 0.5 * dz @ P @ dz + qp.q @ dz
+    assert objective(result.z) <= objective(clarabel.z) + 1e-9 * abs(
+        objective(clarabel.z))
+    np.testing.assert_allclose(result.z, clarabel.z, atol=5e-3)
+
+
 def test_condensed_active_set_matches_clarabel_with_saturated_wheels():
     from systems.mpc.condensed import CondensedBackend
     mpc = UnicycleFollowerMpc(horizon=30)
@@ -175,17 +225,7 @@ def test_condensed_active_set_matches_clarabel_with_saturated_wheels():
     _, U_new = qp.split(result.z)
     wheels = U_new @ qp.model.input_matrix.T
     assert np.max(np.abs(wheels)) == pytest.approx(20.0, abs=1e-9)
-    P = qp.P_layout.csc().toarray()
-    P = P + np.triu(P, 1).T
-
-    def objective(z):
-        dz = z - qp.z_bar
-        return 0.5 * dz @ P @ dz + qp.q @ dz
-    # The exact active-set solution is at least as good as the interior
-    # point one, and the two agree.
-    assert objective(result.z) <= objective(clarabel.z) + 1e-9 * abs(
-        objective(clarabel.z))
-    np.testing.assert_allclose(result.z, clarabel.z, atol=5e-3)
+    _assert_at_least_as_good_as(qp, result, clarabel)
 
 
 def _unicycle_in_formation(horizon=10):
@@ -242,15 +282,7 @@ def test_condensed_active_set_matches_clarabel_with_saturated_rotors():
         U_new, lower, atol=1e-9)
     assert at_limit[:, 3].any() and not at_limit[:, 3].all()
     assert np.all(U_new <= upper + 1e-9) and np.all(U_new >= lower - 1e-9)
-    P = qp.P_layout.csc().toarray()
-    P = P + np.triu(P, 1).T
-
-    def objective(z):
-        dz = z - qp.z_bar
-        return 0.5 * dz @ P @ dz + qp.q @ dz
-    assert objective(result.z) <= objective(clarabel.z) + 1e-9 * abs(
-        objective(clarabel.z))
-    np.testing.assert_allclose(result.z, clarabel.z, atol=5e-3)
+    _assert_at_least_as_good_as(qp, result, clarabel)
 
 
 def test_failed_solve_applies_the_shifted_previous_plan():

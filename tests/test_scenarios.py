@@ -119,6 +119,16 @@ def test_team_runs_in_one_diagram_and_the_seed_makes_noise_repeatable():
     assert a != c
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_noisy_link_does_not_push_the_unicycles_together(seed):
+    # The unicycles pass 0.3 m apart about 1 s in; a fused estimate started
+    # from the first noisy message (sigma = 1 m/s) brought them to 0.02 m.
+    run = build(get_scenario("team-noise")).simulate(1.3, seed=seed)
+    gap = np.linalg.norm(run.agents["ugv_1"].pose[:3]
+                         - run.agents["ugv_2"].pose[:3], axis=0)
+    assert gap.min() > 0.25
+
+
 def _agent(**changes):
     base = dict(name="ugv", kind="unicycle", role="tracker",
                 position=(0.0, 0.0, 0.0))

@@ -7,10 +7,25 @@ kernels take float64 C-contiguous arrays:
 
 * ``Ad (N, nx, nx)``, ``Bd (N, nx, nu)``: the discrete dynamics Jacobians;
 * the linearised dynamics dx_{k+1} = Ad_k dx_k + Bd_k du_k + d_k.
+
+`stage_arrays` turns a prediction model's (x, u, params) into the
+contiguous arrays its compiled functions take.
 """
 
 import numpy as np
 from numba import njit
+
+
+def stage_arrays(x, u, params):
+    """(x, u, leader velocity (M, 3), distance (M,)) as contiguous float
+    arrays, the parameters broadcast over the M stages."""
+    M = x.shape[0]
+    return (np.ascontiguousarray(x, dtype=float),
+            np.ascontiguousarray(u, dtype=float),
+            np.ascontiguousarray(np.broadcast_to(
+                params["leader_velocity"], (M, 3)), dtype=float),
+            np.ascontiguousarray(np.broadcast_to(
+                params["distance"][:, 0], (M,)), dtype=float))
 
 
 @njit(cache=True)
@@ -97,53 +112,6 @@ def condensed_hessian(gamma, Y, D):
 
 
 @njit(cache=True)
-def cost_to_go_sweep(Ad, Bd, Hxx, Hxu, Huu, HN):
-    """Backward sweep of the condensing: S_N = HN, S_k = Hxx_k +
-    Ad_k^T S_{k+1} Ad_k; returns Y_k = Ad_k^T S_{k+1} Bd_k + Hxu_k
-    (N, nx, nu) and D_k = Bd_k^T S_{k+1} Bd_k + Huu_k (N, nu, nu).
-    Explicit loops: BLAS calls cost more than these small products."""
-    N, nx, nu = Bd.shape
-    Y = np.empty((N, nx, nu))
-    D = np.empty((N, nu, nu))
-    S = HN.copy()
-    SA = np.empty((nx, nx))
-    SB = np.empty((nx, nu))
-    for k in range(N - 1, -1, -1):
-        for i in range(nx):
-            for j in range(nu):
-                total = 0.0
-                for n in range(nx):
-                    total += S[i, n] * Bd[k, n, j]
-                SB[i, j] = total
-        for i in range(nx):
-            for j in range(nu):
-                total = Hxu[k, i, j]
-                for n in range(nx):
-                    total += Ad[k, n, i] * SB[n, j]
-                Y[k, i, j] = total
-        for i in range(nu):
-            for j in range(nu):
-                total = Huu[k, i, j]
-                for n in range(nx):
-                    total += Bd[k, n, i] * SB[n, j]
-                D[k, i, j] = total
-        if k > 0:
-            for i in range(nx):
-                for j in range(nx):
-                    total = 0.0
-                    for n in range(nx):
-                        total += S[i, n] * Ad[k, n, j]
-                    SA[i, j] = total
-            for i in range(nx):
-                for j in range(nx):
-                    total = Hxx[k, i, j]
-                    for n in range(nx):
-                        total += Ad[k, n, i] * SA[n, j]
-                    S[i, j] = total
-    return Y, D
-
-
-@njit(cache=True)
 def _mm(A, B, transpose_a=False):
     """A B, or A^T B, in plain loops (numba's @ calls BLAS, whose call
     costs more than these small products)."""
@@ -172,6 +140,24 @@ def _mv(A, x, transpose_a=False):
             total += (A[k, i] if transpose_a else A[i, k]) * x[k]
         out[i] = total
     return out
+
+
+@njit(cache=True)
+def cost_to_go_sweep(Ad, Bd, Hxx, Hxu, Huu, HN):
+    """Backward sweep of the condensing: S_N = HN, S_k = Hxx_k +
+    Ad_k^T S_{k+1} Ad_k; returns Y_k = Ad_k^T S_{k+1} Bd_k + Hxu_k
+    (N, nx, nu) and D_k = Bd_k^T S_{k+1} Bd_k + Huu_k (N, nu, nu)."""
+    N, nx, nu = Bd.shape
+    Y = np.empty((N, nx, nu))
+    D = np.empty((N, nu, nu))
+    S = HN.copy()
+    for k in range(N - 1, -1, -1):
+        SB = _mm(S, Bd[k])
+        Y[k] = Hxu[k] + _mm(Ad[k], SB, True)
+        D[k] = Huu[k] + _mm(Bd[k], SB, True)
+        if k > 0:
+            S = Hxx[k] + _mm(Ad[k], _mm(S, Ad[k]), True)
+    return Y, D
 
 
 @njit(cache=True)

@@ -7,6 +7,7 @@ from numba import njit
 
 from systems.bearing import normalized_desired_bearing, rotation_z
 from systems.mpc.follower import FollowerMpc, diagonal_weights
+from systems.mpc.kernels import stage_arrays
 from systems.quadrotor import QuadrotorParams
 from systems.tracking import wrap_angle
 
@@ -34,6 +35,24 @@ TUNED_WEIGHTS = dict(THESIS_WEIGHTS, G=[7.0e4] * 3)
 
 
 @njit(cache=True)
+def _stage_terms(x, leader_velocity, d):
+    """Trigonometry of rpy, a = Rz(psi)^T (v_l - v) / d, the yaw rate and
+    g . a for one stage."""
+    sr, cr = np.sin(x[9]), np.cos(x[9])
+    sp, cp = np.sin(x[10]), np.cos(x[10])
+    sy, cy = np.sin(x[11]), np.cos(x[11])
+    dv0 = leader_velocity[0] - x[3]
+    dv1 = leader_velocity[1] - x[4]
+    dv2 = leader_velocity[2] - x[5]
+    a0 = (cy * dv0 + sy * dv1) / d
+    a1 = (-sy * dv0 + cy * dv1) / d
+    a2 = dv2 / d
+    yaw_rate = (sr * x[7] + cr * x[8]) / cp
+    ga = x[0] * a0 + x[1] * a1 + x[2] * a2
+    return sr, cr, sp, cp, sy, cy, a0, a1, a2, yaw_rate, ga
+
+
+@njit(cache=True)
 def _dynamics(x, u, leader_velocity, distance, constants):
     """The prediction model's right-hand side, per stage (compiled)."""
     mass, gravity, J0, J1, J2 = constants
@@ -41,19 +60,9 @@ def _dynamics(x, u, leader_velocity, distance, constants):
     for k in range(x.shape[0]):
         g0, g1, g2 = x[k, 0], x[k, 1], x[k, 2]
         wx, wy, wz = x[k, 6], x[k, 7], x[k, 8]
-        sr, cr = np.sin(x[k, 9]), np.cos(x[k, 9])
-        sp, cp = np.sin(x[k, 10]), np.cos(x[k, 10])
-        sy, cy = np.sin(x[k, 11]), np.cos(x[k, 11])
+        sr, cr, sp, cp, sy, cy, a0, a1, a2, yaw_rate, ga = _stage_terms(
+            x[k], leader_velocity[k], distance[k])
         tp = sp / cp
-        d = distance[k]
-        dv0 = leader_velocity[k, 0] - x[k, 3]
-        dv1 = leader_velocity[k, 1] - x[k, 4]
-        dv2 = leader_velocity[k, 2] - x[k, 5]
-        a0 = (cy * dv0 + sy * dv1) / d
-        a1 = (-sy * dv0 + cy * dv1) / d
-        a2 = dv2 / d
-        yaw_rate = (sr * wy + cr * wz) / cp
-        ga = g0 * a0 + g1 * a1 + g2 * a2
         out[k, 0] = a0 - g0 * ga + yaw_rate * g1
         out[k, 1] = a1 - g1 * ga - yaw_rate * g0
         out[k, 2] = a2 - g2 * ga
@@ -80,18 +89,11 @@ def _dynamics_jacobians(x, u, leader_velocity, distance, constants):
     for k in range(M):
         g = x[k, 0:3]
         wx, wy, wz = x[k, 6], x[k, 7], x[k, 8]
-        sr, cr = np.sin(x[k, 9]), np.cos(x[k, 9])
-        sp, cp = np.sin(x[k, 10]), np.cos(x[k, 10])
-        sy, cy = np.sin(x[k, 11]), np.cos(x[k, 11])
+        sr, cr, sp, cp, sy, cy, a0, a1, a2, yaw_rate, ga = _stage_terms(
+            x[k], leader_velocity[k], distance[k])
         tp = sp / cp
         d = distance[k]
-        dv0 = leader_velocity[k, 0] - x[k, 3]
-        dv1 = leader_velocity[k, 1] - x[k, 4]
-        dv2 = leader_velocity[k, 2] - x[k, 5]
-        a = np.array([(cy * dv0 + sy * dv1) / d,
-                      (-sy * dv0 + cy * dv1) / d, dv2 / d])
-        yaw_rate = (sr * wy + cr * wz) / cp
-        ga = g[0] * a[0] + g[1] * a[1] + g[2] * a[2]
+        a = np.array([a0, a1, a2])
         Sg = np.array([-g[1], g[0], 0.0])
         # g' = P Rz^T (v_l - v) / d - yaw_rate S g, P = I - g g^T.
         for i in range(3):
@@ -198,21 +200,11 @@ class QuadrotorFollowerModel:
         self.residual_u_pattern[12:, :] = np.eye(4, dtype=bool)
         self.terminal_x_pattern = np.eye(12, dtype=bool)
 
-    def _arguments(self, x, u, p):
-        M = x.shape[0]
-        return (np.ascontiguousarray(x, dtype=float),
-                np.ascontiguousarray(u, dtype=float),
-                np.ascontiguousarray(np.broadcast_to(
-                    p["leader_velocity"], (M, 3)), dtype=float),
-                np.ascontiguousarray(np.broadcast_to(
-                    p["distance"][:, 0], (M,)), dtype=float),
-                self._constants)
-
     def dynamics(self, x, u, p):
-        return _dynamics(*self._arguments(x, u, p))
+        return _dynamics(*stage_arrays(x, u, p), self._constants)
 
     def dynamics_jacobians(self, x, u, p):
-        return _dynamics_jacobians(*self._arguments(x, u, p))
+        return _dynamics_jacobians(*stage_arrays(x, u, p), self._constants)
 
     def stage_residuals(self, x, u, ref):
         """r = [g* - g, v_ref - v, w_l - w, rpy_l - rpy, act_l - u]."""

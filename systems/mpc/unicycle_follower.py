@@ -43,8 +43,9 @@ it every step like the dynamics.
 import numpy as np
 from numba import njit
 
-from systems.bearing import S_Z, normalized_desired_bearing, rotation_z
+from systems.bearing import normalized_desired_bearing, rotation_z
 from systems.mpc.follower import FollowerMpc, diagonal_weights
+from systems.mpc.kernels import stage_arrays
 from systems.mpc.leader_estimate import LeaderVelocityFusion
 from systems.tracking import wrap_angle
 from systems.unicycle import UnicycleParams
@@ -68,16 +69,6 @@ TUNED_WEIGHTS = {
     "N": [0.0] * 3,
     "KN": [2.0e5] * 3,
 }
-
-
-def _rz(angle):
-    """Stacked Rz for an array of angles: (M, 3, 3)."""
-    c, s = np.cos(angle), np.sin(angle)
-    R = np.zeros(angle.shape + (3, 3))
-    R[..., 0, 0], R[..., 0, 1] = c, -s
-    R[..., 1, 0], R[..., 1, 1] = s, c
-    R[..., 2, 2] = 1.0
-    return R
 
 
 @njit(cache=True)
@@ -134,6 +125,49 @@ def _dynamics_jacobians(x, u, leader_velocity, distance):
     return A, B
 
 
+@njit(cache=True)
+def _stage_residuals(x, u, velocity_reference, leader_heading, bearing,
+                     leader_rate, reverse_bearing, heading_reference, sign):
+    """(r, Jx, Ju) of the stage cost, per stage (compiled): [g* - g (3),
+    velocity mismatch (2), course rate - w, leader-frame bearing error (3),
+    heading error]."""
+    M = x.shape[0]
+    r = np.empty((M, 10))
+    Jx = np.zeros((M, 10, 4))
+    Ju = np.zeros((M, 10, 2))
+    for k in range(M):
+        g0, g1, g2, theta = x[k, 0], x[k, 1], x[k, 2], x[k, 3]
+        v, w = u[k, 0], u[k, 1]
+        c, s = np.cos(theta), np.sin(theta)
+        # s Rz(theta - chi) g: the edge's bearing in the leader's frame.
+        cp = np.cos(theta - leader_heading[k])
+        sp = np.sin(theta - leader_heading[k])
+        b0 = sign * (cp * g0 - sp * g1)
+        b1 = sign * (sp * g0 + cp * g1)
+        b2 = sign * g2
+        r[k, 0] = bearing[k, 0] - g0
+        r[k, 1] = bearing[k, 1] - g1
+        r[k, 2] = bearing[k, 2] - g2
+        r[k, 3] = velocity_reference[k, 0] - v * c
+        r[k, 4] = velocity_reference[k, 1] - v * s
+        r[k, 5] = leader_rate[k] - w
+        r[k, 6] = reverse_bearing[k, 0] - b0
+        r[k, 7] = reverse_bearing[k, 1] - b1
+        r[k, 8] = reverse_bearing[k, 2] - b2
+        error = heading_reference[k] - theta  # wrapped to (-pi, pi]
+        r[k, 9] = np.pi - np.mod(np.pi - error, 2.0 * np.pi)
+        Jx[k, 0, 0] = Jx[k, 1, 1] = Jx[k, 2, 2] = -1.0
+        Jx[k, 3, 3], Jx[k, 4, 3] = v * s, -v * c
+        Ju[k, 3, 0], Ju[k, 4, 0] = -c, -s
+        Ju[k, 5, 1] = -1.0
+        Jx[k, 6, 0], Jx[k, 6, 1] = -sign * cp, sign * sp
+        Jx[k, 7, 0], Jx[k, 7, 1] = -sign * sp, -sign * cp
+        Jx[k, 8, 2] = -sign
+        Jx[k, 6, 3], Jx[k, 7, 3] = b1, -b0  # -S_Z (s R g)
+        Jx[k, 9, 3] = -1.0
+    return r, Jx, Ju
+
+
 class UnicycleFollowerModel:
     """Prediction model: bearing rate of a unicycle follower + its heading.
 
@@ -172,66 +206,36 @@ class UnicycleFollowerModel:
         tx[3:6, :] = True
         self.terminal_x_pattern = tx
 
-    def _arguments(self, x, u, p):
-        M = x.shape[0]
-        return (np.ascontiguousarray(x, dtype=float),
-                np.ascontiguousarray(u, dtype=float),
-                np.ascontiguousarray(np.broadcast_to(
-                    p["leader_velocity"], (M, 3)), dtype=float),
-                np.ascontiguousarray(np.broadcast_to(
-                    p["distance"][:, 0], (M,)), dtype=float))
-
     def dynamics(self, x, u, p):
-        return _dynamics(*self._arguments(x, u, p))
+        return _dynamics(*stage_arrays(x, u, p))
 
     def dynamics_jacobians(self, x, u, p):
-        return _dynamics_jacobians(*self._arguments(x, u, p))
-
-    def _leader_bearing(self, g, theta, leader_heading):
-        """s Rz(theta - chi) g (the edge's bearing in the leader's frame)
-        and its Jacobians with respect to g and theta."""
-        R = self.leader_frame_sign * _rz(theta - leader_heading)
-        b = np.einsum("kij,kj->ki", R, g)
-        dtheta = np.einsum("ij,kjl,kl->ki", S_Z, R, g)
-        return b, R, dtheta
+        return _dynamics_jacobians(*stage_arrays(x, u, p))
 
     def stage_residuals(self, x, u, ref):
         M = x.shape[0]
-        g, theta = x[:, 0:3], x[:, 3]
-        v, w = u[:, 0], u[:, 1]
-        c, s = np.cos(theta), np.sin(theta)
-        vl = ref["velocity_reference"]
-        heading = np.broadcast_to(ref["leader_heading"][:, 0], (M,))
-        g12, dg12_dg, dg12_dtheta = self._leader_bearing(g, theta, heading)
-        r = np.concatenate([
-            ref["bearing"] - g,
-            np.stack([vl[:, 0] - v * c, vl[:, 1] - v * s], axis=1),
-            (ref["leader_rate"][:, 0] - w)[:, None],
-            ref["reverse_bearing"] - g12,
-            wrap_angle(ref["heading_reference"][:, 0] - theta)[:, None]],
-            axis=1)
-        Jx = np.zeros((M, 10, 4))
-        Ju = np.zeros((M, 10, 2))
-        Jx[:, 9, 3] = -1.0
-        Jx[:, 0:3, 0:3] = -np.eye(3)[None]
-        Jx[:, 3, 3], Jx[:, 4, 3] = v * s, -v * c
-        Ju[:, 3, 0], Ju[:, 4, 0] = -c, -s
-        Ju[:, 5, 1] = -1.0
-        Jx[:, 6:9, 0:3] = -dg12_dg
-        Jx[:, 6:9, 3] = -dg12_dtheta
-        return r, Jx, Ju
+
+        def stages(value, size):
+            return np.ascontiguousarray(np.broadcast_to(value, (M, size)),
+                                        dtype=float)
+        return _stage_residuals(
+            np.ascontiguousarray(x, dtype=float),
+            np.ascontiguousarray(u, dtype=float),
+            stages(ref["velocity_reference"], 3),
+            stages(ref["leader_heading"], 1)[:, 0],
+            stages(ref["bearing"], 3), stages(ref["leader_rate"], 1)[:, 0],
+            stages(ref["reverse_bearing"], 3),
+            stages(ref["heading_reference"], 1)[:, 0],
+            self.leader_frame_sign)
 
     def terminal_residuals(self, x, ref):
-        g, theta = x[None, 0:3], x[None, 3]
-        heading = ref["leader_heading_terminal"][0]
-        g12, dg12_dg, dg12_dtheta = self._leader_bearing(g, theta, heading)
-        r = np.concatenate([ref["bearing"][0] - x[0:3],
-                            ref["reverse_bearing"][0] - g12[0]])
-        J = np.zeros((6, 4))
-        J[0:3, 0:3] = -np.eye(3)
-        J[3:6, 0:3] = -dg12_dg[0]
-        J[3:6, 3] = -dg12_dtheta[0]
-        return r, J
+        """[g* - g, leader-frame bearing error]: those rows of the stage
+        residuals, with the leader's heading at the end of the horizon."""
+        r, Jx, _ = self.stage_residuals(
+            x[None], np.zeros((1, 2)),
+            dict(ref, leader_heading=ref["leader_heading_terminal"][None]))
+        rows = [0, 1, 2, 6, 7, 8]
+        return r[0, rows], Jx[0, rows]
 
 
 class UnicycleFollowerMpc(FollowerMpc):
@@ -387,9 +391,10 @@ class UnicycleFollowerMpc(FollowerMpc):
             seen = pose[0:3] + distance * (
                 rotation_z(pose[3]) @ self.get_input_port(1).Eval(context))
         if not initialised:
-            velocity = message[0:3].copy()
-            if seen is not None:
-                position = seen
+            if seen is None:
+                velocity = message[0:3].copy()
+            else:  # a noisy first message can be off by metres per second
+                position, velocity = seen, np.zeros(3)
         elif seen is not None:
             position, velocity = self.fusion.update(position, velocity, seen,
                                                     message[0:3])
