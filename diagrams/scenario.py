@@ -120,7 +120,7 @@ class MpcSpec:
     desired_bearing: tuple = (0.6, 0.6, 0.52)
     horizon: int = 80
     period: float = 0.001
-    solver: str = "auto"  # the condensed exact QP solver for every follower
+    solver: str = "auto"  # the exact Riccati active-set QP solver
     distance: str = "true"
     nominal_distance: float = 1.0
     # MPC steps between refreshes of the Jacobians (and of OSQP's

@@ -5,10 +5,7 @@ import pytest
 
 from systems.mpc.kernels import (
     adjoint_sweep,
-    condensed_hessian,
-    cost_to_go_sweep,
     forward_sweep,
-    input_sensitivities,
     riccati_factor,
     riccati_solve,
 )
@@ -50,8 +47,6 @@ def _dense_gamma(Ad, Bd):
 def test_sweeps_match_the_dense_sensitivities(lq):
     Ad, Bd = lq["Ad"], lq["Bd"]
     gamma = _dense_gamma(Ad, Bd)
-    np.testing.assert_allclose(input_sensitivities(Ad, Bd), gamma,
-                               atol=1e-12)
     du = lq["rng"].normal(size=(N, NU))
     free = forward_sweep(Ad, Bd, lq["gap"], lq["defects"], np.zeros((N, NU)))
     dx = forward_sweep(Ad, Bd, lq["gap"], lq["defects"], du)
@@ -84,30 +79,43 @@ def _dense_problem(lq):
     return H, f
 
 
-def test_condensed_hessian_is_gamma_t_q_gamma(lq):
-    Ad, Bd = lq["Ad"], lq["Bd"]
-    H, _ = _dense_problem(lq)
-    Y, D = cost_to_go_sweep(Ad, Bd, lq["Hxx"], lq["Hxu"], lq["Huu"],
-                            lq["HN"])
-    np.testing.assert_allclose(
-        condensed_hessian(input_sensitivities(Ad, Bd), Y, D), H,
-        rtol=1e-10, atol=1e-10)
+def _riccati(lq, free, fixed):
+    factor = riccati_factor(lq["Ad"], lq["Bd"], lq["Hxx"], lq["Hxu"],
+                            lq["Huu"], lq["HN"], free)
+    return riccati_solve(lq["Ad"], lq["Bd"], lq["Hxu"], lq["Huu"], factor,
+                         free, fixed, lq["gx"], lq["gu"], lq["gap"],
+                         lq["defects"])
 
 
 def test_riccati_solves_the_unconstrained_problem(lq):
     H, f = _dense_problem(lq)
-    expected = np.linalg.solve(H, -f)
-    factor = riccati_factor(lq["Ad"], lq["Bd"], lq["Hxx"], lq["Hxu"],
-                            lq["Huu"], lq["HN"])
-    dx, du = riccati_solve(lq["Ad"], lq["Bd"], *factor, lq["gx"], lq["gu"],
-                           lq["gap"], lq["defects"])
-    np.testing.assert_allclose(du.ravel(), expected, rtol=1e-9, atol=1e-10)
+    free = np.ones((N, NU), dtype=bool)
+    dx, du = _riccati(lq, free, np.zeros((N, NU)))
+    np.testing.assert_allclose(du.ravel(), np.linalg.solve(H, -f),
+                               rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(
         dx, forward_sweep(lq["Ad"], lq["Bd"], lq["gap"], lq["defects"], du),
         atol=1e-12)
 
 
+def test_riccati_with_held_inputs_solves_the_reduced_problem(lq):
+    H, f = _dense_problem(lq)
+    free = np.ones((N, NU), dtype=bool)
+    free[0, 1] = free[2, :] = free[5, 0] = False
+    fixed = np.where(free, 0.0, lq["rng"].normal(size=(N, NU)))
+    dx, du = _riccati(lq, free, fixed)
+    F, X = free.ravel(), ~free.ravel()
+    expected = fixed.ravel().copy()
+    expected[F] = np.linalg.solve(H[np.ix_(F, F)],
+                                  -(f[F] + H[np.ix_(F, X)] @ expected[X]))
+    np.testing.assert_allclose(du.ravel(), expected, rtol=1e-9, atol=1e-10)
+    # The multipliers of the held inputs are minus the gradient there.
+    gradient = H @ du.ravel() + f
+    np.testing.assert_allclose(gradient[F], 0.0, atol=1e-9)
+
+
 def test_riccati_reports_a_singular_input_hessian(lq):
     with pytest.raises(np.linalg.LinAlgError):
         riccati_factor(lq["Ad"], np.zeros_like(lq["Bd"]), lq["Hxx"],
-                       lq["Hxu"] * 0, lq["Huu"] * 0, lq["HN"])
+                       lq["Hxu"] * 0, lq["Huu"] * 0, lq["HN"],
+                       np.ones((N, NU), dtype=bool))

@@ -84,7 +84,7 @@ def test_quadrotor_bearing_rate_is_the_spec_formula():
     lambda: QuadrotorFollowerMpc(horizon=5),
     lambda: UnicycleFollowerMpc(horizon=5),
     lambda: UnicycleFollowerMpc(horizon=5,
-                                reverse_desired_bearing=(-0.6, -0.6, -0.5))])
+                                reverse_desired_bearing=(-0.6, -0.6, -0.52915))])
 def test_residual_jacobians_match_finite_differences(make_mpc):
     mpc = make_mpc()
     model = mpc.model
@@ -160,10 +160,10 @@ def test_fast_qp_path_matches_drake_mathematical_program(make):
     np.testing.assert_allclose(fast.z, clarabel.z, atol=1e-3)
     assert objective(fast.z) == pytest.approx(objective(clarabel.z),
                                               rel=1e-8)
-    from systems.mpc.condensed import CondensedBackend
-    condensed = CondensedBackend(qp).solve(z0, None)
-    assert condensed.success
-    np.testing.assert_allclose(condensed.z, clarabel.z, atol=1e-5)
+    from systems.mpc.riccati import RiccatiBackend
+    riccati = RiccatiBackend(qp).solve(z0, None)
+    assert riccati.success
+    np.testing.assert_allclose(riccati.z, clarabel.z, atol=1e-5)
     # Drake's OsqpSolver stops at a looser tolerance.
     assert objective(drake_osqp.z) == pytest.approx(objective(clarabel.z),
                                                     rel=1e-5)
@@ -208,8 +208,8 @@ def _assert_at_least_as_good_as(qp, result, clarabel):
     np.testing.assert_allclose(result.z, clarabel.z, atol=5e-3)
 
 
-def test_condensed_active_set_matches_clarabel_with_saturated_wheels():
-    from systems.mpc.condensed import CondensedBackend
+def test_riccati_active_set_matches_clarabel_with_saturated_wheels():
+    from systems.mpc.riccati import RiccatiBackend
     mpc = UnicycleFollowerMpc(horizon=30)
     # Leader far ahead and to the left: the wheels saturate.
     g = np.array([0.9, 0.4, 0.1])
@@ -219,7 +219,7 @@ def test_condensed_active_set_matches_clarabel_with_saturated_wheels():
     qp = mpc.qp
     X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
     qp.linearize(x0, X, U, params, reference)
-    result = CondensedBackend(qp).solve(qp.z_bar, None)
+    result = RiccatiBackend(qp).solve(qp.z_bar, None)
     clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
     assert result.success and clarabel.success
     _, U_new = qp.split(result.z)
@@ -239,26 +239,22 @@ def _unicycle_in_formation(horizon=10):
 
 @pytest.mark.parametrize("make", [_fixed_quadrotor_problem,
                                   _unicycle_in_formation])
-def test_riccati_path_equals_the_active_set_path_when_no_limit_binds(make):
-    from systems.mpc.condensed import CondensedBackend
+def test_in_formation_one_riccati_solve_is_the_qp_solution(make):
+    from systems.mpc.riccati import RiccatiBackend
     mpc, x0, params, reference = make(horizon=20)
     qp = mpc.qp
     X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
     qp.linearize(x0, X, U, params, reference)
-    backend = CondensedBackend(qp)
-    riccati = backend.solve(qp.z_bar, None)
-    assert backend.path == {"riccati": 1, "active_set": 0}
-    # The same QP through the condensed active-set method.
-    qp.matrices_changed = False
-    backend._riccati = None
-    dense = backend.solve(qp.z_bar, None)
-    assert backend.path == {"riccati": 1, "active_set": 1}
-    assert riccati.success and dense.success
-    np.testing.assert_allclose(riccati.z, dense.z, rtol=1e-8, atol=1e-9)
+    backend = RiccatiBackend(qp)
+    result = backend.solve(qp.z_bar, None)
+    assert result.success and result.iterations == 1
+    assert backend.path == {"free": 1, "active": 0}
+    clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
+    np.testing.assert_allclose(result.z, clarabel.z, atol=1e-5)
 
 
-def test_condensed_active_set_matches_clarabel_with_saturated_rotors():
-    from systems.mpc.condensed import CondensedBackend
+def test_riccati_active_set_matches_clarabel_with_saturated_rotors():
+    from systems.mpc.riccati import RiccatiBackend
     mpc = QuadrotorFollowerMpc(horizon=30)
     state = np.zeros(12)
     g = np.array([0.8, 0.3, 0.2])
@@ -270,9 +266,9 @@ def test_condensed_active_set_matches_clarabel_with_saturated_rotors():
     qp = mpc.qp
     X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
     qp.linearize(x0, X, U, params, reference)
-    backend = CondensedBackend(qp)
+    backend = RiccatiBackend(qp)
     result = backend.solve(qp.z_bar, None)
-    assert backend.path["active_set"] == 1
+    assert backend.path["active"] == 1 and result.iterations >= 2
     clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
     assert result.success and clarabel.success
     _, U_new = qp.split(result.z)

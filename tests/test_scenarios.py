@@ -247,9 +247,6 @@ def test_ugv_bearing_error_stays_below_0_05_after_20_s():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "not met yet: with sigma = 1 m/s per sample on the leader velocity the "
-    "unicycles end at 0.115 and 0.327 (seed 1); see the README"))
 def test_team_noise_keeps_every_follower_near_its_bearing():
     _, summary = _run("team-noise", seed=1)
     for edge in summary["edges"]:

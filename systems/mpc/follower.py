@@ -74,7 +74,7 @@ class FollowerMpc(LeafSystem):
     are a solver cache outside the context.
     """
 
-    DEFAULT_SOLVER = "condensed"
+    DEFAULT_SOLVER = "riccati"
 
     def __init__(self, model, horizon, period, stage_weights,
                  terminal_weights, solver="osqp", stage_scale=1.0,
@@ -103,6 +103,7 @@ class FollowerMpc(LeafSystem):
         # Set to a list to keep every step's (x0, params, reference, plan),
         # e.g. to replay the same problems in a benchmark.
         self.record = None
+        self._warmed_up = False
         self.reset_statistics()
 
     def set_bearing_velocity_gain(self, gain):
@@ -134,6 +135,15 @@ class FollowerMpc(LeafSystem):
         """Clears the plan and the statistics and sets the command to the
         initial guess of the first solve (call before a run, once the
         agents' initial states are in the context)."""
+        x0, params, reference = self.read_problem(context)
+        if not self._warmed_up:
+            # One throw-away step loads the compiled kernels (and LAPACK),
+            # so that the first step of the run is timed like the others.
+            self.qp.reset()
+            self.backend = make_backend(self.qp, self.solver_name)
+            record, self.record = self.record, None
+            self.step(x0, params, reference, np.zeros(self.qp.n + 1))
+            self.record, self._warmed_up = record, True
         self.reset_statistics()
         self._y = None
         # A fresh solver: OSQP's step size and the active set adapt during a
@@ -142,7 +152,6 @@ class FollowerMpc(LeafSystem):
         self.backend = make_backend(self.qp, self.solver_name)
         context.SetDiscreteState(self._plan_index,
                                  np.zeros(self.qp.n + 1))
-        _, _, reference = self.read_problem(context)
         context.SetDiscreteState(
             self._command_index,
             np.clip(self.initial_input(reference), *self._box()))

@@ -1,4 +1,4 @@
-"""Compiled (numba) sweeps over the horizon for the condensed QP.
+"""Compiled (numba) sweeps over the horizon for the follower MPCs' QP.
 
 Every MPC step needs a few recursions along the N stages of the plan; in
 numpy each stage costs a Python iteration (about 1 us per small matrix
@@ -17,15 +17,19 @@ from numba import njit
 
 
 def stage_arrays(x, u, params):
-    """(x, u, leader velocity (M, 3), distance (M,)) as contiguous float
-    arrays, the parameters broadcast over the M stages."""
-    M = x.shape[0]
+    """(x, u, leader velocity (K, 3), distance (K,)) as contiguous float
+    arrays; K is M (per stage) or 1 (held over the horizon, see `stage`)."""
     return (np.ascontiguousarray(x, dtype=float),
             np.ascontiguousarray(u, dtype=float),
-            np.ascontiguousarray(np.broadcast_to(
-                params["leader_velocity"], (M, 3)), dtype=float),
-            np.ascontiguousarray(np.broadcast_to(
-                params["distance"][:, 0], (M,)), dtype=float))
+            np.ascontiguousarray(params["leader_velocity"], dtype=float),
+            np.ascontiguousarray(params["distance"][:, 0], dtype=float))
+
+
+@njit(cache=True)
+def stage(values, k):
+    """Entry k of per-stage values, or their one entry held over the
+    horizon (parameters and references come either way)."""
+    return values[k] if values.shape[0] > 1 else values[0]
 
 
 @njit(cache=True)
@@ -72,142 +76,169 @@ def adjoint_sweep(Ad, Bd, lin_x, lin_u):
 
 
 @njit(cache=True)
-def input_sensitivities(Ad, Bd):
-    """Gamma (N+1, nx, N nu): d dx_k / d du, zero for inputs j >= k."""
-    N, nx, nu = Bd.shape
-    gamma = np.zeros((N + 1, nx, N * nu))
-    for k in range(N):
-        columns = k * nu
-        for i in range(nx):
-            row = gamma[k + 1, i]
-            for j in range(nx):
-                a = Ad[k, i, j]
-                if a != 0.0:
-                    source = gamma[k, j]
-                    for c in range(columns):  # contiguous: vectorised
-                        row[c] += a * source[c]
-            for j in range(nu):
-                row[columns + j] = Bd[k, i, j]
-    return gamma
-
-
-@njit(cache=True)
-def condensed_hessian(gamma, Y, D):
-    """Hc (N nu, N nu) from Hc_jk = Gamma_kj^T Y_k (j < k), its transpose
-    (j > k) and Hc_kk = D_k."""
-    N, nx, nu = Y.shape
-    H = np.empty((N * nu, N * nu))
-    for k in range(N):
-        for a in range(nu):
-            for b in range(nu):
-                H[k * nu + a, k * nu + b] = D[k, a, b]
-        for c in range(k * nu):  # rows of the blocks j < k
-            for b in range(nu):
-                total = 0.0
-                for i in range(nx):
-                    total += gamma[k, i, c] * Y[k, i, b]
-                H[c, k * nu + b] = total
-                H[k * nu + b, c] = total
-    return H
-
-
-@njit(cache=True)
-def _mm(A, B, transpose_a=False):
-    """A B, or A^T B, in plain loops (numba's @ calls BLAS, whose call
-    costs more than these small products)."""
-    n = A.shape[1] if transpose_a else A.shape[0]
-    inner = A.shape[0] if transpose_a else A.shape[1]
-    m = B.shape[1]
-    out = np.zeros((n, m))
-    for i in range(n):
-        for k in range(inner):
-            a = A[k, i] if transpose_a else A[i, k]
-            if a != 0.0:
-                for j in range(m):
-                    out[i, j] += a * B[k, j]
-    return out
-
-
-@njit(cache=True)
-def _mv(A, x, transpose_a=False):
-    """A x, or A^T x, in plain loops."""
-    n = A.shape[1] if transpose_a else A.shape[0]
-    inner = A.shape[0] if transpose_a else A.shape[1]
-    out = np.zeros(n)
-    for i in range(n):
-        total = 0.0
-        for k in range(inner):
-            total += (A[k, i] if transpose_a else A[i, k]) * x[k]
-        out[i] = total
-    return out
-
-
-@njit(cache=True)
-def cost_to_go_sweep(Ad, Bd, Hxx, Hxu, Huu, HN):
-    """Backward sweep of the condensing: S_N = HN, S_k = Hxx_k +
-    Ad_k^T S_{k+1} Ad_k; returns Y_k = Ad_k^T S_{k+1} Bd_k + Hxu_k
-    (N, nx, nu) and D_k = Bd_k^T S_{k+1} Bd_k + Huu_k (N, nu, nu)."""
-    N, nx, nu = Bd.shape
-    Y = np.empty((N, nx, nu))
-    D = np.empty((N, nu, nu))
-    S = HN.copy()
-    for k in range(N - 1, -1, -1):
-        SB = _mm(S, Bd[k])
-        Y[k] = Hxu[k] + _mm(Ad[k], SB, True)
-        D[k] = Huu[k] + _mm(Bd[k], SB, True)
-        if k > 0:
-            S = Hxx[k] + _mm(Ad[k], _mm(S, Ad[k]), True)
-    return Y, D
-
-
-@njit(cache=True)
-def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN):
-    """Riccati recursion of the unconstrained linear-quadratic problem
+def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
+    """Riccati recursion of the linear-quadratic problem
     min sum_k 1/2 [dx; du]^T H_k [dx; du] + ... s.t. the linearised
-    dynamics: P_N = HN and, backwards,
+    dynamics, with the inputs where ``free`` (N, nu) is False held fixed:
+    P_N = HN and, backwards, over the free inputs F of stage k,
 
-        Quu = Huu_k + B^T P B,  Qux = Hxu_k^T + B^T P A,
+        Quu = Huu_FF + B_F^T P B_F,  Qux = Hxu_F^T + B_F^T P A,
         P_k = Hxx_k + A^T P A - Qux^T Quu^-1 Qux.
 
-    Returns P (N+1, nx, nx), Quu^-1 (N, nu, nu), Qux (N, nu, nx) and the
-    feedback K = -Quu^-1 Qux (N, nu, nx). O(N) where the condensed Hessian
-    is O(N^2) to form and O(N^3) to factorise."""
+    A fixed input's row of Qux and K is zero and its block of Quu the
+    identity. Returns P (N+1, nx, nx), Quu^-1 (N, nu, nu), Qux (N, nu, nx)
+    and K = -Quu^-1 Qux (N, nu, nx). Raises LinAlgError if a Quu is
+    singular. Plain loops: BLAS calls cost more than these small products."""
     N, nx, nu = Bd.shape
     P = np.empty((N + 1, nx, nx))
     Quu_inv = np.empty((N, nu, nu))
-    Qux = np.empty((N, nu, nx))
-    K = np.empty((N, nu, nx))
+    Qux = np.zeros((N, nu, nx))
+    K = np.zeros((N, nu, nx))
+    SA = np.empty((nx, nx))
+    SB = np.empty((nx, nu))
+    Quu = np.empty((nu, nu))
     P[N] = HN
     for k in range(N - 1, -1, -1):
-        A, B, S = Ad[k], Bd[k], P[k + 1]
-        SA = _mm(S, A)
-        SB = _mm(S, B)
-        Quu = Huu[k] + _mm(B, SB, True)
-        Qux[k] = Hxu[k].T + _mm(B, SA, True)
+        S, A, B = P[k + 1], Ad[k], Bd[k]
+        for i in range(nx):
+            for j in range(nx):
+                total = 0.0
+                for n in range(nx):
+                    total += S[i, n] * A[n, j]
+                SA[i, j] = total
+            for j in range(nu):
+                total = 0.0
+                for n in range(nx):
+                    total += S[i, n] * B[n, j]
+                SB[i, j] = total
+        for i in range(nu):
+            for j in range(nu):
+                if free[k, i] and free[k, j]:
+                    total = Huu[k, i, j]
+                    for n in range(nx):
+                        total += B[n, i] * SB[n, j]
+                    Quu[i, j] = total
+                else:
+                    Quu[i, j] = 1.0 if i == j else 0.0
+            if free[k, i]:
+                for j in range(nx):
+                    total = Hxu[k, j, i]
+                    for n in range(nx):
+                        total += B[n, i] * SA[n, j]
+                    Qux[k, i, j] = total
         Quu_inv[k] = np.linalg.inv(Quu)
-        K[k] = -_mm(Quu_inv[k], Qux[k])
-        Pk = Hxx[k] + _mm(A, SA, True) + _mm(Qux[k], K[k], True)
-        P[k] = 0.5 * (Pk + Pk.T)
+        for i in range(nu):
+            for j in range(nx):
+                total = 0.0
+                for n in range(nu):
+                    total -= Quu_inv[k, i, n] * Qux[k, n, j]
+                K[k, i, j] = total
+        for i in range(nx):
+            for j in range(i, nx):
+                total = Hxx[k, i, j]
+                for n in range(nx):
+                    total += A[n, i] * SA[n, j]
+                for n in range(nu):
+                    total += Qux[k, n, i] * K[k, n, j]
+                P[k, i, j] = total
+                P[k, j, i] = total
     return P, Quu_inv, Qux, K
 
 
 @njit(cache=True)
-def riccati_solve(Ad, Bd, P, Quu_inv, Qux, K, gx, gu, gap, defects):
-    """The unconstrained minimiser for gradients gx (N+1, nx), gu (N, nu),
-    dx_0 = gap and the defects: one backward sweep for the affine terms,
-    one forward sweep. Returns (dx (N+1, nx), du (N, nu))."""
+def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
+                  defects):
+    """The minimiser for gradients gx (N+1, nx), gu (N, nu), dx_0 = gap and
+    the defects, with the inputs where ``free`` is False at ``fixed`` (the
+    factor must be that of the same ``free``): the fixed inputs enter as
+    known defects B_X u_X and gradients Hxu_X u_X, Huu_FX u_X; then one
+    backward sweep for the affine terms and one forward sweep. Returns
+    (dx (N+1, nx), du (N, nu))."""
+    P, Quu_inv, Qux, K = factor
     N, nx, nu = Bd.shape
-    feedforward = np.empty((N, nu))
+    feedforward = np.zeros((N, nu))
     p = gx[N].copy()
+    v = np.empty(nx)
+    shifted = np.empty(nx)
+    qu = np.empty(nu)
     for k in range(N - 1, -1, -1):
-        v = _mv(P[k + 1], defects[k]) + p
-        qu = gu[k] + _mv(Bd[k], v, True)
-        feedforward[k] = -_mv(Quu_inv[k], qu)
-        p = gx[k] + _mv(Ad[k], v, True) + _mv(Qux[k], feedforward[k], True)
+        A, B = Ad[k], Bd[k]
+        for j in range(nx):  # the defect with the held inputs: d + B_X u_X
+            total = defects[k, j]
+            for n in range(nu):
+                if not free[k, n]:
+                    total += B[j, n] * fixed[k, n]
+            shifted[j] = total
+        for i in range(nx):  # v = P (d + B_X u_X) + p
+            total = p[i]
+            for j in range(nx):
+                total += P[k + 1, i, j] * shifted[j]
+            v[i] = total
+        for i in range(nu):
+            if free[k, i]:
+                total = gu[k, i]
+                for n in range(nu):
+                    if not free[k, n]:
+                        total += Huu[k, i, n] * fixed[k, n]
+                for j in range(nx):
+                    total += B[j, i] * v[j]
+                qu[i] = total
+            else:
+                qu[i] = 0.0
+        for i in range(nu):
+            total = 0.0
+            for n in range(nu):
+                total -= Quu_inv[k, i, n] * qu[n]
+            feedforward[k, i] = total
+        for i in range(nx):  # p = gx + Hxu_X u_X + A^T v + Qux^T kff
+            total = gx[k, i]
+            for n in range(nu):
+                if not free[k, n]:
+                    total += Hxu[k, i, n] * fixed[k, n]
+                total += Qux[k, n, i] * feedforward[k, n]
+            for j in range(nx):
+                total += A[j, i] * v[j]
+            p[i] = total
     dx = np.empty((N + 1, nx))
     du = np.empty((N, nu))
     dx[0] = gap
     for k in range(N):
-        du[k] = _mv(K[k], dx[k]) + feedforward[k]
-        dx[k + 1] = _mv(Ad[k], dx[k]) + _mv(Bd[k], du[k]) + defects[k]
+        for i in range(nu):
+            if free[k, i]:
+                total = feedforward[k, i]
+                for j in range(nx):
+                    total += K[k, i, j] * dx[k, j]
+                du[k, i] = total
+            else:
+                du[k, i] = fixed[k, i]
+        for i in range(nx):
+            total = defects[k, i]
+            for j in range(nx):
+                total += Ad[k, i, j] * dx[k, j]
+            for j in range(nu):
+                total += Bd[k, i, j] * du[k, j]
+            dx[k + 1, i] = total
     return dx, du
+
+
+_LOADED = False
+
+
+def load():
+    """Calls every kernel once on a tiny problem: compiling (or loading
+    from numba's cache) takes milliseconds per kernel at its first call,
+    which would otherwise land in some MPC step of a run."""
+    global _LOADED
+    if _LOADED:
+        return
+    Ad, Bd = np.eye(2)[None].copy(), np.ones((1, 2, 1))
+    Hxx, Hxu, Huu = np.eye(2)[None].copy(), np.zeros((1, 2, 1)), \
+        np.ones((1, 1, 1))
+    gap, defects, du = np.zeros(2), np.zeros((1, 2)), np.zeros((1, 1))
+    free = np.ones((1, 1), dtype=np.bool_)
+    forward_sweep(Ad, Bd, gap, defects, du)
+    adjoint_sweep(Ad, Bd, np.zeros((2, 2)), du)
+    factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, np.eye(2), free)
+    riccati_solve(Ad, Bd, Hxu, Huu, factor, free, du, np.zeros((2, 2)), du,
+                  gap, defects)
+    _LOADED = True

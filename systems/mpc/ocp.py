@@ -284,7 +284,7 @@ class MultipleShootingQp:
         WJN = self.WN[:, None] * JN
         self._jacobians = (Ad, Bd, J, WJ, JN, WJN)
         # The sparse values are written when a sparse backend reads them
-        # (the condensed backend never does).
+        # (the Riccati backend never does).
         self._layouts_stale = True
 
     def _write_layouts(self):

@@ -7,7 +7,7 @@ from numba import njit
 
 from systems.bearing import normalized_desired_bearing, rotation_z
 from systems.mpc.follower import FollowerMpc, diagonal_weights
-from systems.mpc.kernels import stage_arrays
+from systems.mpc.kernels import stage, stage_arrays
 from systems.quadrotor import QuadrotorParams
 from systems.tracking import wrap_angle
 
@@ -61,7 +61,7 @@ def _dynamics(x, u, leader_velocity, distance, constants):
         g0, g1, g2 = x[k, 0], x[k, 1], x[k, 2]
         wx, wy, wz = x[k, 6], x[k, 7], x[k, 8]
         sr, cr, sp, cp, sy, cy, a0, a1, a2, yaw_rate, ga = _stage_terms(
-            x[k], leader_velocity[k], distance[k])
+            x[k], stage(leader_velocity, k), stage(distance, k))
         tp = sp / cp
         out[k, 0] = a0 - g0 * ga + yaw_rate * g1
         out[k, 1] = a1 - g1 * ga - yaw_rate * g0
@@ -90,9 +90,9 @@ def _dynamics_jacobians(x, u, leader_velocity, distance, constants):
         g = x[k, 0:3]
         wx, wy, wz = x[k, 6], x[k, 7], x[k, 8]
         sr, cr, sp, cp, sy, cy, a0, a1, a2, yaw_rate, ga = _stage_terms(
-            x[k], leader_velocity[k], distance[k])
+            x[k], stage(leader_velocity, k), stage(distance, k))
         tp = sp / cp
-        d = distance[k]
+        d = stage(distance, k)
         a = np.array([a0, a1, a2])
         Sg = np.array([-g[1], g[0], 0.0])
         # g' = P Rz^T (v_l - v) / d - yaw_rate S g, P = I - g g^T.

@@ -1,12 +1,11 @@
 """Backends that solve a `MultipleShootingQp`.
 
-* ``osqp`` (default): one persistent OSQP workspace per MPC; every step
-  rewrites q, bounds and the values of P and A (fixed sparsity) and warm
-  starts primal and dual from the shifted previous solution. This is the
-  fast path.
-* ``condensed``: the states eliminated, a dense box QP in the inputs
-  solved exactly by a primal-dual active-set method (`condensed.py`); for
-  small models, where OSQP converges slowly (the unicycle follower).
+* ``riccati`` (the default of every follower): exact, a primal-dual
+  active-set method whose iterations are Riccati solves (`riccati.py`),
+  with the prediction model and the horizon sweeps compiled.
+* ``osqp``: one persistent OSQP workspace per MPC; every step rewrites q,
+  bounds and the values of P and A (fixed sparsity) and warm starts primal
+  and dual from the shifted previous solution.
 * ``auto``: the follower's own choice (its ``DEFAULT_SOLVER``).
 * ``drake-osqp``, ``clarabel``: the same QP as one Drake
   `MathematicalProgram`, built once and updated in place
@@ -37,7 +36,7 @@ from pydrake.solvers import (
 
 from systems.mpc.ocp import rk4_step
 
-QP_SOLVERS = ("osqp", "condensed", "drake-osqp", "clarabel")
+QP_SOLVERS = ("riccati", "osqp", "drake-osqp", "clarabel")
 NLP_SOLVERS = ("ipopt", "snopt")
 SOLVERS = ("auto",) + QP_SOLVERS + NLP_SOLVERS
 
@@ -217,9 +216,9 @@ class NlpBackend:
 def make_backend(qp, solver):
     if solver == "osqp":
         return OsqpBackend(qp)
-    if solver == "condensed":
-        from systems.mpc.condensed import CondensedBackend
-        return CondensedBackend(qp)
+    if solver == "riccati":
+        from systems.mpc.riccati import RiccatiBackend
+        return RiccatiBackend(qp)
     if solver in ("drake-osqp", "clarabel"):
         return DrakeQpBackend(qp, solver)
     if solver in NLP_SOLVERS:

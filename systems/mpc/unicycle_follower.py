@@ -45,7 +45,7 @@ from numba import njit
 
 from systems.bearing import normalized_desired_bearing, rotation_z
 from systems.mpc.follower import FollowerMpc, diagonal_weights
-from systems.mpc.kernels import stage_arrays
+from systems.mpc.kernels import stage, stage_arrays
 from systems.mpc.leader_estimate import LeaderVelocityFusion
 from systems.tracking import wrap_angle
 from systems.unicycle import UnicycleParams
@@ -78,8 +78,8 @@ def _dynamics(x, u, leader_velocity, distance):
     for k in range(x.shape[0]):
         g0, g1, g2 = x[k, 0], x[k, 1], x[k, 2]
         c, s = np.cos(x[k, 3]), np.sin(x[k, 3])
-        v, w, d = u[k, 0], u[k, 1], distance[k]
-        vl = leader_velocity[k]
+        v, w, d = u[k, 0], u[k, 1], stage(distance, k)
+        vl = stage(leader_velocity, k)
         # a = (Rz(theta)^T v_l - v e_x) / d
         a0 = (c * vl[0] + s * vl[1] - v) / d
         a1 = (-s * vl[0] + c * vl[1]) / d
@@ -101,8 +101,8 @@ def _dynamics_jacobians(x, u, leader_velocity, distance):
     for k in range(M):
         g = x[k, 0:3]
         c, s = np.cos(x[k, 3]), np.sin(x[k, 3])
-        v, w, d = u[k, 0], u[k, 1], distance[k]
-        vl = leader_velocity[k]
+        v, w, d = u[k, 0], u[k, 1], stage(distance, k)
+        vl = stage(leader_velocity, k)
         b0 = c * vl[0] + s * vl[1]
         b1 = -s * vl[0] + c * vl[1]
         a = np.array([(b0 - v) / d, b1 / d, vl[2] / d])
@@ -139,22 +139,24 @@ def _stage_residuals(x, u, velocity_reference, leader_heading, bearing,
         g0, g1, g2, theta = x[k, 0], x[k, 1], x[k, 2], x[k, 3]
         v, w = u[k, 0], u[k, 1]
         c, s = np.cos(theta), np.sin(theta)
+        g_star, v_ref = stage(bearing, k), stage(velocity_reference, k)
+        g12_star = stage(reverse_bearing, k)
         # s Rz(theta - chi) g: the edge's bearing in the leader's frame.
-        cp = np.cos(theta - leader_heading[k])
-        sp = np.sin(theta - leader_heading[k])
+        cp = np.cos(theta - stage(leader_heading, k))
+        sp = np.sin(theta - stage(leader_heading, k))
         b0 = sign * (cp * g0 - sp * g1)
         b1 = sign * (sp * g0 + cp * g1)
         b2 = sign * g2
-        r[k, 0] = bearing[k, 0] - g0
-        r[k, 1] = bearing[k, 1] - g1
-        r[k, 2] = bearing[k, 2] - g2
-        r[k, 3] = velocity_reference[k, 0] - v * c
-        r[k, 4] = velocity_reference[k, 1] - v * s
-        r[k, 5] = leader_rate[k] - w
-        r[k, 6] = reverse_bearing[k, 0] - b0
-        r[k, 7] = reverse_bearing[k, 1] - b1
-        r[k, 8] = reverse_bearing[k, 2] - b2
-        error = heading_reference[k] - theta  # wrapped to (-pi, pi]
+        r[k, 0] = g_star[0] - g0
+        r[k, 1] = g_star[1] - g1
+        r[k, 2] = g_star[2] - g2
+        r[k, 3] = v_ref[0] - v * c
+        r[k, 4] = v_ref[1] - v * s
+        r[k, 5] = stage(leader_rate, k) - w
+        r[k, 6] = g12_star[0] - b0
+        r[k, 7] = g12_star[1] - b1
+        r[k, 8] = g12_star[2] - b2
+        error = stage(heading_reference, k) - theta  # wrapped to (-pi, pi]
         r[k, 9] = np.pi - np.mod(np.pi - error, 2.0 * np.pi)
         Jx[k, 0, 0] = Jx[k, 1, 1] = Jx[k, 2, 2] = -1.0
         Jx[k, 3, 3], Jx[k, 4, 3] = v * s, -v * c
@@ -213,19 +215,14 @@ class UnicycleFollowerModel:
         return _dynamics_jacobians(*stage_arrays(x, u, p))
 
     def stage_residuals(self, x, u, ref):
-        M = x.shape[0]
-
-        def stages(value, size):
-            return np.ascontiguousarray(np.broadcast_to(value, (M, size)),
-                                        dtype=float)
+        def values(key):
+            return np.ascontiguousarray(ref[key], dtype=float)
         return _stage_residuals(
             np.ascontiguousarray(x, dtype=float),
             np.ascontiguousarray(u, dtype=float),
-            stages(ref["velocity_reference"], 3),
-            stages(ref["leader_heading"], 1)[:, 0],
-            stages(ref["bearing"], 3), stages(ref["leader_rate"], 1)[:, 0],
-            stages(ref["reverse_bearing"], 3),
-            stages(ref["heading_reference"], 1)[:, 0],
+            values("velocity_reference"), values("leader_heading")[:, 0],
+            values("bearing"), values("leader_rate")[:, 0],
+            values("reverse_bearing"), values("heading_reference")[:, 0],
             self.leader_frame_sign)
 
     def terminal_residuals(self, x, ref):
