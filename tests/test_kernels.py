@@ -5,7 +5,6 @@ import pytest
 
 from systems.mpc.kernels import (
     adjoint_sweep,
-    forward_sweep,
     riccati_factor,
     riccati_solve,
 )
@@ -32,6 +31,15 @@ def lq():
                 rng=rng)
 
 
+def _rollout(lq, du):
+    """dx_0 = gap, dx_{k+1} = Ad_k dx_k + Bd_k du_k + d_k (the definition)."""
+    dx = [lq["gap"]]
+    for k in range(N):
+        dx.append(lq["Ad"][k] @ dx[k] + lq["Bd"][k] @ du[k]
+                  + lq["defects"][k])
+    return np.array(dx)
+
+
 def _dense_gamma(Ad, Bd):
     """d dx / d du by explicit products (the definition)."""
     gamma = np.zeros((N + 1, NX, N * NU))
@@ -44,16 +52,14 @@ def _dense_gamma(Ad, Bd):
     return gamma
 
 
-def test_sweeps_match_the_dense_sensitivities(lq):
-    Ad, Bd = lq["Ad"], lq["Bd"]
-    gamma = _dense_gamma(Ad, Bd)
+def test_adjoint_sweep_is_the_transpose_of_the_sensitivities(lq):
+    gamma = _dense_gamma(lq["Ad"], lq["Bd"])
     du = lq["rng"].normal(size=(N, NU))
-    free = forward_sweep(Ad, Bd, lq["gap"], lq["defects"], np.zeros((N, NU)))
-    dx = forward_sweep(Ad, Bd, lq["gap"], lq["defects"], du)
-    np.testing.assert_allclose(dx - free,
-                               (gamma @ du.ravel()), atol=1e-12)
-    # The adjoint sweep is the transpose: grad = Gamma^T lin_x + lin_u.
-    grad = adjoint_sweep(Ad, Bd, lq["gx"], lq["gu"])
+    np.testing.assert_allclose(
+        (_rollout(lq, du) - _rollout(lq, np.zeros((N, NU)))).ravel(),
+        (gamma @ du.ravel()).ravel(), atol=1e-12)
+    # grad = Gamma^T lin_x + lin_u.
+    grad = adjoint_sweep(lq["Ad"], lq["Bd"], lq["gx"], lq["gu"])
     expected = np.einsum("kia,ki->a", gamma, lq["gx"]) + lq["gu"].ravel()
     np.testing.assert_allclose(grad.ravel(), expected, atol=1e-12)
 
@@ -62,7 +68,7 @@ def _dense_problem(lq):
     """Hessian and gradient of the LQ cost in du (states eliminated)."""
     Ad, Bd = lq["Ad"], lq["Bd"]
     gamma = _dense_gamma(Ad, Bd)
-    free = forward_sweep(Ad, Bd, lq["gap"], lq["defects"], np.zeros((N, NU)))
+    free = _rollout(lq, np.zeros((N, NU)))
     H = np.zeros((N * NU, N * NU))
     f = lq["gu"].ravel().copy()
     for k in range(N + 1):
@@ -93,9 +99,7 @@ def test_riccati_solves_the_unconstrained_problem(lq):
     dx, du = _riccati(lq, free, np.zeros((N, NU)))
     np.testing.assert_allclose(du.ravel(), np.linalg.solve(H, -f),
                                rtol=1e-9, atol=1e-10)
-    np.testing.assert_allclose(
-        dx, forward_sweep(lq["Ad"], lq["Bd"], lq["gap"], lq["defects"], du),
-        atol=1e-12)
+    np.testing.assert_allclose(dx, _rollout(lq, du), atol=1e-12)
 
 
 def test_riccati_with_held_inputs_solves_the_reduced_problem(lq):

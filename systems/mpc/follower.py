@@ -104,6 +104,7 @@ class FollowerMpc(LeafSystem):
         # e.g. to replay the same problems in a benchmark.
         self.record = None
         self._warmed_up = False
+        self._input_box = None
         self.reset_statistics()
 
     def set_bearing_velocity_gain(self, gain):
@@ -223,10 +224,16 @@ class FollowerMpc(LeafSystem):
 
     def _box(self):
         """Per-input box implied by the input constraints (for clipping)."""
-        C = np.asarray(self.model.input_matrix)
-        if C.shape[0] == C.shape[1] and np.allclose(C, np.eye(C.shape[0])):
-            return self.model.input_lower, self.model.input_upper
-        return np.full(C.shape[1], -np.inf), np.full(C.shape[1], np.inf)
+        if self._input_box is None:
+            C = np.asarray(self.model.input_matrix)
+            if C.shape[0] == C.shape[1] and np.allclose(C,
+                                                        np.eye(C.shape[0])):
+                self._input_box = (self.model.input_lower,
+                                   self.model.input_upper)
+            else:
+                self._input_box = (np.full(C.shape[1], -np.inf),
+                                   np.full(C.shape[1], np.inf))
+        return self._input_box
 
     def update_extra_state(self, context, discrete_state):
         """Subclasses' own discrete state, updated before each step."""

@@ -33,24 +33,6 @@ def stage(values, k):
 
 
 @njit(cache=True)
-def forward_sweep(Ad, Bd, gap, defects, du):
-    """States of the linearised dynamics: dx_0 = gap and
-    dx_{k+1} = Ad_k dx_k + Bd_k du_k + d_k, for du (N, nu) -> (N+1, nx)."""
-    N, nx, nu = Bd.shape
-    dx = np.empty((N + 1, nx))
-    dx[0] = gap
-    for k in range(N):
-        for i in range(nx):
-            total = defects[k, i]
-            for j in range(nx):
-                total += Ad[k, i, j] * dx[k, j]
-            for j in range(nu):
-                total += Bd[k, i, j] * du[k, j]
-            dx[k + 1, i] = total
-    return dx
-
-
-@njit(cache=True)
 def adjoint_sweep(Ad, Bd, lin_x, lin_u):
     """Gradient in the inputs of sum_k lin_x_k . dx_k + lin_u_k . du_k
     through the linearised dynamics (reverse mode): lambda_N = lin_x_N,
@@ -236,7 +218,6 @@ def load():
         np.ones((1, 1, 1))
     gap, defects, du = np.zeros(2), np.zeros((1, 2)), np.zeros((1, 1))
     free = np.ones((1, 1), dtype=np.bool_)
-    forward_sweep(Ad, Bd, gap, defects, du)
     adjoint_sweep(Ad, Bd, np.zeros((2, 2)), du)
     factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, np.eye(2), free)
     riccati_solve(Ad, Bd, Hxu, Huu, factor, free, du, np.zeros((2, 2)), du,

@@ -29,7 +29,6 @@ import numpy as np
 
 from systems.mpc.kernels import (
     adjoint_sweep,
-    forward_sweep,
     load,
     riccati_factor,
     riccati_solve,
