@@ -203,6 +203,94 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     return dx, du
 
 
+@njit(cache=True)
+def _held_multipliers(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, dx, w, free):
+    """Multipliers of the held inputs: minus the gradient of the cost in
+    them at (dx, w), through the dynamics (one adjoint sweep); zero for
+    the free ones."""
+    N, nx, nu = Bd.shape
+    lin_x = np.empty((N + 1, nx))
+    lin_u = np.empty((N, nu))
+    for k in range(N):
+        for i in range(nx):
+            total = gx[k, i]
+            for j in range(nx):
+                total += Hxx[k, i, j] * dx[k, j]
+            for j in range(nu):
+                total += Hxu[k, i, j] * w[k, j]
+            lin_x[k, i] = total
+        for i in range(nu):
+            total = gu[k, i]
+            for j in range(nx):
+                total += Hxu[k, j, i] * dx[k, j]
+            for j in range(nu):
+                total += Huu[k, i, j] * w[k, j]
+            lin_u[k, i] = total
+    for i in range(nx):
+        total = gx[N, i]
+        for j in range(nx):
+            total += HN[i, j] * dx[N, j]
+        lin_x[N, i] = total
+    lam = -adjoint_sweep(Ad, Bd, lin_x, lin_u)
+    for k in range(N):
+        for i in range(nu):
+            if free[k, i]:
+                lam[k, i] = 0.0
+    return lam
+
+
+@njit(cache=True)
+def active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, lower,
+                     upper, lam, max_iterations, cached_free, cached_factor,
+                     have_factor):
+    """Primal-dual active set on the box lower <= du <= upper (N, nu):
+    guess the held inputs from the multipliers lam (warm start), solve the
+    reduced problem by `riccati_solve`, read the held inputs' multipliers
+    off the gradient, repeat until the guess reproduces itself. The factor
+    of ``cached_free`` is reused while the free set equals it. Returns
+    (dx, du, lam, iterations, converged, free, factor)."""
+    N, nx, nu = Bd.shape
+    w = np.minimum(np.maximum(np.zeros((N, nu)), lower), upper)
+    free = np.ones((N, nu), dtype=np.bool_)
+    fixed = np.zeros((N, nu))
+    at_upper = np.zeros((N, nu), dtype=np.bool_)
+    at_lower = np.zeros((N, nu), dtype=np.bool_)
+    factor, factor_free = cached_factor, cached_free
+    dx = np.zeros((N + 1, nx))
+    for iteration in range(1, max_iterations + 1):
+        all_free = True
+        for k in range(N):
+            for i in range(nu):
+                at_upper[k, i] = lam[k, i] + (w[k, i] - upper[k, i]) > 0
+                at_lower[k, i] = lam[k, i] + (w[k, i] - lower[k, i]) < 0
+                free[k, i] = not (at_upper[k, i] or at_lower[k, i])
+                fixed[k, i] = upper[k, i] if at_upper[k, i] else (
+                    lower[k, i] if at_lower[k, i] else 0.0)
+                all_free = all_free and free[k, i]
+        if not have_factor or not np.array_equal(free, factor_free):
+            factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free)
+            factor_free = free.copy()
+            have_factor = True
+        dx, w_new = riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx,
+                                  gu, gap, defects)
+        if all_free:
+            lam_new = np.zeros((N, nu))
+        else:
+            lam_new = _held_multipliers(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
+                                        dx, w_new, free)
+        same = True
+        for k in range(N):
+            for i in range(nu):
+                up = lam_new[k, i] + (w_new[k, i] - upper[k, i]) > 0
+                low = lam_new[k, i] + (w_new[k, i] - lower[k, i]) < 0
+                if up != at_upper[k, i] or low != at_lower[k, i]:
+                    same = False
+        w, lam = w_new, lam_new
+        if same:
+            return dx, w, lam, iteration, True, factor_free, factor
+    return dx, w, lam, max_iterations, False, factor_free, factor
+
+
 _LOADED = False
 
 
@@ -222,4 +310,8 @@ def load():
     factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, np.eye(2), free)
     riccati_solve(Ad, Bd, Hxu, Huu, factor, free, du, np.zeros((2, 2)), du,
                   gap, defects)
+    for have_factor in (False, True):
+        active_set_solve(Ad, Bd, Hxx, Hxu, Huu, np.eye(2), np.zeros((2, 2)),
+                         du, gap, defects, du - 1.0, du + 1.0, du, 3, free,
+                         factor, have_factor)
     _LOADED = True

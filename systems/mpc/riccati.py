@@ -22,17 +22,13 @@ where eliminating the states gives a dense N nu x N nu Hessian, O(N^2) to
 form and O(N^3) to factorise for every new active set. While no limit
 binds (a formation in motion) the factor of the unconstrained problem is
 reused from step to step until the QP's matrices change (every
-`jacobian_interval` steps) and a step costs two O(N) sweeps.
+`jacobian_interval` steps) and a step costs two O(N) sweeps. The whole
+loop is one compiled call (`kernels.active_set_solve`).
 """
 
 import numpy as np
 
-from systems.mpc.kernels import (
-    adjoint_sweep,
-    load,
-    riccati_factor,
-    riccati_solve,
-)
+from systems.mpc.kernels import active_set_solve, load
 from systems.mpc.solvers import SolveResult
 
 
@@ -74,68 +70,43 @@ class RiccatiBackend:
             Ad, Bd, H[:, :nx, :nx], Hxu, Huu, JN.T @ WJN))
         self._factor = None
 
-    def _factored(self, free):
-        """The Riccati factor for this active set (cached)."""
-        if self._factor is None or not np.array_equal(self._factor[0], free):
-            self._factor = (free.copy(), riccati_factor(*self._blocks, free))
-        return self._factor[1]
-
     def solve(self, z_guess, y_guess):
         qp, model = self.qp, self.qp.model
         N, nx, nu = qp.N, model.nx, model.nu
         if qp.matrices_changed or self._blocks is None:
             self._prepare()
-        Ad, Bd, Hxx, Hxu, Huu, HN = self._blocks
-        gap = qp.lower[:nx]
-        defects = qp.lower[nx:(N + 1) * nx].reshape(N, nx)
         gx = qp.q[:(N + 1) * nx].reshape(N + 1, nx)
         gu = qp.q[(N + 1) * nx:].reshape(N, nu)
         if self.C_inv is not None:  # d/dw = C^-T d/du per stage
             gu = gu @ self.C_inv
-        lower = qp.lower[(N + 1) * nx:].reshape(N, nu)
-        upper = qp.upper[(N + 1) * nx:].reshape(N, nu)
         # Warm start: the previous multipliers shifted by one stage.
         lam = np.zeros((N, nu)) if self._multipliers is None else \
             np.concatenate([self._multipliers[1:], self._multipliers[-1:]])
-        w = np.clip(np.zeros((N, nu)), lower, upper)
-        success = False
+        cached = self._factor
+        if cached is None:  # typed placeholders; have_factor=False
+            cached = (np.ones((N, nu), dtype=bool), (
+                np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
+                np.zeros((N, nu, nx)), np.zeros((N, nu, nx))))
         try:
-            for iteration in range(1, self.max_iterations + 1):
-                at_upper = lam + (w - upper) > 0
-                at_lower = lam + (w - lower) < 0
-                free = ~(at_upper | at_lower)
-                fixed = np.where(at_upper, upper,
-                                 np.where(at_lower, lower, 0.0))
-                dX, w_new = riccati_solve(Ad, Bd, Hxu, Huu,
-                                          self._factored(free), free, fixed,
-                                          gx, gu, gap, defects)
-                if free.all():
-                    lam_new = np.zeros((N, nu))
-                else:  # multipliers of the held inputs: minus the gradient
-                    lin_x = np.empty_like(gx)
-                    lin_x[:N] = (Hxx @ dX[:N, :, None])[:, :, 0] \
-                        + (Hxu @ w_new[:, :, None])[:, :, 0] + gx[:N]
-                    lin_x[N] = HN @ dX[N] + gx[N]
-                    lin_u = (dX[:N, None, :] @ Hxu)[:, 0, :] \
-                        + (Huu @ w_new[:, :, None])[:, :, 0] + gu
-                    lam_new = -adjoint_sweep(Ad, Bd, lin_x, lin_u)
-                    lam_new[free] = 0.0
-                same = np.array_equal(
-                    at_upper, lam_new + (w_new - upper) > 0) and \
-                    np.array_equal(at_lower, lam_new + (w_new - lower) < 0)
-                w, lam = w_new, lam_new
-                if same:
-                    success = True
-                    break
+            # (Views of the QP's contiguous vectors: no copies.)
+            dX, w, lam, iterations, success, free, factor = active_set_solve(
+                *self._blocks, gx, np.ascontiguousarray(gu), qp.lower[:nx],
+                qp.lower[nx:(N + 1) * nx].reshape(N, nx),
+                qp.lower[(N + 1) * nx:].reshape(N, nu),
+                qp.upper[(N + 1) * nx:].reshape(N, nu), lam,
+                self.max_iterations, cached[0], cached[1],
+                self._factor is not None)
         except np.linalg.LinAlgError:  # a singular Quu: no solution here
+            self._factor = self._multipliers = None
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=0, status="singular Riccati step")
+        self._factor = (free, factor)
         self._multipliers = lam
         self.path["free" if free.all() else "active"] += 1
         du = w if self.C_inv is None else w @ self.C_inv.T
         dz = np.concatenate([dX.ravel(), du.ravel()])
         success = success and bool(np.all(np.isfinite(dz)))
         return SolveResult(z=qp.z_bar + dz, y=None, success=success,
-                           iterations=iteration,
+                           iterations=int(iterations),
                            status="solved" if success else
                            "active set did not settle")
