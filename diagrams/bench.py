@@ -52,7 +52,8 @@ def machine():
     except OSError:
         pass
     versions = {}
-    for package in ("drake", "numpy", "scipy", "osqp", "bearing-formation"):
+    for package in ("drake", "numpy", "scipy", "numba", "osqp",
+                    "bearing-formation"):
         try:
             versions[package] = metadata.version(package)
         except metadata.PackageNotFoundError:
