@@ -169,17 +169,19 @@ class FollowerMpc(LeafSystem):
             X = np.tile(x0, (N + 1, 1))
             U = np.tile(self.initial_input(reference), (N, 1))
             return X, U
-        X, U = qp.split(plan[1:])
-        X = np.vstack([X[1:], X[-1:]])
-        U = np.vstack([U[1:], U[-1:]])
+        # Shifted by one interval, the last stage repeated.
+        X_old, U_old = qp.split(plan[1:])
+        X, U = np.empty_like(X_old), np.empty_like(U_old)
+        X[:-1], X[-1] = X_old[1:], X_old[-1]
+        U[:-1], U[-1] = U_old[1:], U_old[-1]
         return X, U
 
     def _within_bounds(self, U):
-        C = np.asarray(self.model.input_matrix)
-        values = U @ C.T
-        tol = 1e-4 * (1.0 + np.abs(self.model.input_upper))
-        return bool(np.all(values <= self.model.input_upper + tol)
-                    and np.all(values >= self.model.input_lower - tol))
+        model = self.model
+        values = U @ np.asarray(model.input_matrix).T
+        tol = 1e-4 * (1.0 + np.abs(model.input_upper))
+        return bool((values <= model.input_upper + tol).all()
+                    and (values >= model.input_lower - tol).all())
 
     def step(self, x0, params, reference, plan):
         """One real-time iteration; returns (command, new plan)."""
