@@ -33,9 +33,7 @@ def naive_step(mpc, problem):
     qp.linearize(x0, X, U, params, reference, True)
     prog = MathematicalProgram()
     z = prog.NewContinuousVariables(qp.n, "z")
-    upper = qp.P_layout.csc().toarray()
-    prog.AddQuadraticCost(upper + np.triu(upper, 1).T, qp.q, z,
-                          is_convex=True)
+    prog.AddQuadraticCost(qp.hessian(), qp.q, z, is_convex=True)
     prog.AddLinearConstraint(qp.A_layout.csc(), qp.lower, qp.upper, z)
     result = OsqpSolver().Solve(prog)
     return result.is_success()

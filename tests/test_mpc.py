@@ -147,8 +147,7 @@ def test_fast_qp_path_matches_drake_mathematical_program(make):
     z0 = qp.stack(X, U)
     fast = OsqpBackend(qp, eps_abs=1e-9, eps_rel=1e-9, max_iter=20000) \
         .solve(z0, None)
-    P = qp.P_layout.csc().toarray()
-    P = P + np.triu(P, 1).T
+    P = qp.hessian()
 
     def objective(z):
         return 0.5 * z @ P @ z + qp.q @ z
@@ -197,8 +196,7 @@ def test_sqp_to_convergence_agrees_with_the_full_nlp(make):
 def _assert_at_least_as_good_as(qp, result, clarabel):
     """The exact active-set solution is at least as good as the interior
     point one, and the two agree."""
-    P = qp.P_layout.csc().toarray()
-    P = P + np.triu(P, 1).T
+    P = qp.hessian()
 
     def objective(z):
         dz = z - qp.z_bar

@@ -98,6 +98,12 @@ agents:
      "simulator.integration_scheme: must be one of"),
     (BASE + "simulator: {max_step_size: 0}\n",
      "simulator.max_step_size: must be positive"),
+    (BASE + "simulator: {use_error_control: maybe}\n",
+     "simulator.use_error_control: must be true or false, got 'maybe'"),
+    (BASE + "- {name: f, kind: unicycle, role: follower, position: [0, 0, 0],"
+     " controller: {type: mpc, leader: uav_leader,"
+     " leader_position_sigma: 0}}\n",
+     "agents[1].controller.leader_position_sigma: must be positive"),
     (BASE + "colour: red\n", ".colour: unknown key"),
     ("- just a list\n", "must hold a mapping"),
     ("name: [unclosed\n", "not valid YAML"),

@@ -8,6 +8,7 @@ import numpy as np
 from pydrake.systems.framework import LeafSystem
 
 from systems.bearing import S_Z, projection, rotation_z
+from systems.checks import require_positive
 
 
 class RelativeDistance(LeafSystem):
@@ -79,8 +80,7 @@ class DistanceEstimator(LeafSystem):
                             ("adaptation_gain", adaptation_gain),
                             ("excitation_floor", excitation_floor),
                             ("min_distance", min_distance)):
-            if not value > 0 or not np.isfinite(value):
-                raise ValueError(f"{name} must be positive, got {value!r}")
+            require_positive(name, value)
         if not max_distance > min_distance:
             raise ValueError(f"max_distance {max_distance!r} must exceed "
                              f"min_distance {min_distance!r}")

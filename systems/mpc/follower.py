@@ -7,6 +7,7 @@ import time
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
+from systems.checks import require_positive
 from systems.mpc.ocp import MultipleShootingQp
 from systems.mpc.solvers import NLP_SOLVERS, make_backend
 
@@ -81,8 +82,7 @@ class FollowerMpc(LeafSystem):
                  jacobian_interval=1):
         super().__init__()
         limit_blas_threads()
-        if not period > 0:
-            raise ValueError(f"MPC period must be positive, got {period!r}")
+        require_positive("MPC period", period)
         self.model = model
         if solver == "auto":
             solver = self.DEFAULT_SOLVER
@@ -104,7 +104,7 @@ class FollowerMpc(LeafSystem):
         # e.g. to replay the same problems in a benchmark.
         self.record = None
         self._warmed_up = False
-        self._input_box = None
+        self._input_box = self._command_box(model)
         self.reset_statistics()
 
     def set_bearing_velocity_gain(self, gain):
@@ -155,7 +155,7 @@ class FollowerMpc(LeafSystem):
                                  np.zeros(self.qp.n + 1))
         context.SetDiscreteState(
             self._command_index,
-            np.clip(self.initial_input(reference), *self._box()))
+            np.clip(self.initial_input(reference), *self._input_box))
 
     def reset_statistics(self):
         self.step_times, self.linearize_times = [], []
@@ -210,13 +210,13 @@ class FollowerMpc(LeafSystem):
         self.solves += 1
         if ok:
             self._y = result.y
-            command = np.clip(U_new[0], *self._box())
+            command = np.clip(U_new[0], *self._input_box)
             new_plan = np.concatenate([[1.0], result.z])
             self.iterations.append(result.iterations)
         else:
             self.failures += 1
             self._y = None
-            command = np.clip(U[0], *self._box())
+            command = np.clip(U[0], *self._input_box)
             new_plan = np.concatenate([[1.0], self.qp.stack(X, U)])
         done = time.perf_counter()
         self.step_times.append(done - start)
@@ -224,18 +224,13 @@ class FollowerMpc(LeafSystem):
         self.solve_times.append(done - linearized)
         return command, new_plan
 
-    def _box(self):
+    @staticmethod
+    def _command_box(model):
         """Per-input box implied by the input constraints (for clipping)."""
-        if self._input_box is None:
-            C = np.asarray(self.model.input_matrix)
-            if C.shape[0] == C.shape[1] and np.allclose(C,
-                                                        np.eye(C.shape[0])):
-                self._input_box = (self.model.input_lower,
-                                   self.model.input_upper)
-            else:
-                self._input_box = (np.full(C.shape[1], -np.inf),
-                                   np.full(C.shape[1], np.inf))
-        return self._input_box
+        C = np.asarray(model.input_matrix)
+        if C.shape[0] == C.shape[1] and np.allclose(C, np.eye(C.shape[0])):
+            return model.input_lower, model.input_upper
+        return np.full(C.shape[1], -np.inf), np.full(C.shape[1], np.inf)
 
     def update_extra_state(self, context, discrete_state):
         """Subclasses' own discrete state, updated before each step."""

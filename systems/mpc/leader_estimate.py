@@ -12,15 +12,11 @@ messages, which lags the leader's turns.
 import numpy as np
 import scipy.linalg
 
+from systems.checks import require_nonnegative, require_positive, \
+    require_shape
+
 # Below this the DARE is ill-posed; a noise-free axis uses this floor.
 _SIGMA_FLOOR = 1e-4
-
-
-def _positive(name, value):
-    value = float(value)
-    if not np.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be positive and finite, got {value!r}")
-    return value
 
 
 class LeaderVelocityFusion:
@@ -38,14 +34,13 @@ class LeaderVelocityFusion:
 
     def __init__(self, period, velocity_sigma, position_sigma=1e-3,
                  acceleration_sigma=0.5):
-        h = self.period = _positive("period", period)
-        sigma_v = np.asarray(velocity_sigma, dtype=float)
-        if sigma_v.shape != (3,) or not np.all(np.isfinite(sigma_v)) \
-                or np.any(sigma_v < 0):
-            raise ValueError("velocity_sigma must be 3 non-negative numbers, "
-                             f"got {velocity_sigma!r}")
-        sigma_p = _positive("position_sigma", position_sigma)
-        sigma_a = _positive("acceleration_sigma", acceleration_sigma)
+        h = self.period = float(require_positive("period", period))
+        sigma_v = require_nonnegative(
+            "velocity_sigma", require_shape("velocity_sigma", velocity_sigma,
+                                            (3,)))
+        sigma_p = float(require_positive("position_sigma", position_sigma))
+        sigma_a = float(require_positive("acceleration_sigma",
+                                         acceleration_sigma))
         F = np.array([[1.0, h], [0.0, 1.0]])
         Q = sigma_a**2 * np.array([[h**4 / 4, h**3 / 2], [h**3 / 2, h**2]])
         gains = []

@@ -316,6 +316,12 @@ class MultipleShootingQp:
             self._write_layouts()
         return self._A_layout
 
+    def hessian(self):
+        """The QP's Hessian as a dense symmetric matrix (the layout holds
+        its upper triangle)."""
+        upper = self.P_layout.csc().toarray()
+        return upper + np.triu(upper, 1).T
+
     def split(self, z):
         """(X (N+1, nx), U (N, nu)) from the stacked decision vector."""
         nx, nu, N = self.model.nx, self.model.nu, self.N

@@ -171,10 +171,10 @@ class QuadrotorFollowerModel:
     def __init__(self, params=None, max_torque=1.0, min_thrust=6.0,
                  max_thrust=35.0):
         self.params = (params or QuadrotorParams()).validate()
-        self.J = np.asarray(self.params.inertia, dtype=float)
         # [m, gravity, Jx, Jy, Jz] for the compiled model.
-        self._constants = np.concatenate([[self.params.mass,
-                                           self.params.gravity], self.J])
+        self._constants = np.concatenate(
+            [[self.params.mass, self.params.gravity],
+             np.asarray(self.params.inertia, dtype=float)])
         top = min(max_thrust, self.params.max_total_thrust)
         if not min_thrust < top:
             raise ValueError(f"min_thrust {min_thrust!r} must be below the "

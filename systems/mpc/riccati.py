@@ -45,7 +45,6 @@ class RiccatiBackend:
             raise ValueError("the riccati backend needs a square, "
                              "invertible input constraint matrix; got "
                              f"shape {C.shape}")
-        self.C = C
         # w = C u; identity (the quadrotor) needs no change of variables.
         self.C_inv = None if np.array_equal(C, np.eye(C.shape[0])) \
             else np.linalg.inv(C)

@@ -91,7 +91,7 @@ class DrakeQpBackend:
         self.prog = MathematicalProgram()
         self.z = self.prog.NewContinuousVariables(qp.n, "z")
         self.cost = self.prog.AddQuadraticCost(
-            self._full_hessian(), qp.q, self.z, is_convex=True)
+            qp.hessian(), qp.q, self.z, is_convex=True)
         self.constraint = self.prog.AddLinearConstraint(
             qp.A_layout.csc(), qp.lower, qp.upper, self.z)
         self.solver = ClarabelSolver() if solver == "clarabel" \
@@ -105,14 +105,10 @@ class DrakeQpBackend:
         else:
             self.options = None
 
-    def _full_hessian(self):
-        upper = self.qp.P_layout.csc().toarray()
-        return upper + np.triu(upper, 1).T
-
     def solve(self, z_guess, y_guess):
         qp = self.qp
         self.cost.evaluator().UpdateCoefficients(
-            self._full_hessian(), qp.q, 0.0, True)
+            qp.hessian(), qp.q, 0.0, True)
         self.constraint.evaluator().UpdateCoefficients(
             qp.A_layout.csc(), qp.lower, qp.upper)
         result = self.solver.Solve(self.prog, z_guess - qp.z_bar,

@@ -44,6 +44,7 @@ import numpy as np
 from numba import njit
 
 from systems.bearing import normalized_desired_bearing, rotation_z
+from systems.checks import require_positive
 from systems.mpc.follower import FollowerMpc, diagonal_weights
 from systems.mpc.kernels import stage, stage_arrays
 from systems.mpc.leader_estimate import LeaderVelocityFusion
@@ -287,11 +288,8 @@ class UnicycleFollowerMpc(FollowerMpc):
             normalized_desired_bearing(reverse_desired_bearing,
                                        "reverse desired bearing")
         self.set_bearing_velocity_gain(bearing_velocity_gain)
-        if not leader_velocity_filter > 0 or not np.isfinite(
-                leader_velocity_filter):
-            raise ValueError("leader_velocity_filter must be positive, got "
-                             f"{leader_velocity_filter!r}")
-        self.leader_velocity_filter = float(leader_velocity_filter)
+        self.leader_velocity_filter = float(require_positive(
+            "leader_velocity_filter", leader_velocity_filter))
         self.fusion = None if leader_velocity_noise is None else \
             LeaderVelocityFusion(period, leader_velocity_noise,
                                  leader_position_sigma)
