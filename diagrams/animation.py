@@ -11,7 +11,7 @@ import numpy as np
 from pydrake.geometry import Box, Cylinder, Meshcat, Rgba, Sphere
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
-from diagrams.metrics import edges_of
+from bearing_formation.diagrams.metrics import edges_of
 
 COLOURS = [Rgba(0.12, 0.47, 0.71, 1), Rgba(1.0, 0.5, 0.05, 1),
            Rgba(0.17, 0.63, 0.17, 1), Rgba(0.84, 0.15, 0.16, 1),

@@ -12,8 +12,8 @@ from importlib import metadata
 import numpy as np
 from pydrake.solvers import MathematicalProgram, OsqpSolver
 
-from diagrams.build import build
-from diagrams.library import get_scenario
+from bearing_formation.diagrams.build import build
+from bearing_formation.diagrams.library import get_scenario
 
 KINDS = {"quadrotor": "uav_follower", "unicycle": "ugv_1"}
 

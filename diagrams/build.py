@@ -9,18 +9,18 @@ from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
-from diagrams.scenario import DistanceFollowerSpec, MpcSpec, TrackingSpec
-from systems.distance_follower import (
+from bearing_formation.diagrams.scenario import DistanceFollowerSpec, MpcSpec, TrackingSpec
+from bearing_formation.systems.distance_follower import (
     DistanceFollowerController,
     DistanceFollowerGains,
 )
-from systems.quadrotor import QuadrotorParams, make_quadrotor
-from systems.reference import ReferenceSource, UnicycleReference
-from systems.tracking import (
+from bearing_formation.systems.quadrotor import QuadrotorParams, make_quadrotor
+from bearing_formation.systems.reference import ReferenceSource, UnicycleReference
+from bearing_formation.systems.tracking import (
     UnicycleTrackingController,
     make_quadrotor_tracking_controller,
 )
-from systems.unicycle import UnicycleParams, make_unicycle
+from bearing_formation.systems.unicycle import UnicycleParams, make_unicycle
 
 
 @dataclasses.dataclass
@@ -228,7 +228,7 @@ def _add_distance_follower(builder, handles, leader_handles):
 def build(scenario):
     """Builds the scenario's diagram; returns a `BuiltScenario` (or a
     `BuiltFormation` for the formation scenarios of Ch. 4)."""
-    from diagrams.formation import FormationScenario, build_formation
+    from bearing_formation.diagrams.formation import FormationScenario, build_formation
     if isinstance(scenario, FormationScenario):
         return build_formation(scenario)
     builder = DiagramBuilder()
@@ -247,7 +247,7 @@ def build(scenario):
             handles.controller = _add_distance_follower(
                 builder, handles, agents[controller.leader])
         elif isinstance(controller, MpcSpec):
-            from diagrams.mpc_wiring import add_mpc_follower
+            from bearing_formation.diagrams.mpc_wiring import add_mpc_follower
             handles.controller = add_mpc_follower(
                 builder, built, handles, agents[controller.leader])
     for handles in agents.values():

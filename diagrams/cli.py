@@ -47,10 +47,10 @@ def _writable_folder(path):
 
 def _load_scenario(name):
     """A built-in scenario by name, or a scenario file (.yaml/.yml)."""
-    from diagrams.library import get_scenario
+    from bearing_formation.diagrams.library import get_scenario
     try:
         if name.endswith((".yaml", ".yml")) or os.path.sep in name:
-            from diagrams.scenario_io import load_scenario
+            from bearing_formation.diagrams.scenario_io import load_scenario
             return load_scenario(name)
         return get_scenario(name)
     except ValueError as error:
@@ -61,7 +61,7 @@ def _apply_overrides(scenario, args):
     """--distance, --mpc-solver, --horizon, --mpc-period on every MPC."""
     import dataclasses
 
-    from diagrams.scenario import MpcSpec
+    from bearing_formation.diagrams.scenario import MpcSpec
     changes = {key: value for key, value in (
         ("distance", getattr(args, "distance", None)),
         ("solver", getattr(args, "mpc_solver", None)),
@@ -97,16 +97,16 @@ def _progress_printer(enabled):
 
 
 def command_list(args):
-    from diagrams.library import SCENARIOS
+    from bearing_formation.diagrams.library import SCENARIOS
     for name, factory in SCENARIOS.items():
         print(f"{name:20s} {factory().description}")
     return 0
 
 
 def command_run(args):
-    from diagrams.build import build
-    from diagrams.library import DEFAULT_SCENARIO
-    from diagrams.metrics import summarize
+    from bearing_formation.diagrams.build import build
+    from bearing_formation.diagrams.library import DEFAULT_SCENARIO
+    from bearing_formation.diagrams.metrics import summarize
     scenario = _load_scenario(args.scenario or DEFAULT_SCENARIO)
     scenario = _apply_overrides(scenario, args)
     out = _writable_folder(args.out)
@@ -125,16 +125,16 @@ def command_run(args):
     written = [path]
     figures = []
     if not args.no_plots:
-        from diagrams.plots import plot_run
+        from bearing_formation.diagrams.plots import plot_run
         figures = plot_run(run, out)
     if args.animate:
-        from diagrams.animation import write_animation
+        from bearing_formation.diagrams.animation import write_animation
         if not hasattr(run, "built") or not hasattr(run.built, "agents"):
             raise UsageError("--animate works for the robot scenarios, not "
                              "the kinematic formations of Ch. 4")
         written.append(write_animation(run, os.path.join(out,
                                                          "animation.html")))
-    from diagrams.report import write_report
+    from bearing_formation.diagrams.report import write_report
     written += figures + [write_report(summary, scenario.description,
                                        figures, out)]
     if not args.quiet:
@@ -146,13 +146,13 @@ def command_run(args):
 
 
 def command_export(args):
-    from diagrams.scenario_io import dump_scenario
+    from bearing_formation.diagrams.scenario_io import dump_scenario
     print(dump_scenario(_load_scenario(args.scenario)), end="")
     return 0
 
 
 def command_graph(args):
-    from diagrams.build import build
+    from bearing_formation.diagrams.build import build
     scenario = _load_scenario(args.scenario)
     if not args.out.endswith((".svg", ".dot")):
         raise UsageError(f"--out must end in .svg or .dot, got {args.out!r}")
@@ -178,7 +178,7 @@ def command_graph(args):
 
 
 def command_bench(args):
-    from diagrams.bench import format_table, run_bench
+    from bearing_formation.diagrams.bench import format_table, run_bench
     report = run_bench(steps=args.steps, duration=args.duration,
                        quick=args.quick)
     print(format_table(report))
@@ -199,7 +199,7 @@ def command_rigidity(args):
     """Checks a formation file; prints one JSON object."""
     import yaml
 
-    from systems.rigidity import analyze_formation
+    from bearing_formation.systems.rigidity import analyze_formation
     try:
         with open(args.file) as f:
             data = yaml.safe_load(f)

@@ -17,12 +17,12 @@ from pydrake.systems.primitives import (
     Multiplexer,
 )
 
-from systems.formation_control import (
+from bearing_formation.systems.formation_control import (
     BearingFormationController,
     BearingYawFormationController,
     YawKinematicsPlant,
 )
-from systems.rigidity import (
+from bearing_formation.systems.rigidity import (
     bearing_vectors,
     check_edges,
     check_positions,

@@ -3,8 +3,8 @@
 import dataclasses
 import math
 
-from diagrams.formation import FORMATION_SCENARIOS
-from diagrams.scenario import (
+from bearing_formation.diagrams.formation import FORMATION_SCENARIOS
+from bearing_formation.diagrams.scenario import (
     AgentSpec,
     DistanceFollowerSpec,
     MpcSpec,

@@ -9,9 +9,9 @@ import itertools
 
 import numpy as np
 
-from diagrams.scenario import DistanceFollowerSpec, MpcSpec, TrackingSpec
-from systems.bearing import normalized_desired_bearing
-from systems.distance_follower import polar_coordinates
+from bearing_formation.diagrams.scenario import DistanceFollowerSpec, MpcSpec, TrackingSpec
+from bearing_formation.systems.bearing import normalized_desired_bearing
+from bearing_formation.systems.distance_follower import polar_coordinates
 
 
 def _final_and_max_after(times, values, after):
@@ -46,7 +46,7 @@ def edges_of(scenario):
 
 def summarize(run):
     """The summary dictionary of a run."""
-    from diagrams.formation import FormationRun, summarize_formation
+    from bearing_formation.diagrams.formation import FormationRun, summarize_formation
     if isinstance(run, FormationRun):
         return summarize_formation(run)
     scenario = run.scenario

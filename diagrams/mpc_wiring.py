@@ -12,11 +12,11 @@ from pydrake.systems.primitives import (
     RandomSource,
 )
 
-from systems.bearing import BearingSensor
-from systems.mpc import quadrotor_follower, unicycle_follower
-from systems.mpc.distance import DistanceEstimator, RelativeDistance
-from systems.mpc.quadrotor_follower import QuadrotorFollowerMpc
-from systems.mpc.unicycle_follower import UnicycleFollowerMpc
+from bearing_formation.systems.bearing import BearingSensor
+from bearing_formation.systems.mpc import quadrotor_follower, unicycle_follower
+from bearing_formation.systems.mpc.distance import DistanceEstimator, RelativeDistance
+from bearing_formation.systems.mpc.quadrotor_follower import QuadrotorFollowerMpc
+from bearing_formation.systems.mpc.unicycle_follower import UnicycleFollowerMpc
 
 
 def _quadrotor_message(builder, name, leader):

@@ -9,10 +9,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from diagrams.metrics import _bearings, edges_of  # noqa: E402
-from diagrams.scenario import TrackingSpec  # noqa: E402
-from systems.bearing import normalized_desired_bearing  # noqa: E402
-from systems.distance_follower import polar_coordinates  # noqa: E402
+from bearing_formation.diagrams.metrics import _bearings, edges_of  # noqa: E402
+from bearing_formation.diagrams.scenario import TrackingSpec  # noqa: E402
+from bearing_formation.systems.bearing import normalized_desired_bearing  # noqa: E402
+from bearing_formation.systems.distance_follower import polar_coordinates  # noqa: E402
 
 
 def _save(fig, folder, name):
@@ -181,7 +181,7 @@ def plot_mpc_inputs(run, folder):
 
 def plot_run(run, folder):
     """Writes every figure into `folder`; returns their paths."""
-    from diagrams.formation import FormationRun, plot_formation
+    from bearing_formation.diagrams.formation import FormationRun, plot_formation
     if isinstance(run, FormationRun):
         return plot_formation(run, folder)
     os.makedirs(folder, exist_ok=True)

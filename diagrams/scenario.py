@@ -1,6 +1,6 @@
 """Scenarios as data: agents, their initial states and controllers, the
-leader's reference, sensing edges and noise. `diagrams.build` turns one into
-a Drake diagram; `diagrams.library` holds the built-in ones.
+leader's reference, sensing edges and noise. `bearing_formation.diagrams.build` turns one into
+a Drake diagram; `bearing_formation.diagrams.library` holds the built-in ones.
 
 Every dataclass validates itself on construction and raises a ValueError
 whose message starts with the key path of the bad value (``agents[2].kind``),
@@ -13,7 +13,7 @@ from typing import Optional, Union
 
 import numpy as np
 
-from systems.reference import THESIS_TURN_RATES
+from bearing_formation.systems.reference import THESIS_TURN_RATES
 
 AGENT_KINDS = ("unicycle", "quadrotor")
 ROLES = ("tracker", "leader", "follower")
@@ -113,7 +113,7 @@ class DistanceFollowerSpec:
 class MpcSpec:
     """A bearing-only follower MPC (SPEC 4.1 for quadrotors, 4.2 for
     unicycles). `weights` overrides entries of the follower's default
-    weights by name (see `systems.mpc`); `desired_bearing` is g* of the
+    weights by name (see `bearing_formation.systems.mpc`); `desired_bearing` is g* of the
     edge follower -> leader in the follower's heading frame."""
 
     leader: str = ""
@@ -181,7 +181,7 @@ class MpcSpec:
                       f"must be non-negative, got {sigma!r}")
         _number(f"{path}.leader_position_sigma", self.leader_position_sigma,
                 positive=True)
-        from systems.mpc.solvers import SOLVERS
+        from bearing_formation.systems.mpc.solvers import SOLVERS
         _choice(f"{path}.solver", self.solver, SOLVERS)
         _choice(f"{path}.distance", self.distance, DISTANCE_MODES)
         _number(f"{path}.nominal_distance", self.nominal_distance,
@@ -193,11 +193,11 @@ class MpcSpec:
 
 def _check_weights(kind, weights, path):
     """Weight overrides against the follower's weight names and sizes."""
-    from systems.mpc.follower import diagonal_weights
+    from bearing_formation.systems.mpc.follower import diagonal_weights
     if kind == "quadrotor":
-        from systems.mpc.quadrotor_follower import TUNED_WEIGHTS
+        from bearing_formation.systems.mpc.quadrotor_follower import TUNED_WEIGHTS
     else:
-        from systems.mpc.unicycle_follower import TUNED_WEIGHTS
+        from bearing_formation.systems.mpc.unicycle_follower import TUNED_WEIGHTS
     try:
         diagonal_weights(TUNED_WEIGHTS, weights, f"{kind} follower")
     except ValueError as error:

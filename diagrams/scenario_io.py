@@ -1,7 +1,7 @@
 """Scenarios as YAML files: `load_scenario(path)` and `dump_scenario(s)`.
 
-A file holds the fields of `diagrams.scenario.Scenario` (or, with
-``type: formation``, of `diagrams.formation.FormationScenario`); each
+A file holds the fields of `bearing_formation.diagrams.scenario.Scenario` (or, with
+``type: formation``, of `bearing_formation.diagrams.formation.FormationScenario`); each
 agent's ``controller`` is a mapping with ``type: tracking | distance |
 mpc`` and that controller's fields. A sensing edge is the follower's
 controller: its ``leader`` and ``desired_bearing``. Errors are one line
@@ -13,8 +13,8 @@ import math
 
 import yaml
 
-from diagrams.formation import FormationScenario
-from diagrams.scenario import (
+from bearing_formation.diagrams.formation import FormationScenario
+from bearing_formation.diagrams.scenario import (
     AgentSpec,
     DistanceFollowerSpec,
     MpcSpec,

@@ -25,8 +25,8 @@ import dataclasses
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
-from systems.checks import require_finite, require_positive
-from systems.tracking import wrap_angle
+from bearing_formation.systems.checks import require_finite, require_positive
+from bearing_formation.systems.tracking import wrap_angle
 
 
 def polar_coordinates(follower_pose, leader_pose):

@@ -10,8 +10,8 @@ import numpy as np
 from pydrake.systems.framework import BasicVector_, LeafSystem, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
-from systems.bearing import S_Z, projection, rotation_z
-from systems.rigidity import check_edges
+from bearing_formation.systems.bearing import S_Z, projection, rotation_z
+from bearing_formation.systems.rigidity import check_edges
 
 LAWS = ("leaderless", "proportional", "proportional-integral")
 

@@ -13,7 +13,7 @@ from pydrake.systems.framework import (
 from pydrake.systems.primitives import MatrixGain, Saturation
 from pydrake.systems.scalar_conversion import TemplateSystem
 
-from systems.checks import require_positive, require_shape
+from bearing_formation.systems.checks import require_positive, require_shape
 
 QUADROTOR_STATE_SIZE = 12  # p (3), rpy (3), v world (3), w body (3)
 

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
-from systems.checks import require_finite
+from bearing_formation.systems.checks import require_finite
 
 # The thesis' turn-rate profile: (start time [s], w [rad/s]).
 THESIS_TURN_RATES = ((0.0, 0.0), (10.0, 0.02), (20.0, 0.0), (30.0, -0.02),

@@ -8,8 +8,8 @@ from pydrake.systems.controllers import PidController
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import MatrixGain, Multiplexer
 
-from systems.checks import require_positive, require_nonnegative
-from systems.quadrotor import (
+from bearing_formation.systems.checks import require_positive, require_nonnegative
+from bearing_formation.systems.quadrotor import (
     BODY_RATES,
     POSITION,
     QUADROTOR_STATE_SIZE,

@@ -16,7 +16,7 @@ from pydrake.systems.primitives import (
 )
 from pydrake.systems.scalar_conversion import TemplateSystem
 
-from systems.checks import require_positive
+from bearing_formation.systems.checks import require_positive
 
 UNICYCLE_STATE_SIZE = 3  # x, y, theta
 

@@ -7,7 +7,7 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from diagrams.cli import main
+from bearing_formation.diagrams.cli import main
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 

@@ -3,7 +3,7 @@ import warnings
 import numpy as np
 import pytest
 
-from systems.bearing import (
+from bearing_formation.systems.bearing import (
     BearingSensor,
     bearing,
     bearing_rate,

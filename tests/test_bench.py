@@ -1,7 +1,7 @@
 import json
 
-from diagrams import bench
-from diagrams.cli import main
+from bearing_formation.diagrams import bench
+from bearing_formation.diagrams.cli import main
 
 
 def test_bench_report_has_the_documented_keys(tmp_path, monkeypatch, capsys):
@@ -34,8 +34,8 @@ def test_bench_report_has_the_documented_keys(tmp_path, monkeypatch, capsys):
 
 
 def test_naive_baseline_solves_the_same_problem():
-    from diagrams.build import build
-    from diagrams.library import get_scenario
+    from bearing_formation.diagrams.build import build
+    from bearing_formation.diagrams.library import get_scenario
     built = build(get_scenario("uav-ugv"))
     mpc = built.mpcs["ugv_1"]
     mpc.record = []

@@ -4,7 +4,7 @@ import shutil
 import numpy as np
 import pytest
 
-from diagrams.cli import main
+from bearing_formation.diagrams.cli import main
 
 
 def test_list_prints_one_line_per_scenario(capsys):
@@ -138,7 +138,7 @@ def test_rigidity_rejects_bad_files(tmp_path, capsys, text, message):
 
 
 def test_progress_bar_shows_time_and_real_time_factor(capsys):
-    from diagrams.cli import _progress_printer
+    from bearing_formation.diagrams.cli import _progress_printer
     assert _progress_printer(False) is None
     show = _progress_printer(True)
     show(5.0, 10.0, 2.5)

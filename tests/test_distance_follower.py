@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from systems.distance_follower import (
+from bearing_formation.systems.distance_follower import (
     DistanceFollowerController,
     DistanceFollowerGains,
     polar_coordinates,

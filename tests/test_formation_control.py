@@ -3,14 +3,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from diagrams.formation import (
+from bearing_formation.diagrams.formation import (
     bearing_leaderless,
     bearing_quadrotors,
     bearing_tracking,
     build_formation,
     summarize_formation,
 )
-from systems.formation_control import (
+from bearing_formation.systems.formation_control import (
     BearingFormationController,
     YawKinematicsPlant,
 )

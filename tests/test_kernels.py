@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from systems.mpc.kernels import (
+from bearing_formation.systems.mpc.kernels import (
     adjoint_sweep,
     riccati_factor,
     riccati_solve,

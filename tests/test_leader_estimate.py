@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from systems.mpc.leader_estimate import LeaderVelocityFusion
-from systems.mpc.unicycle_follower import UnicycleFollowerMpc
+from bearing_formation.systems.mpc.leader_estimate import LeaderVelocityFusion
+from bearing_formation.systems.mpc.unicycle_follower import UnicycleFollowerMpc
 
 
 def _circle(t, radius=2.5, speed=0.05):
@@ -62,7 +62,7 @@ def test_bad_fusion_settings_are_named(kwargs, word):
 
 
 def test_unicycle_follower_uses_the_fused_velocity_in_its_problem():
-    from systems.bearing import rotation_z
+    from bearing_formation.systems.bearing import rotation_z
     mpc = UnicycleFollowerMpc(horizon=10, leader_velocity_noise=(1, 1, 0))
     context = mpc.CreateDefaultContext()
     g = np.array([0.6, 0.6, 0.52]) / np.linalg.norm([0.6, 0.6, 0.52])

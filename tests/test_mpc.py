@@ -1,18 +1,18 @@
 import numpy as np
 import pytest
 
-from systems.mpc.distance import DistanceEstimator
-from systems.mpc.ocp import rk4_step
-from systems.mpc.quadrotor_follower import (
+from bearing_formation.systems.mpc.distance import DistanceEstimator
+from bearing_formation.systems.mpc.ocp import rk4_step
+from bearing_formation.systems.mpc.quadrotor_follower import (
     QuadrotorFollowerModel,
     QuadrotorFollowerMpc,
 )
-from systems.mpc.solvers import DrakeQpBackend, NlpBackend, OsqpBackend
-from systems.mpc.unicycle_follower import (
+from bearing_formation.systems.mpc.solvers import DrakeQpBackend, NlpBackend, OsqpBackend
+from bearing_formation.systems.mpc.unicycle_follower import (
     UnicycleFollowerModel,
     UnicycleFollowerMpc,
 )
-from systems.bearing import bearing
+from bearing_formation.systems.bearing import bearing
 
 
 def _random_problem(model, rng, M=4):
@@ -72,8 +72,8 @@ def test_quadrotor_bearing_rate_is_the_spec_formula():
     f = model.dynamics(x, np.array([[0, 0, 0, 15.0]]),
                        {"leader_velocity": v_l[None],
                         "distance": np.array([[d]])})
-    from systems.bearing import bearing_rate
-    from systems.quadrotor import euler_rates_from_body_rates
+    from bearing_formation.systems.bearing import bearing_rate
+    from bearing_formation.systems.quadrotor import euler_rates_from_body_rates
     yaw_rate = euler_rates_from_body_rates(rpy, w)[2]
     np.testing.assert_allclose(
         f[0, :3], bearing_rate(p_f, rpy[2], v_f, yaw_rate, p_l, v_l),
@@ -159,7 +159,7 @@ def test_fast_qp_path_matches_drake_mathematical_program(make):
     np.testing.assert_allclose(fast.z, clarabel.z, atol=1e-3)
     assert objective(fast.z) == pytest.approx(objective(clarabel.z),
                                               rel=1e-8)
-    from systems.mpc.riccati import RiccatiBackend
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
     riccati = RiccatiBackend(qp).solve(z0, None)
     assert riccati.success
     np.testing.assert_allclose(riccati.z, clarabel.z, atol=1e-5)
@@ -207,7 +207,7 @@ def _assert_at_least_as_good_as(qp, result, clarabel):
 
 
 def test_riccati_active_set_matches_clarabel_with_saturated_wheels():
-    from systems.mpc.riccati import RiccatiBackend
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
     mpc = UnicycleFollowerMpc(horizon=30)
     # Leader far ahead and to the left: the wheels saturate.
     g = np.array([0.9, 0.4, 0.1])
@@ -238,7 +238,7 @@ def _unicycle_in_formation(horizon=10):
 @pytest.mark.parametrize("make", [_fixed_quadrotor_problem,
                                   _unicycle_in_formation])
 def test_in_formation_one_riccati_solve_is_the_qp_solution(make):
-    from systems.mpc.riccati import RiccatiBackend
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
     mpc, x0, params, reference = make(horizon=20)
     qp = mpc.qp
     X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
@@ -252,7 +252,7 @@ def test_in_formation_one_riccati_solve_is_the_qp_solution(make):
 
 
 def test_riccati_active_set_matches_clarabel_with_saturated_rotors():
-    from systems.mpc.riccati import RiccatiBackend
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
     mpc = QuadrotorFollowerMpc(horizon=30)
     state = np.zeros(12)
     g = np.array([0.8, 0.3, 0.2])

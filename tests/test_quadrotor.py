@@ -4,7 +4,7 @@ from pydrake.autodiffutils import AutoDiffXd
 from pydrake.math import RollPitchYaw
 from pydrake.systems.primitives import Linearize
 
-from systems.quadrotor import (
+from bearing_formation.systems.quadrotor import (
     QuadrotorParams,
     QuadrotorPlant,
     euler_rates_from_body_rates,

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from systems.reference import ReferenceSource, UnicycleReference
+from bearing_formation.systems.reference import ReferenceSource, UnicycleReference
 
 
 def test_reference_matches_the_thesis_profile_and_is_continuous():

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from systems import rigidity as R
+from bearing_formation.systems import rigidity as R
 
 SQUARE = [[0, 0], [1, 0], [1, 1], [0, 1]]
 CYCLE = [[0, 1], [1, 2], [2, 3], [3, 0]]

@@ -2,11 +2,11 @@ import pathlib
 
 import pytest
 
-from diagrams.build import build
-from diagrams.cli import main
-from diagrams.library import get_scenario, scenario_names
-from diagrams.metrics import summarize
-from diagrams.scenario_io import (
+from bearing_formation.diagrams.build import build
+from bearing_formation.diagrams.cli import main
+from bearing_formation.diagrams.library import get_scenario, scenario_names
+from bearing_formation.diagrams.metrics import summarize
+from bearing_formation.diagrams.scenario_io import (
     ScenarioFileError,
     dump_scenario,
     equal_scenarios,

@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from diagrams.build import build
-from diagrams.library import get_scenario, scenario_names
-from diagrams.metrics import summarize
-from diagrams.scenario import (
+from bearing_formation.diagrams.build import build
+from bearing_formation.diagrams.library import get_scenario, scenario_names
+from bearing_formation.diagrams.metrics import summarize
+from bearing_formation.diagrams.scenario import (
     AgentSpec,
     DistanceFollowerSpec,
     MpcSpec,
@@ -70,8 +70,8 @@ def _bearing_errors(summary):
 @pytest.mark.parametrize("name, duration", [
     ("uav-uav", 2.0), ("uav-2ugv", 8.0), ("ugv-ugv", 5.0)])
 def test_mpc_scenarios_start_reducing_the_bearing_error(name, duration):
-    from diagrams.metrics import _bearings, edges_of
-    from systems.bearing import normalized_desired_bearing
+    from bearing_formation.diagrams.metrics import _bearings, edges_of
+    from bearing_formation.systems.bearing import normalized_desired_bearing
     built = build(get_scenario(name))
     run = built.simulate(duration)
     summary = summarize(run)

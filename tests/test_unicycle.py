@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from systems.unicycle import UnicycleParams, UnicyclePlant, make_unicycle
+from bearing_formation.systems.unicycle import UnicycleParams, UnicyclePlant, make_unicycle
 
 
 def test_kinematics_follow_eq_2_4_and_2_5():

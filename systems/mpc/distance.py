@@ -7,8 +7,8 @@ communicated velocity."""
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
-from systems.bearing import S_Z, projection, rotation_z
-from systems.checks import require_positive
+from bearing_formation.systems.bearing import S_Z, projection, rotation_z
+from bearing_formation.systems.checks import require_positive
 
 
 class RelativeDistance(LeafSystem):

@@ -7,9 +7,9 @@ import time
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
-from systems.checks import require_positive
-from systems.mpc.ocp import MultipleShootingQp
-from systems.mpc.solvers import NLP_SOLVERS, make_backend
+from bearing_formation.systems.checks import require_positive
+from bearing_formation.systems.mpc.ocp import MultipleShootingQp
+from bearing_formation.systems.mpc.solvers import NLP_SOLVERS, make_backend
 
 
 _BLAS_LIMITED = False

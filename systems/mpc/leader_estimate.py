@@ -12,7 +12,7 @@ messages, which lags the leader's turns.
 import numpy as np
 import scipy.linalg
 
-from systems.checks import require_nonnegative, require_positive, \
+from bearing_formation.systems.checks import require_nonnegative, require_positive, \
     require_shape
 
 # Below this the DARE is ill-posed; a noise-free axis uses this floor.

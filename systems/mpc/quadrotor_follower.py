@@ -5,11 +5,11 @@ actuation, from bearings and communicated leader signals only."""
 import numpy as np
 from numba import njit
 
-from systems.bearing import normalized_desired_bearing, rotation_z
-from systems.mpc.follower import FollowerMpc, diagonal_weights
-from systems.mpc.kernels import stage, stage_arrays
-from systems.quadrotor import QuadrotorParams
-from systems.tracking import wrap_angle
+from bearing_formation.systems.bearing import normalized_desired_bearing, rotation_z
+from bearing_formation.systems.mpc.follower import FollowerMpc, diagonal_weights
+from bearing_formation.systems.mpc.kernels import stage, stage_arrays
+from bearing_formation.systems.quadrotor import QuadrotorParams
+from bearing_formation.systems.tracking import wrap_angle
 
 # Prediction state x = [g (3), v (3), w (3), rpy (3)]; input u = [tau, T].
 G, V, W, RPY = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)

@@ -28,8 +28,8 @@ loop is one compiled call (`kernels.active_set_solve`).
 
 import numpy as np
 
-from systems.mpc.kernels import active_set_solve, load
-from systems.mpc.solvers import SolveResult
+from bearing_formation.systems.mpc.kernels import active_set_solve, load
+from bearing_formation.systems.mpc.solvers import SolveResult
 
 
 class RiccatiBackend:

@@ -34,7 +34,7 @@ from pydrake.solvers import (
     SnoptSolver,
 )
 
-from systems.mpc.ocp import rk4_step
+from bearing_formation.systems.mpc.ocp import rk4_step
 
 QP_SOLVERS = ("riccati", "osqp", "drake-osqp", "clarabel")
 NLP_SOLVERS = ("ipopt", "snopt")
@@ -213,7 +213,7 @@ def make_backend(qp, solver):
     if solver == "osqp":
         return OsqpBackend(qp)
     if solver == "riccati":
-        from systems.mpc.riccati import RiccatiBackend
+        from bearing_formation.systems.mpc.riccati import RiccatiBackend
         return RiccatiBackend(qp)
     if solver in ("drake-osqp", "clarabel"):
         return DrakeQpBackend(qp, solver)

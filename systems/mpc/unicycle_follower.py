@@ -43,13 +43,13 @@ it every step like the dynamics.
 import numpy as np
 from numba import njit
 
-from systems.bearing import normalized_desired_bearing, rotation_z
-from systems.checks import require_positive
-from systems.mpc.follower import FollowerMpc, diagonal_weights
-from systems.mpc.kernels import stage, stage_arrays
-from systems.mpc.leader_estimate import LeaderVelocityFusion
-from systems.tracking import wrap_angle
-from systems.unicycle import UnicycleParams
+from bearing_formation.systems.bearing import normalized_desired_bearing, rotation_z
+from bearing_formation.systems.checks import require_positive
+from bearing_formation.systems.mpc.follower import FollowerMpc, diagonal_weights
+from bearing_formation.systems.mpc.kernels import stage, stage_arrays
+from bearing_formation.systems.mpc.leader_estimate import LeaderVelocityFusion
+from bearing_formation.systems.tracking import wrap_angle
+from bearing_formation.systems.unicycle import UnicycleParams
 
 MESSAGE_SIZE = 5  # leader v (3, world), heading rate, heading
 
