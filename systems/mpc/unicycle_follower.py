@@ -6,39 +6,40 @@ rate together with the unicycle's own heading, its inputs are the unicycle
 commands (v, w), and the wheel-speed limits are linear constraints of the
 QP (|v +- w d / 2| <= r w_max).
 
-Adaptation of the thesis' cost (Eq. 5.38-5.47) to what a unicycle can do
-(weights named as in the thesis, entries ours, see the README):
+What the task fixes is g* in the follower's own frame. With r = rho (cos
+alpha, sin alpha) the leader's horizontal position in that frame and
+a = Rz(theta)^T v_l the leader's horizontal velocity in it,
 
-* ``L``: the bearing error g* - g in the follower's own frame (3), as the
-  thesis;
-* ``M``: velocity matching, as the leader's planar velocity minus the
-  unicycle's v [cos theta, sin theta] (2) and the rate of the leader's
-  course minus w (1); a unicycle has no vertical velocity to match;
-* ``K``: the bearing of the edge seen in the leader's frame (3): the
-  follower's bearing rotated by the relative heading, s Rz(theta - chi) g,
-  with chi the leader's course (direction of its communicated velocity, or
-  its heading when it stands still). For an undirected edge (App. D) this
-  is the leader's own bearing to the follower, g_12 = -Rz(theta - chi) g
-  (s = -1), against its desired value; for a directed edge it is g itself
-  in the leader's frame (s = +1) against g*. Turning on the spot leaves
-  this term unchanged, so it can only be reduced by moving: with the short
-  horizon (80 ms) the own-frame term alone is cheapest to reduce by
-  turning, which leaves the follower heading away from the leader's course
-  where it cannot keep up;
-* ``heading``: the heading against the direction of the velocity to match
-  (1);
-* ``N``: terminal own-frame bearing error (3) and ``KN`` terminal
-  leader-frame bearing error (3).
+    rho'   = a . e_rho - v cos(alpha)
+    alpha' = (a . e_alpha + v sin(alpha)) / rho - w
 
-The velocity to match is the leader's plus k times the planar offset to the
-formation point, computed from the bearing and d (``bearing_velocity_gain``
-k, see `UnicycleFollowerMpc.problem`): over an 80-ms horizon a unicycle
-cannot see that turning first and driving after would fix the bearing, so
-the direction to drive is given to it.
+so w sets alpha at any bearing and v sets rho whenever the leader is not
+abeam (cos(alpha) != 0): the bearing is fully actuated through any leader
+motion; the relative heading is the free (zero) dynamics, stable while the
+leader is ahead (`bearing_inversion`). rho* follows from the leader's
+height h = d g_z and g*: rho* = h |g*_xy| / g*_z (a ground leader, g*_z = 0,
+leaves rho free: bearing-only sensing fixes no scale).
 
-The velocity residual is nonlinear in (theta, v): Gauss-Newton linearises
-it every step like the dynamics.
+The cost (weights named as in the thesis, entries ours, see the README):
+
+* ``L``: the bearing error g_ref,k - g_k in the follower's own frame (3),
+  where g_ref,k is the bearing whose (rho, alpha) decay from the measured
+  ones towards (rho*, alpha*) at the rate k (``bearing_velocity_gain``)
+  over the horizon: the stable error dynamics the MPC is asked to follow;
+* ``M``: (v, w) against the inversion of that error dynamics at the start
+  of the horizon, (v_ref, w_ref) of `bearing_inversion` (2): the
+  cost-to-go an 80-ms horizon cannot see (the bearing terms alone would
+  spend the whole wheel budget on the fastest channel, turning);
+* ``K``: undirected edges only (App. D): the leader's bearing to the
+  follower, g_12 = -Rz(theta - chi) g with chi the leader's course, against
+  its desired value (3); zero for a directed edge;
+* ``N`` and ``KN``: the terminal own-frame and leader-frame bearing errors.
+
+The residuals are nonlinear in (g, theta): Gauss-Newton linearises them
+every step like the dynamics.
 """
+
+import math
 
 import numpy as np
 from numba import njit
@@ -53,23 +54,73 @@ from bearing_formation.systems.unicycle import UnicycleParams
 
 MESSAGE_SIZE = 5  # leader v (3, world), heading rate, heading
 
-THESIS_WEIGHTS = {
+TUNED_WEIGHTS = {
     "L": [1000.0] * 3,
-    "M": [0.001, 0.001, 100000.0],  # v_x, v_y, heading rate (Eq. 5.47's M)
-    "K": [0.0] * 3,
-    "heading": [0.0],
-    "N": [1000.0] * 3,
-    "KN": [0.0] * 3,
+    "M": [100.0, 1.0],  # v, w against the inversion's (v_ref, w_ref)
+    "K": [1000.0] * 3,  # undirected edges only
+    "N": [1.0e4] * 3,
+    "KN": [1.0e4] * 3,  # undirected edges only
 }
 
-TUNED_WEIGHTS = {
-    "L": [0.0] * 3,
-    "M": [500.0, 500.0, 0.5],
-    "K": [1000.0] * 3,
-    "heading": [50.0],
-    "N": [0.0] * 3,
-    "KN": [2.0e5] * 3,
-}
+# cos(alpha)^2 below which the range command fades out (the leader near
+# abeam, where v cannot move rho: |alpha| > 72 deg).
+ABEAM_COS2 = 0.1
+
+
+@njit(cache=True)
+def bearing_inversion(g, distance, heading, leader_velocity, g_star, gain,
+                      horizon, step, max_speed, half_track):
+    """The unicycle's bearing guidance (compiled): the commands (v, w) that
+    make the leader's horizontal position in the follower's frame,
+    r = rho (cos alpha, sin alpha), follow
+
+        rho'   = rho*' - k (rho - rho*),   alpha' = -k (alpha - alpha*),
+
+    by inverting the kinematics of the module docstring (v fades out while
+    the leader is near abeam, cos(alpha)^2 < ABEAM_COS2), and the bearings
+    g_ref (horizon + 1, 3) along that error dynamics at t = 0, step, ...
+    (v, w) are brought within the wheel limits |v| + |w| half_track <=
+    max_speed turning first: w keeps the leader ahead, v only closes the
+    range. Returns (v, w, g_ref). g* with g*_z = 0 (or a leader at the follower's
+    height) leaves rho free: rho* = rho."""
+    c, s = math.cos(heading), math.sin(heading)
+    ax = c * leader_velocity[0] + s * leader_velocity[1]
+    ay = -s * leader_velocity[0] + c * leader_velocity[1]
+    rho = max(distance * math.hypot(g[0], g[1]), 1e-3)
+    alpha = math.atan2(g[1], g[0])
+    alpha_error = alpha - math.atan2(g_star[1], g_star[0])
+    alpha_error = math.atan2(math.sin(alpha_error), math.cos(alpha_error))
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    height = distance * g[2]
+    if g_star[2] > 1e-6 and height > 1e-6:
+        cot = math.hypot(g_star[0], g_star[1]) / g_star[2]
+    else:
+        cot = 0.0
+    rho_star = height * cot if cot > 0.0 else rho
+    rho_star_rate = leader_velocity[2] * cot
+    closing = ax * ca + ay * sa - rho_star_rate + gain * (rho - rho_star)
+    v = closing * ca / max(ca * ca, ABEAM_COS2)
+    # The turn rate alpha needs at v = 0 gets the wheels first; w then
+    # takes in what the (limited) v does to alpha, and v what is left.
+    top_rate = max_speed / half_track
+    turn = (-ax * sa + ay * ca) / rho + gain * alpha_error
+    budget = max_speed - min(abs(turn), top_rate) * half_track
+    v = min(max(v, -budget), budget)
+    w = min(max(turn + v * sa / rho, -top_rate), top_rate)
+    budget = max_speed - abs(w) * half_track
+    v = min(max(v, -budget), budget)
+    g_ref = np.empty((horizon + 1, 3))
+    for k in range(horizon + 1):
+        t = k * step
+        decay = math.exp(-gain * t)
+        a_k = alpha - alpha_error * (1.0 - decay)
+        h_k = height + leader_velocity[2] * t
+        r_k = (h_k * cot if cot > 0.0 else rho) + (rho - rho_star) * decay
+        norm = math.sqrt(r_k * r_k + h_k * h_k)
+        g_ref[k, 0] = r_k * math.cos(a_k) / norm
+        g_ref[k, 1] = r_k * math.sin(a_k) / norm
+        g_ref[k, 2] = h_k / norm
+    return v, w, g_ref
 
 
 @njit(cache=True)
@@ -127,20 +178,17 @@ def _dynamics_jacobians(x, u, leader_velocity, distance):
 
 
 @njit(cache=True)
-def _stage_residuals(x, u, velocity_reference, leader_heading, bearing,
-                     leader_rate, reverse_bearing, heading_reference, sign):
-    """(r, Jx, Ju) of the stage cost, per stage (compiled): [g* - g (3),
-    velocity mismatch (2), course rate - w, leader-frame bearing error (3),
-    heading error]."""
+def _stage_residuals(x, u, bearing, input_reference, leader_heading,
+                     reverse_bearing, sign):
+    """(r, Jx, Ju) of the stage cost, per stage (compiled): [g_ref - g (3),
+    v_ref - v, w_ref - w, leader-frame bearing error (3)]."""
     M = x.shape[0]
-    r = np.empty((M, 10))
-    Jx = np.zeros((M, 10, 4))
-    Ju = np.zeros((M, 10, 2))
+    r = np.empty((M, 8))
+    Jx = np.zeros((M, 8, 4))
+    Ju = np.zeros((M, 8, 2))
     for k in range(M):
         g0, g1, g2, theta = x[k, 0], x[k, 1], x[k, 2], x[k, 3]
-        v, w = u[k, 0], u[k, 1]
-        c, s = np.cos(theta), np.sin(theta)
-        g_star, v_ref = stage(bearing, k), stage(velocity_reference, k)
+        g_ref, u_ref = stage(bearing, k), stage(input_reference, k)
         g12_star = stage(reverse_bearing, k)
         # s Rz(theta - chi) g: the edge's bearing in the leader's frame.
         cp = np.cos(theta - stage(leader_heading, k))
@@ -148,26 +196,20 @@ def _stage_residuals(x, u, velocity_reference, leader_heading, bearing,
         b0 = sign * (cp * g0 - sp * g1)
         b1 = sign * (sp * g0 + cp * g1)
         b2 = sign * g2
-        r[k, 0] = g_star[0] - g0
-        r[k, 1] = g_star[1] - g1
-        r[k, 2] = g_star[2] - g2
-        r[k, 3] = v_ref[0] - v * c
-        r[k, 4] = v_ref[1] - v * s
-        r[k, 5] = stage(leader_rate, k) - w
-        r[k, 6] = g12_star[0] - b0
-        r[k, 7] = g12_star[1] - b1
-        r[k, 8] = g12_star[2] - b2
-        error = stage(heading_reference, k) - theta  # wrapped to (-pi, pi]
-        r[k, 9] = np.pi - np.mod(np.pi - error, 2.0 * np.pi)
+        r[k, 0] = g_ref[0] - g0
+        r[k, 1] = g_ref[1] - g1
+        r[k, 2] = g_ref[2] - g2
+        r[k, 3] = u_ref[0] - u[k, 0]
+        r[k, 4] = u_ref[1] - u[k, 1]
+        r[k, 5] = g12_star[0] - b0
+        r[k, 6] = g12_star[1] - b1
+        r[k, 7] = g12_star[2] - b2
         Jx[k, 0, 0] = Jx[k, 1, 1] = Jx[k, 2, 2] = -1.0
-        Jx[k, 3, 3], Jx[k, 4, 3] = v * s, -v * c
-        Ju[k, 3, 0], Ju[k, 4, 0] = -c, -s
-        Ju[k, 5, 1] = -1.0
-        Jx[k, 6, 0], Jx[k, 6, 1] = -sign * cp, sign * sp
-        Jx[k, 7, 0], Jx[k, 7, 1] = -sign * sp, -sign * cp
-        Jx[k, 8, 2] = -sign
-        Jx[k, 6, 3], Jx[k, 7, 3] = b1, -b0  # -S_Z (s R g)
-        Jx[k, 9, 3] = -1.0
+        Ju[k, 3, 0] = Ju[k, 4, 1] = -1.0
+        Jx[k, 5, 0], Jx[k, 5, 1] = -sign * cp, sign * sp
+        Jx[k, 6, 0], Jx[k, 6, 1] = -sign * sp, -sign * cp
+        Jx[k, 7, 2] = -sign
+        Jx[k, 5, 3], Jx[k, 6, 3] = b1, -b0  # -S_Z (s R g)
     return r, Jx, Ju
 
 
@@ -179,10 +221,13 @@ class UnicycleFollowerModel:
 
         g'     = P (Rz(theta)^T v_l - v e_x) / d - w S g
         theta' = w
+
+    The wheels' 10-ms low-pass filter is not modelled (see the README:
+    modelling it changed no printed digit of the results).
     """
 
     nx, nu = 4, 2
-    nr, nr_terminal = 10, 6
+    nr, nr_terminal = 8, 6
 
     def __init__(self, params=None, leader_frame_sign=1.0):
         self.params = (params or UnicycleParams()).validate()
@@ -194,15 +239,12 @@ class UnicycleFollowerModel:
         self.A_pattern = np.array([[1, 1, 1, 1]] * 3 + [[0, 0, 0, 0]],
                                   dtype=bool)
         self.B_pattern = np.array([[1, 1]] * 3 + [[0, 1]], dtype=bool)
-        rx = np.zeros((10, 4), dtype=bool)
+        rx = np.zeros((8, 4), dtype=bool)
         rx[0:3, 0:3] = np.eye(3, dtype=bool)
-        rx[3:5, 3] = True
-        rx[6:9, 0:4] = True
-        rx[9, 3] = True
+        rx[5:8, 0:4] = True
         self.residual_x_pattern = rx
-        ru = np.zeros((10, 2), dtype=bool)
-        ru[3:5, 0] = True
-        ru[5, 1] = True
+        ru = np.zeros((8, 2), dtype=bool)
+        ru[3:5, 0:2] = np.eye(2, dtype=bool)
         self.residual_u_pattern = ru
         tx = np.zeros((6, 4), dtype=bool)
         tx[0:3, 0:3] = np.eye(3, dtype=bool)
@@ -221,18 +263,18 @@ class UnicycleFollowerModel:
         return _stage_residuals(
             np.ascontiguousarray(x, dtype=float),
             np.ascontiguousarray(u, dtype=float),
-            values("velocity_reference"), values("leader_heading")[:, 0],
-            values("bearing"), values("leader_rate")[:, 0],
-            values("reverse_bearing"), values("heading_reference")[:, 0],
+            values("bearing"), values("input_reference"),
+            values("leader_heading")[:, 0], values("reverse_bearing"),
             self.leader_frame_sign)
 
     def terminal_residuals(self, x, ref):
-        """[g* - g, leader-frame bearing error]: those rows of the stage
-        residuals, with the leader's heading at the end of the horizon."""
+        """[g_ref - g, leader-frame bearing error]: those rows of the stage
+        residuals, at the end of the horizon."""
         r, Jx, _ = self.stage_residuals(
             x[None], np.zeros((1, 2)),
-            dict(ref, leader_heading=ref["leader_heading_terminal"][None]))
-        rows = [0, 1, 2, 6, 7, 8]
+            dict(ref, bearing=ref["bearing_terminal"][None],
+                 leader_heading=ref["leader_heading_terminal"][None]))
+        rows = [0, 1, 2, 5, 6, 7]
         return r[0, rows], Jx[0, rows]
 
 
@@ -259,35 +301,39 @@ class UnicycleFollowerMpc(FollowerMpc):
     (``leader_velocity_filter`` [s]) before use or, given the noise of the
     link (``leader_velocity_noise``, sigma per axis [m/s]), fused with the
     leader position the follower sees, trusted to
-    ``leader_position_sigma`` [m] (see `update_extra_state`). ``reverse_desired_bearing`` (the leader's
-    bearing to the follower, in the leader's frame) makes the edge
-    undirected: the K terms then weigh the leader's bearing to the
-    follower against it (see the module docstring).
+    ``leader_position_sigma`` [m] (see `update_extra_state`).
+    ``bearing_velocity_gain`` k [1/s] is the rate of the error dynamics the
+    bearing is asked to follow (see `bearing_inversion`).
+    ``reverse_desired_bearing`` (the leader's bearing to the follower, in
+    the leader's frame) makes the edge undirected: the K terms then weigh
+    the leader's bearing to the follower against it; for a directed edge
+    they are zero (see the module docstring).
     """
-
 
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52), horizon=80,
                  period=0.001, weights=None, solver="auto", params=None,
                  reverse_desired_bearing=None, stage_scale=1.0,
-                 jacobian_interval=1, bearing_velocity_gain=0.5,
+                 jacobian_interval=1, bearing_velocity_gain=1.0,
                  leader_velocity_filter=0.2, leader_velocity_noise=None,
                  leader_position_sigma=1e-3):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "unicycle follower")
         w = self.weights
-        model = UnicycleFollowerModel(
-            params, 1.0 if reverse_desired_bearing is None else -1.0)
+        undirected = 0.0 if reverse_desired_bearing is None else 1.0
+        model = UnicycleFollowerModel(params, 1.0 - 2.0 * undirected)
         super().__init__(model, horizon, period,
-                         np.concatenate([w["L"], w["M"], w["K"],
-                                         w["heading"]]),
-                         np.concatenate([w["N"], w["KN"]]), solver,
-                         stage_scale, jacobian_interval)
+                         np.concatenate([w["L"], w["M"],
+                                         undirected * w["K"]]),
+                         np.concatenate([w["N"], undirected * w["KN"]]),
+                         solver, stage_scale, jacobian_interval)
         self.desired_bearing = normalized_desired_bearing(desired_bearing)
         self.leader_frame_bearing = self.desired_bearing \
             if reverse_desired_bearing is None else \
             normalized_desired_bearing(reverse_desired_bearing,
                                        "reverse desired bearing")
         self.set_bearing_velocity_gain(bearing_velocity_gain)
+        self._max_speed = model.params.max_speed
+        self._half_track = model.params.wheel_distance / 2.0
         self.leader_velocity_filter = float(require_positive(
             "leader_velocity_filter", leader_velocity_filter))
         self.fusion = None if leader_velocity_noise is None else \
@@ -307,45 +353,21 @@ class UnicycleFollowerMpc(FollowerMpc):
         self.check_distance(distance)
         N, h = self.qp.N, self.qp.h
         x0 = np.append(bearing, pose[3])
-        params = {"leader_velocity": message[None, 0:3],
+        velocity = np.ascontiguousarray(message[0:3], dtype=float)
+        params = {"leader_velocity": velocity[None],
                   "distance": np.array([[distance]])}
-        # The leader's frame: its course when it moves, else its heading,
-        # held over the (short) horizon.
-        speed = np.hypot(message[0], message[1])
-        course = np.arctan2(message[1], message[0]) if speed > 1e-3 \
-            else message[4]
+        v, w, g_ref = bearing_inversion(
+            np.ascontiguousarray(bearing, dtype=float), distance,
+            float(pose[3]), velocity, self.desired_bearing,
+            self.bearing_velocity_gain, N, h, self._max_speed,
+            self._half_track)
+        # The leader's frame (K terms): its course when it moves, else its
+        # heading, turning at the estimated course rate over the horizon.
+        course = math.atan2(message[1], message[0]) \
+            if math.hypot(message[0], message[1]) > 1e-3 else message[4]
         headings = course + course_rate * h * np.arange(N + 1)
-        # The velocity to match: the leader's plus k times the planar offset
-        # to the formation point, from bearings and d only: the follower
-        # belongs where the leader is seen along g* placed in the leader's
-        # frame, at the ground distance the leader's height allows,
-        # d g_z / g*_z (a unicycle cannot change its height). Saturated at
-        # the unicycle's top speed; zero at g = g*.
-        g_w = rotation_z(pose[3]) @ bearing
-        g_star_w = rotation_z(course) @ self.desired_bearing
-        if abs(g_star_w[2]) > 1e-6 and abs(g_w[2]) > 1e-6:
-            scale = g_w[2] / g_star_w[2]
-        else:
-            scale = 1.0
-        offset = distance * (g_w - scale * g_star_w)
-        offset[2] = 0.0
-        # Feed-forward: the formation point turns with the leader's course,
-        # at d* (-g*_w) from the leader.
-        arm = -distance * scale * g_star_w
-        feedforward = course_rate * np.array([-arm[1], arm[0], 0.0])
-        correction = self.bearing_velocity_gain * offset
-        top = self.model.params.max_speed
-        size = np.linalg.norm(correction)
-        if size > top:
-            correction *= top / size
-        velocity = message[0:3] + feedforward + correction
-        # Drive along the velocity to match.
-        heading = np.arctan2(velocity[1], velocity[0]) \
-            if np.hypot(velocity[0], velocity[1]) > 1e-3 else course
-        reference = {"heading_reference": np.array([[heading]]),
-                     "bearing": self.desired_bearing[None],
-                     "velocity_reference": velocity[None],
-                     "leader_rate": np.array([[course_rate]]),
+        reference = {"bearing": g_ref[:N], "bearing_terminal": g_ref[N],
+                     "input_reference": np.array([[v, w]]),
                      "leader_heading": headings[:N, None],
                      "leader_heading_terminal": headings[N:],
                      "reverse_bearing": self.leader_frame_bearing[None]}
@@ -408,4 +430,8 @@ class UnicycleFollowerMpc(FollowerMpc):
                                                  [course, rate], position]))
 
     def initial_input(self, reference):
-        return np.zeros(2)
+        """The inversion's (v, w), scaled into the wheel limits."""
+        command = reference["input_reference"][0]
+        wheels = np.max(np.abs(self.model.input_matrix @ command))
+        limit = self.model.params.wheel_speed_limit
+        return command * min(1.0, limit / wheels) if wheels > 0 else command
