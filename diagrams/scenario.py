@@ -9,6 +9,7 @@ so that scenario files get one-line errors.
 
 import dataclasses
 import math
+import warnings
 from typing import Optional, Union
 
 import numpy as np
@@ -244,6 +245,15 @@ class AgentSpec:
             controller.check(f"{path}.controller")
             _check_weights(self.kind, controller.weights,
                            f"{path}.controller")
+            if self.kind == "unicycle" and \
+                    float(controller.desired_bearing[0]) <= 0.0:
+                warnings.warn(
+                    f"{path} ({self.name}): a unicycle follower with desired "
+                    f"bearing {list(controller.desired_bearing)!r}, g*_x <= 0 "
+                    "(its leader abeam or behind), is the singular case: it "
+                    "cannot hold the range to a leader abeam, and with the "
+                    "leader behind it holds g* only by driving backwards "
+                    "(see the README)", stacklevel=2)
             if self.kind != "unicycle" and \
                     controller.leader_velocity_noise is not None:
                 _fail(f"{path}.controller.leader_velocity_noise",

@@ -133,7 +133,7 @@ def _fixed_unicycle_problem(horizon=10):
     g = np.array([0.3, 0.1, 0.9])
     x0, params, reference = mpc.problem(
         np.array([0, 0, 0, 0.2]), g / np.linalg.norm(g),
-        np.array([0.05, 0.01, 0.0, 0.0, 0.0]), 2.5)
+        np.array([0.05, 0.01, 0.0, 0.0, 0.0]), 2.5, holding=True)
     return mpc, x0, params, reference
 
 
@@ -336,3 +336,93 @@ def test_distance_estimator_holds_without_excitation():
 def test_bad_mpc_settings_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         QuadrotorFollowerMpc(horizon=5, **kwargs)
+
+
+def _unicycle_leader_follower(follower_position, heading, turn_rate,
+                              duration, g_star=(0.6, 0.6, 0.52)):
+    """A quadrotor leader at 2 m turning at a constant rate and one unicycle
+    follower; returns the bearing error over time and the summary."""
+    from bearing_formation.diagrams.build import build
+    from bearing_formation.diagrams.metrics import _bearings, summarize
+    from bearing_formation.diagrams.scenario import (
+        AgentSpec,
+        MpcSpec,
+        ReferenceSpec,
+        Scenario,
+    )
+    from bearing_formation.systems.bearing import normalized_desired_bearing
+    scenario = Scenario(
+        name="x", description="x",
+        reference=ReferenceSpec(turn_rates=((0.0, turn_rate),)),
+        agents=[AgentSpec(name="uav_leader", kind="quadrotor", role="leader",
+                          position=(0.0, 0.0, 2.0), velocity=(0.05, 0, 0)),
+                AgentSpec(name="ugv", kind="unicycle", role="follower",
+                          position=follower_position, heading=heading,
+                          controller=MpcSpec(leader="uav_leader",
+                                             desired_bearing=g_star))])
+    run = build(scenario).simulate(duration)
+    g = _bearings(run.agents["ugv"].pose, run.agents["uav_leader"].pose)
+    g_star = normalized_desired_bearing(g_star, warn=False)
+    error = np.linalg.norm(g_star[:, None] - g, axis=0)
+    return run.agents["ugv"].times, error, summarize(run)
+
+
+def _formation_start(g_star, leader_heading):
+    """Where a unicycle with heading `leader_heading` sees a leader at
+    (0, 0, 2) along g*."""
+    from bearing_formation.systems.bearing import rotation_z
+    g = rotation_z(leader_heading) @ (np.asarray(g_star) /
+                                      np.linalg.norm(g_star))
+    p = -g * 2.0 / g[2]
+    return (float(p[0]), float(p[1]), 0.0)
+
+
+@pytest.mark.parametrize("turn_rate", [0.02, -0.02])
+def test_unicycle_follower_holds_its_bearing_while_the_leader_turns(
+        turn_rate):
+    # A converged start (the leader at g*, the headings aligned) while the
+    # leader turns at a constant rate from t = 0 (the thesis' turns).
+    times, error, summary = _unicycle_leader_follower(
+        _formation_start((0.6, 0.6, 0.52), 0.0), 0.0, turn_rate, 4.0)
+    assert error[0] < 1e-3
+    assert np.max(error[times > 0.5]) < 5e-3
+    assert error[-1] < 1e-3
+    assert summary["mpc"]["ugv"]["failures"] == 0
+    assert summary["agents"]["ugv"]["actuator_peak"] <= 20.0 + 1e-9
+
+
+@pytest.mark.parametrize("heading", [
+    np.pi,              # the leader right behind it (at alpha = -135 deg)
+    np.pi / 2,          # the leader abeam, to its right
+    -np.pi / 2])        # ... behind on its left
+def test_unicycle_follower_brings_a_leader_behind_or_abeam_ahead(heading):
+    # At its place in the formation, turned away from the leader.
+    times, error, summary = _unicycle_leader_follower(
+        _formation_start((0.6, 0.6, 0.52), 0.0), heading, 0.0, 8.0)
+    assert error[0] > 0.7
+    assert np.max(error[times > 6.0]) < 0.01
+    assert summary["mpc"]["ugv"]["failures"] == 0
+    assert summary["agents"]["ugv"]["actuator_peak"] <= 20.0 + 1e-9
+
+
+def test_bearing_inversion_moves_the_bearing_along_its_error_dynamics():
+    # Unsaturated, the inversion's (v, w) make rho and alpha decay at the
+    # rate k: the bearing rate of the prediction model at (v, w) is the
+    # derivative of g_ref at t = 0.
+    from bearing_formation.systems.mpc.unicycle_follower import (
+        bearing_inversion,
+    )
+    g = np.array([0.62, 0.55, 0.5])
+    g /= np.linalg.norm(g)
+    v_l = np.array([0.05, 0.01, 0.002])
+    g_star = np.array([0.6, 0.6, 0.52]) / np.linalg.norm([0.6, 0.6, 0.52])
+    d, theta, h = 3.9, 0.3, 1e-4
+    v, w, g_ref, _, blend = bearing_inversion(
+        g, d, theta, v_l, g_star, 1.0, 2, h, 0.4, 0.1, 0.0, True)
+    assert blend == 0.0
+    assert abs(v) + 0.1 * abs(w) < 0.4
+    np.testing.assert_allclose(g_ref[0], g, atol=1e-12)
+    rate = UnicycleFollowerModel().dynamics(
+        np.append(g, theta)[None], np.array([[v, w]]),
+        {"leader_velocity": v_l[None], "distance": np.array([[d]])})[0, :3]
+    np.testing.assert_allclose(rate, (g_ref[1] - g_ref[0]) / h, atol=1e-4)

@@ -65,11 +65,14 @@ TUNED_WEIGHTS = {
 # cos(alpha)^2 below which the range command fades out (the leader near
 # abeam, where v cannot move rho: |alpha| > 72 deg).
 ABEAM_COS2 = 0.1
+# Offsets [m] to the formation point of the leader's frame within which
+# the approach hands over to the bearing hold (see `bearing_inversion`).
+APPROACH_RADII = (1.0, 1.5)
 
 
 @njit(cache=True)
 def bearing_inversion(g, distance, heading, leader_velocity, g_star, gain,
-                      horizon, step, max_speed, half_track):
+                      horizon, step, max_speed, half_track, course, holding):
     """The unicycle's bearing guidance (compiled): the commands (v, w) that
     make the leader's horizontal position in the follower's frame,
     r = rho (cos alpha, sin alpha), follow
@@ -81,7 +84,19 @@ def bearing_inversion(g, distance, heading, leader_velocity, g_star, gain,
     g_ref (horizon + 1, 3) along that error dynamics at t = 0, step, ...
     (v, w) are brought within the wheel limits |v| + |w| half_track <=
     max_speed turning first: w keeps the leader ahead, v only closes the
-    range. Returns (v, w, g_ref). g* with g*_z = 0 (or a leader at the follower's
+    range.
+
+    Until the follower is ``holding`` (a latch the caller keeps, see
+    `UnicycleFollowerMpc`), it first drives forward to the formation point
+    of the leader's frame, where the leader is seen at g* with the
+    follower's heading along the leader's course (chi): its offset to the
+    follower, from the bearing, d and chi only, decides the blend lambda of
+    the two commands (1 beyond APPROACH_RADII[1], 0 within [0]). That
+    point is one of the one-parameter family of places (rho*, alpha*) on
+    the circle about the leader, the one with relative heading 0: arriving
+    there leaves the zero dynamics at rest instead of wherever the bearing
+    happened to settle (where two followers could meet).
+    Returns (v, w, g_ref, offset, lambda). g* with g*_z = 0 (or a leader at the follower's
     height) leaves rho free: rho* = rho."""
     c, s = math.cos(heading), math.sin(heading)
     ax = c * leader_velocity[0] + s * leader_velocity[1]
@@ -109,6 +124,28 @@ def bearing_inversion(g, distance, heading, leader_velocity, g_star, gain,
     w = min(max(turn + v * sa / rho, -top_rate), top_rate)
     budget = max_speed - abs(w) * half_track
     v = min(max(v, -budget), budget)
+    # The formation point of the leader's frame: offset = (p_l - p_f) -
+    # rho* (cos, sin)(chi + alpha*) (horizontal, world).
+    beta = heading + alpha
+    target = course + alpha - alpha_error
+    ox = rho * math.cos(beta) - rho_star * math.cos(target)
+    oy = rho * math.sin(beta) - rho_star * math.sin(target)
+    offset = math.hypot(ox, oy)
+    lam = 0.0 if holding else min(max(
+        (offset - APPROACH_RADII[0]) / (APPROACH_RADII[1] - APPROACH_RADII[0]),
+        0.0), 1.0)
+    if lam > 0.0:
+        # Forward along the leader's velocity plus k times the offset.
+        vx = leader_velocity[0] + gain * ox
+        vy = leader_velocity[1] + gain * oy
+        speed = math.hypot(vx, vy)
+        direction = math.atan2(vy, vx) if speed > 1e-3 else course
+        error = direction - heading
+        error = math.atan2(math.sin(error), math.cos(error))
+        w_go = min(max(2.0 * gain * error, -top_rate), top_rate)
+        v_go = min(max(0.0, vx * c + vy * s), max_speed - abs(w_go) * half_track)
+        v = lam * v_go + (1.0 - lam) * v
+        w = lam * w_go + (1.0 - lam) * w
     g_ref = np.empty((horizon + 1, 3))
     for k in range(horizon + 1):
         t = k * step
@@ -120,7 +157,7 @@ def bearing_inversion(g, distance, heading, leader_velocity, g_star, gain,
         g_ref[k, 0] = r_k * math.cos(a_k) / norm
         g_ref[k, 1] = r_k * math.sin(a_k) / norm
         g_ref[k, 2] = h_k / norm
-    return v, w, g_ref
+    return v, w, g_ref, offset, lam
 
 
 @njit(cache=True)
@@ -179,9 +216,10 @@ def _dynamics_jacobians(x, u, leader_velocity, distance):
 
 @njit(cache=True)
 def _stage_residuals(x, u, bearing, input_reference, leader_heading,
-                     reverse_bearing, sign):
-    """(r, Jx, Ju) of the stage cost, per stage (compiled): [g_ref - g (3),
-    v_ref - v, w_ref - w, leader-frame bearing error (3)]."""
+                     reverse_bearing, bearing_scale, sign):
+    """(r, Jx, Ju) of the stage cost, per stage (compiled): [s_g (g_ref -
+    g) (3), v_ref - v, w_ref - w, leader-frame bearing error (3)], s_g the
+    ``bearing_scale`` (1 - 0.9 lambda of `bearing_inversion`)."""
     M = x.shape[0]
     r = np.empty((M, 8))
     Jx = np.zeros((M, 8, 4))
@@ -196,21 +234,30 @@ def _stage_residuals(x, u, bearing, input_reference, leader_heading,
         b0 = sign * (cp * g0 - sp * g1)
         b1 = sign * (sp * g0 + cp * g1)
         b2 = sign * g2
-        r[k, 0] = g_ref[0] - g0
-        r[k, 1] = g_ref[1] - g1
-        r[k, 2] = g_ref[2] - g2
+        scale = stage(bearing_scale, k)
+        r[k, 0] = scale * (g_ref[0] - g0)
+        r[k, 1] = scale * (g_ref[1] - g1)
+        r[k, 2] = scale * (g_ref[2] - g2)
         r[k, 3] = u_ref[0] - u[k, 0]
         r[k, 4] = u_ref[1] - u[k, 1]
         r[k, 5] = g12_star[0] - b0
         r[k, 6] = g12_star[1] - b1
         r[k, 7] = g12_star[2] - b2
-        Jx[k, 0, 0] = Jx[k, 1, 1] = Jx[k, 2, 2] = -1.0
+        Jx[k, 0, 0] = Jx[k, 1, 1] = Jx[k, 2, 2] = -scale
         Ju[k, 3, 0] = Ju[k, 4, 1] = -1.0
         Jx[k, 5, 0], Jx[k, 5, 1] = -sign * cp, sign * sp
         Jx[k, 6, 0], Jx[k, 6, 1] = -sign * sp, -sign * cp
         Jx[k, 7, 2] = -sign
         Jx[k, 5, 3], Jx[k, 6, 3] = b1, -b0  # -S_Z (s R g)
     return r, Jx, Ju
+
+
+def leader_course(message):
+    """The direction of the leader's velocity, or its heading when it
+    stands still."""
+    if math.hypot(message[0], message[1]) > 1e-3:
+        return math.atan2(message[1], message[0])
+    return float(message[4])
 
 
 class UnicycleFollowerModel:
@@ -265,7 +312,7 @@ class UnicycleFollowerModel:
             np.ascontiguousarray(u, dtype=float),
             values("bearing"), values("input_reference"),
             values("leader_heading")[:, 0], values("reverse_bearing"),
-            self.leader_frame_sign)
+            values("bearing_scale")[:, 0], self.leader_frame_sign)
 
     def terminal_residuals(self, x, ref):
         """[g_ref - g, leader-frame bearing error]: those rows of the stage
@@ -341,37 +388,48 @@ class UnicycleFollowerMpc(FollowerMpc):
                                  leader_position_sigma)
         # [initialised, v (3), course, course rate, p (3)] of the leader.
         self._leader_index = self.DeclareDiscreteState(9)
+        # 1 once the approach has handed over to the bearing hold.
+        self._holding_index = self.DeclareDiscreteState(1)
         self.DeclareVectorInputPort("follower_pose", 4)
         self.DeclareVectorInputPort("bearing", 3)
         self.DeclareVectorInputPort("leader_message", MESSAGE_SIZE)
         self.DeclareVectorInputPort("distance", 1)
         self.declare_command_output()
 
-    def problem(self, pose, bearing, message, distance, course_rate=0.0):
+    def problem(self, pose, bearing, message, distance, course_rate=0.0,
+                holding=False):
         """(x0, params, reference); `course_rate` is the estimated rate of
-        the leader's course (see `update_extra_state`)."""
+        the leader's course, `holding` the latch of the approach (see
+        `update_extra_state`)."""
         self.check_distance(distance)
         N, h = self.qp.N, self.qp.h
         x0 = np.append(bearing, pose[3])
         velocity = np.ascontiguousarray(message[0:3], dtype=float)
         params = {"leader_velocity": velocity[None],
                   "distance": np.array([[distance]])}
-        v, w, g_ref = bearing_inversion(
-            np.ascontiguousarray(bearing, dtype=float), distance,
-            float(pose[3]), velocity, self.desired_bearing,
-            self.bearing_velocity_gain, N, h, self._max_speed,
-            self._half_track)
-        # The leader's frame (K terms): its course when it moves, else its
-        # heading, turning at the estimated course rate over the horizon.
-        course = math.atan2(message[1], message[0]) \
-            if math.hypot(message[0], message[1]) > 1e-3 else message[4]
+        # The leader's frame: its course when it moves, else its heading,
+        # turning at the estimated course rate over the horizon (K terms).
+        course = leader_course(message)
+        v, w, g_ref, _, blend = self._inversion(pose, bearing, velocity,
+                                                distance, course, holding, N)
         headings = course + course_rate * h * np.arange(N + 1)
         reference = {"bearing": g_ref[:N], "bearing_terminal": g_ref[N],
                      "input_reference": np.array([[v, w]]),
+                     # A tenth of the bearing terms stays through the
+                     # approach: it keeps the QP's Hessian well conditioned.
+                     "bearing_scale": np.array([[1.0 - 0.9 * blend]]),
                      "leader_heading": headings[:N, None],
                      "leader_heading_terminal": headings[N:],
                      "reverse_bearing": self.leader_frame_bearing[None]}
         return x0, params, reference
+
+    def _inversion(self, pose, bearing, velocity, distance, course,
+                   holding, horizon):
+        return bearing_inversion(
+            np.ascontiguousarray(bearing, dtype=float), distance,
+            float(pose[3]), velocity, self.desired_bearing,
+            self.bearing_velocity_gain, horizon, self.qp.h, self._max_speed,
+            self._half_track, course, holding)
 
     def read_problem(self, context):
         _, vx, vy, vz, _, course_rate = context.get_discrete_state(
@@ -381,7 +439,8 @@ class UnicycleFollowerMpc(FollowerMpc):
         return self.problem(self.get_input_port(0).Eval(context),
                             self.get_input_port(1).Eval(context), message,
                             float(self.get_input_port(3).Eval(context)[0]),
-                            course_rate)
+                            course_rate, bool(context.get_discrete_state(
+                                self._holding_index).get_value()[0]))
 
     def update_extra_state(self, context, discrete_state):
         """Estimates the leader's velocity and the rate of its course (a
@@ -428,6 +487,16 @@ class UnicycleFollowerMpc(FollowerMpc):
         discrete_state.set_value(self._leader_index,
                                  np.concatenate([[1.0], velocity,
                                                  [course, rate], position]))
+        # The approach ends (for good) once the follower is within
+        # APPROACH_RADII[0] of the formation point of the leader's frame.
+        if not context.get_discrete_state(self._holding_index).get_value()[0]:
+            offset = self._inversion(
+                self.get_input_port(0).Eval(context),
+                self.get_input_port(1).Eval(context), velocity,
+                float(self.get_input_port(3).Eval(context)[0]), course,
+                False, 0)[3]
+            if offset < APPROACH_RADII[0]:
+                discrete_state.set_value(self._holding_index, [1.0])
 
     def initial_input(self, reference):
         """The inversion's (v, w), scaled into the wheel limits."""
