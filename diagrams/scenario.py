@@ -248,7 +248,8 @@ class AgentSpec:
             if self.kind == "unicycle" and \
                     float(controller.desired_bearing[0]) <= 0.0:
                 warnings.warn(
-                    f"{path} ({self.name}): a unicycle follower with desired "
+                    f"{path}.controller.desired_bearing ({self.name}): a "
+                    "unicycle follower with desired "
                     f"bearing {list(controller.desired_bearing)!r}, g*_x <= 0 "
                     "(its leader abeam or behind), is the singular case: it "
                     "cannot hold the range to a leader abeam, and with the "

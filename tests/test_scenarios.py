@@ -159,6 +159,26 @@ def test_invalid_scenarios_name_the_key_path(agents, match):
         Scenario(name="x", description="x", agents=agents)
 
 
+@pytest.mark.parametrize("g_star", [(0.0, 0.8, 0.6), (-0.6, 0.6, 0.52)])
+def test_a_unicycle_follower_with_the_leader_abeam_or_behind_warns(g_star):
+    agents = [_agent(name="lead", role="leader"),
+              _agent(name="f", role="follower", controller=MpcSpec(
+                  leader="lead", desired_bearing=g_star))]
+    with pytest.warns(UserWarning, match=r"agents\[1\].controller."
+                      r"desired_bearing \(f\).*g\*_x <= 0.*singular"):
+        Scenario(name="x", description="x", agents=agents)
+
+
+def test_a_unicycle_follower_with_the_leader_ahead_does_not_warn():
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Scenario(name="x", description="x", agents=[
+            _agent(name="lead", role="leader"),
+            _agent(name="f", role="follower", controller=MpcSpec(
+                leader="lead", desired_bearing=(0.6, 0.8, 0.0)))])
+
+
 def test_noise_for_an_unknown_agent_is_rejected():
     with pytest.raises(ValueError, match="noise.velocity.ghost"):
         Scenario(name="x", description="x", agents=[_agent()],
@@ -229,25 +249,44 @@ def test_team_meets_the_reachable_targets_over_50_s(distance):
     assert uav["bearing_error"]["max_after_20s"] < 0.05
     assert uav["velocity_error_mps"]["max_after_20s"] < 0.02
     assert summary["agents"]["uav_follower"]["max_abs_yaw_rad"] < 0.1
-    for ugv in ("ugv_1", "ugv_2"):
-        assert _edge(summary, ugv)["bearing_error"]["final"] < 0.02
+    if distance == "true":
+        _assert_unicycles_hold_their_bearing(summary, 0.02, 1e-3, 20.0)
+    else:
+        _assert_unicycles_hold_their_bearing(summary, 0.05, 5e-3)
+    # No two robots meet (the unicycles' relative headings are free).
+    assert summary["min_separation_m"] > 0.1
+
+
+def _assert_unicycles_hold_their_bearing(summary, max_after_20s, final,
+                                         settling_s=None):
+    unicycles = [name for name, agent in summary["agents"].items()
+                 if agent["kind"] == "unicycle" and agent["role"] == "follower"]
+    assert unicycles
+    for ugv in unicycles:
+        error = _edge(summary, ugv)["bearing_error"]
+        assert error["max_after_20s"] < max_after_20s, ugv
+        assert error["final"] < final, ugv
+        if settling_s is not None:
+            assert error["settling_time_s"] is not None, ugv
+            assert error["settling_time_s"] <= settling_s, ugv
         assert summary["agents"][ugv]["actuator_peak"] <= 20.0 + 1e-9
-    assert summary["min_separation_m"] > 0.05
     assert all(s["failures"] == 0 for s in summary["mpc"].values())
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "out of reach for a unicycle: while the leader turns (30-40 s) no "
-    "formation keeps the leader at g* in the unicycle's own frame with its "
-    "heading along its path (see the README, 'What is out of reach')"))
-def test_ugv_bearing_error_stays_below_0_05_after_20_s():
-    _, summary = _run("uav-ugv")
-    assert _edge(summary, "ugv_1")["bearing_error"]["max_after_20s"] < 0.05
+@pytest.mark.parametrize("name", ["uav-ugv", "uav-2ugv"])
+def test_unicycles_hold_their_own_frame_bearing_through_the_turns(name):
+    # The bearing fixes only g* in the follower's own frame: it is fully
+    # actuated while the leader is ahead (README, 'Unicycle followers').
+    _, summary = _run(name)
+    _assert_unicycles_hold_their_bearing(summary, 0.02, 1e-3, 20.0)
+    assert summary["min_separation_m"] > 0.3
 
 
 @pytest.mark.slow
-def test_team_noise_keeps_every_follower_near_its_bearing():
-    _, summary = _run("team-noise", seed=1)
+@pytest.mark.parametrize("seed", [1, 2])
+def test_team_noise_keeps_every_follower_near_its_bearing(seed):
+    _, summary = _run("team-noise", seed=seed)
     for edge in summary["edges"]:
         assert edge["bearing_error"]["final"] < 0.1, edge["from"]
+    _assert_unicycles_hold_their_bearing(summary, 0.1, 0.02)
