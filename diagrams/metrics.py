@@ -1,6 +1,8 @@
 """A `Run` -> the `summary.json` contract (keys are added, never renamed).
 
-Times are in seconds, distances in metres, angles in radians. Bearings and
+Times are in seconds, distances in metres, angles in radians unless a key
+says otherwise (`bearing_angle_deg`); `bearing_error` is the chord
+||g* - g|| between unit vectors (0 to 2), not an angle. Bearings and
 distances are computed from the true logged poses (not the noisy
 measurements), so they judge what the formation really did.
 """
@@ -18,6 +20,51 @@ def _final_and_max_after(times, values, after):
     mask = times >= after
     late = values[mask] if np.any(mask) else values[-1:]
     return float(values[-1]), float(np.max(late))
+
+
+#: A bearing error counts as settled below this chord (about 2.9 deg).
+SETTLED_BELOW = 0.05
+
+
+def _max_last(times, values, window):
+    """The largest value over the last `window` seconds of the run."""
+    return float(np.max(values[times >= times[-1] - window]))
+
+
+def settling_time(times, values, threshold=SETTLED_BELOW):
+    """The first time after which `values` stay below `threshold` (the
+    first sample if they always do), or None if the last sample is not
+    below it."""
+    above = np.flatnonzero(values >= threshold)
+    if above.size == 0:
+        return float(times[0])
+    if above[-1] == values.size - 1:
+        return None
+    return float(times[above[-1] + 1])
+
+
+def chord_to_degrees(chord):
+    """The angle between two unit vectors from the chord ||a - b|| (0 to 2)
+    between them: 2 asin(chord / 2), in degrees."""
+    return np.degrees(2.0 * np.arcsin(np.clip(np.asarray(chord) / 2.0,
+                                              0.0, 1.0)))
+
+
+def degrees_to_chord(degrees):
+    """The inverse of `chord_to_degrees`."""
+    return 2.0 * np.sin(np.radians(np.clip(degrees, 0.0, 180.0)) / 2.0)
+
+
+def bearing_error_figures(times, error):
+    """The `bearing_error` (chord) and `bearing_angle_deg` entries of an
+    edge from its chord error against time."""
+    final, late = _final_and_max_after(times, error, 20.0)
+    last = _max_last(times, error, 10.0)
+    chord = {"final": final, "max_after_20s": late, "max_last_10s": last,
+             "settling_time_s": settling_time(times, error)}
+    angle = {key: float(chord_to_degrees(chord[key]))
+             for key in ("final", "max_after_20s", "max_last_10s")}
+    return chord, angle
 
 
 def _bearings(observer_pose, target_pose):
@@ -88,8 +135,8 @@ def summarize(run):
             g_star = normalized_desired_bearing(desired, warn=False)
             error = np.linalg.norm(
                 g_star[:, None] - _bearings(a.pose, b.pose), axis=0)
-            final, late = _final_and_max_after(times, error, 20.0)
-            edge["bearing_error"] = {"final": final, "max_after_20s": late}
+            edge["bearing_error"], edge["bearing_angle_deg"] = \
+                bearing_error_figures(times, error)
         final, late = _final_and_max_after(times, velocity_error, 20.0)
         edge["velocity_error_mps"] = {"final": final, "max_after_20s": late}
         edge["distance_m"] = {"final": float(distance[-1]),

@@ -9,7 +9,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bearing_formation.diagrams.metrics import _bearings, edges_of  # noqa: E402
+from bearing_formation.diagrams.metrics import (  # noqa: E402
+    _bearings, chord_to_degrees, degrees_to_chord, edges_of, settling_time)
 from bearing_formation.diagrams.scenario import TrackingSpec  # noqa: E402
 from bearing_formation.systems.bearing import normalized_desired_bearing  # noqa: E402
 from bearing_formation.systems.distance_follower import polar_coordinates  # noqa: E402
@@ -82,7 +83,15 @@ def plot_errors(run, folder):
             axes[k].plot(a.times, np.linalg.norm(g_star[:, None] - g,
                                                  axis=0), "k", lw=1,
                          label="||g* - g||")
-            axes[k].set_ylabel("bearing error [-]")
+            axes[k].set_ylabel("bearing error, chord [-]")
+            axes[k].secondary_yaxis(
+                "right", functions=(chord_to_degrees, degrees_to_chord)) \
+                .set_ylabel("angle [deg]")
+            settled = settling_time(a.times, np.linalg.norm(
+                g_star[:, None] - g, axis=0))
+            if settled is not None:
+                axes[k].axvline(settled, color="0.5", ls="--", lw=0.8,
+                                label=f"settled ({settled:.1f} s)")
             axes[k].set_title(f"bearing error {observer} -> {target}")
         else:
             polar = np.array([polar_coordinates(a.pose[:, i], b.pose[:, i])

@@ -33,16 +33,26 @@ def write_report(summary, description, figures, folder):
                if "actuator_peak" in agent else "-") + " |")
     if summary["edges"]:
         lines += ["", "## Edges (observer -> observed)", "",
-                  "| edge | bearing error final / max after 20 s | velocity "
-                  "error final [m/s] | distance final / min [m] |",
-                  "| --- | --- | --- | --- |"]
+                  "Bearing error: the chord ||g* - g|| (0 to 2); the angle "
+                  "between g and g* in degrees; settled: the first time "
+                  "after which the chord stays below 0.05.", "",
+                  "| edge | bearing error final / max after 20 s / max last "
+                  "10 s | angle final / max after 20 s / max last 10 s "
+                  "[deg] | settled [s] | velocity error final [m/s] | "
+                  "distance final / min [m] |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        keys = ("final", "max_after_20s", "max_last_10s")
         for edge in summary["edges"]:
             bearing = edge.get("bearing_error")
+            angle = edge.get("bearing_angle_deg")
             velocity = edge.get("velocity_error_mps")
             lines.append(
                 f"| {edge['from']} -> {edge['to']} | "
-                + (f"{_fmt(bearing['final'])} / "
-                   f"{_fmt(bearing['max_after_20s'])}" if bearing else "-")
+                + (" / ".join(_fmt(bearing.get(k)) for k in keys)
+                   if bearing else "-") + " | "
+                + (" / ".join(_fmt(angle[k]) for k in keys)
+                   if angle else "-") + " | "
+                + (_fmt(bearing.get("settling_time_s")) if bearing else "-")
                 + f" | {_fmt(velocity['final']) if velocity else '-'} | "
                 + f"{_fmt(edge['distance_m']['final'])} / "
                 + f"{_fmt(edge['distance_m']['min'])} |")
