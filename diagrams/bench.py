@@ -14,6 +14,7 @@ from pydrake.solvers import MathematicalProgram, OsqpSolver
 
 from bearing_formation.diagrams.build import build
 from bearing_formation.diagrams.library import get_scenario
+from bearing_formation.systems.mpc.follower import StepRecorder
 
 KINDS = {"quadrotor": "uav_follower", "unicycle": "ugv_1"}
 
@@ -66,21 +67,24 @@ def bench_mpc(steps, baseline_steps):
     Ts = 1 ms), and the naive baseline on the same problems."""
     built = build(get_scenario("team"))
     for mpc in built.mpcs.values():
-        mpc.record = []
-    built.simulate(steps * 0.001 + 1e-9)
+        mpc.recorder = StepRecorder(keep_problems=True)
+    run = built.simulate(steps * 0.001 + 1e-9)
     report, baseline, speedup = {}, {}, {}
     for kind, name in KINDS.items():
         mpc = built.mpcs[name]
-        n = min(steps, len(mpc.step_times))
+        record = mpc.recorder
+        n = min(steps, len(record.step_times))
         report[kind] = dict(
-            _percentiles(mpc.step_times[:n]),
-            linearize_median=float(1e3 * np.median(mpc.linearize_times[:n])),
-            solve_median=float(1e3 * np.median(mpc.solve_times[:n])),
-            qp_iterations_median=float(np.median(mpc.iterations[:n]))
-            if mpc.iterations else None,
+            _percentiles(record.step_times[:n]),
+            linearize_median=float(1e3 * np.median(
+                record.linearize_times[:n])),
+            solve_median=float(1e3 * np.median(record.solve_times[:n])),
+            qp_iterations_median=float(np.median(record.iterations[:n]))
+            if record.iterations else None,
             steps=n, solver=mpc.solver_name,
-            jacobian_interval=mpc.jacobian_interval, failures=mpc.failures)
-        problems = mpc.record[:n]
+            jacobian_interval=mpc.jacobian_interval,
+            failures=run.mpc_stats[name]["failures"])
+        problems = record.problems[:n]
         # The same states, spread over the run.
         picks = np.linspace(0, len(problems) - 1,
                             min(baseline_steps, len(problems))).astype(int)

@@ -10,6 +10,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
 from bearing_formation.diagrams.scenario import DistanceFollowerSpec, MpcSpec, TrackingSpec
+from bearing_formation.systems.mpc.follower import StepRecorder
 from bearing_formation.systems.distance_follower import (
     DistanceFollowerController,
     DistanceFollowerGains,
@@ -66,8 +67,6 @@ class BuiltScenario:
                 x0[5] = spec.heading
                 x0[6:9] = spec.velocity
             plant_context.SetContinuousState(x0)
-        for mpc in self.mpcs.values():
-            mpc.reset(mpc.GetMyMutableContextFromRoot(context))
 
     def simulate(self, duration=None, seed=None, progress=None):
         """Runs the scenario from its initial conditions; returns a `Run`."""
@@ -82,6 +81,10 @@ class BuiltScenario:
         self.diagram.SetRandomContext(
             context, RandomGenerator(0 if seed is None else int(seed)))
         self.set_initial_conditions(context)
+        for mpc in self.mpcs.values():  # this run's step times
+            keep = mpc.recorder is not None and \
+                mpc.recorder.problems is not None
+            mpc.recorder = StepRecorder(keep_problems=keep)
         simulator.Initialize()
         start = time.perf_counter()
         if progress is None:
@@ -129,8 +132,9 @@ class Run:
                 velocity=logs["velocity"].data().copy(),
                 actuator=actuator.copy(),
                 command=logs["command"].data().copy())
-        self.mpc_stats = {name: mpc.statistics()
-                          for name, mpc in built.mpcs.items()}
+        self.mpc_stats = {
+            name: mpc.statistics(mpc.GetMyContextFromRoot(context))
+            for name, mpc in built.mpcs.items()}
 
     def reference_positions(self, name):
         """The reference positions (3, n) at the agent's log times."""

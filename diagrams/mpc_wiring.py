@@ -159,7 +159,7 @@ def add_mpc_follower(builder, built, follower, leader):
     distance = _add_distance_source(builder, built, follower, leader, spec,
                                     sensor, message)
     builder.Connect(distance, mpc.GetInputPort("distance"))
-    command = mpc.get_output_port()
+    command = mpc.GetOutputPort("command")
     builder.Connect(command, follower.system.GetInputPort(
         "wrench" if follower.spec.kind == "quadrotor" else "command"))
     follower.command_output = command

@@ -2,6 +2,7 @@ import json
 
 from bearing_formation.diagrams import bench
 from bearing_formation.diagrams.cli import main
+from bearing_formation.systems.mpc.follower import StepRecorder
 
 
 def test_bench_report_has_the_documented_keys(tmp_path, monkeypatch, capsys):
@@ -38,10 +39,10 @@ def test_naive_baseline_solves_the_same_problem():
     from bearing_formation.diagrams.library import get_scenario
     built = build(get_scenario("uav-ugv"))
     mpc = built.mpcs["ugv_1"]
-    mpc.record = []
+    mpc.recorder = StepRecorder(keep_problems=True)
     built.simulate(0.005)
-    assert len(mpc.record) >= 5
-    assert bench.naive_step(mpc, mpc.record[-1])
+    assert len(mpc.recorder.problems) == 5
+    assert bench.naive_step(mpc, mpc.recorder.problems[-1])
 
 
 def test_team_bench_reports_every_mpc_step_of_the_run():

@@ -1,7 +1,10 @@
 import numpy as np
 import pytest
 
+from bearing_formation.diagrams.build import build
+from bearing_formation.diagrams.library import get_scenario
 from bearing_formation.systems.mpc.distance import DistanceEstimator
+from bearing_formation.systems.mpc.follower import WarmStart
 from bearing_formation.systems.mpc.ocp import rk4_step
 from bearing_formation.systems.mpc.quadrotor_follower import (
     QuadrotorFollowerModel,
@@ -281,21 +284,53 @@ def test_riccati_active_set_matches_clarabel_with_saturated_rotors():
 
 def test_failed_solve_applies_the_shifted_previous_plan():
     mpc, x0, params, reference = _fixed_unicycle_problem(horizon=20)
+    warm = WarmStart()
     plan = np.zeros(mpc.qp.n + 1)
-    command, plan = mpc.step(x0, params, reference, plan)
+    command, plan, solved, _ = mpc.step(x0, params, reference, plan, warm)
+    assert solved
     _, U = mpc.qp.split(plan[1:])
     good = mpc.backend.solve
 
-    def failing(z, y):
-        result = good(z, y)
+    def failing(z, y, warm=None):
+        result = good(z, y, warm)
         result.z[:] = np.nan
         return result
     mpc.backend.solve = failing
-    command2, plan2 = mpc.step(x0, params, reference, plan)
-    assert mpc.failures == 1 and mpc.solves == 2
+    command2, plan2, solved2, _ = mpc.step(x0, params, reference, plan,
+                                           warm)
+    assert not solved2 and warm.duals is None
     np.testing.assert_allclose(command2, U[1])
     assert np.all(np.isfinite(plan2))
-    assert mpc.statistics()["failures"] == 1
+
+
+def test_a_programming_error_in_a_solve_is_raised_not_counted():
+    mpc, x0, params, reference = _fixed_unicycle_problem(horizon=20)
+
+    def broken(z, y, warm=None):
+        raise TypeError("a bug, not a failed solve")
+    mpc.backend.solve = broken
+    with pytest.raises(TypeError, match="a bug"):
+        mpc.step(x0, params, reference, np.zeros(mpc.qp.n + 1), WarmStart())
+
+
+def test_solver_statistics_output_counts_failures_in_a_run():
+    built = build(get_scenario("uav-ugv"))
+    mpc = built.mpcs["ugv_1"]
+    good = mpc.backend.solve
+    calls = []
+
+    def fail_from_the_fifth(z, y, warm=None):
+        result = good(z, y, warm)
+        calls.append(1)
+        if len(calls) > 5:
+            result.success = False
+        return result
+    mpc.backend.solve = fail_from_the_fifth
+    run = built.simulate(0.012)
+    # One warm-up call at Initialize, then 12 steps: calls 6 to 13 fail.
+    assert len(calls) == 13
+    assert run.mpc_stats["ugv_1"]["solves"] == 12
+    assert run.mpc_stats["ugv_1"]["failures"] == 8
 
 
 def test_distance_estimator_converges_under_relative_motion():

@@ -1,10 +1,22 @@
 """The LeafSystem shared by the follower MPCs: a periodic real-time
-iteration whose command and plan live in discrete state."""
+iteration whose whole warm start lives in the Context.
+
+Drake's rule: state lives in the Context, member fields are configuration.
+The command, the plan and the solver statistics are discrete state; the
+rest of what one iteration hands the next (QP duals, the Jacobians of the
+last refresh and the steps since, the backend's multipliers, active set and
+factor) is one `WarmStart` in abstract state. An initialization event sets
+all of it from the context's inputs, so `Simulator.Initialize()` is all a
+run needs, and one diagram serves many contexts (Monte Carlo, two
+simulators side by side, a context set back and run again). What sits on
+the system is scratch, overwritten before use, and caches keyed to the
+`WarmStart` they were computed from."""
 
 import os
 import time
 
 import numpy as np
+from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from bearing_formation.systems.checks import require_positive
@@ -62,6 +74,48 @@ def diagonal_weights(defaults, overrides, name):
     return weights
 
 
+class WarmStart:
+    """What one real-time iteration hands the next (abstract state).
+
+    Its arrays are never written in place: every step stores new ones. So
+    a copy (Drake copies abstract state when it clones a context or applies
+    an update) can share them, and copying costs microseconds."""
+
+    def __init__(self):
+        self.duals = None  # the QP's constraint duals (OSQP), unshifted
+        self.jacobians = None  # of the last refresh (see MultipleShootingQp)
+        self.generation = 0  # stamp of the Jacobians' refresh (cache key)
+        self.steps_since_refresh = 0
+        self.solver = {}  # the backend's own: multipliers, factor, rho
+
+    def __deepcopy__(self, memo):
+        other = WarmStart.__new__(WarmStart)
+        other.__dict__.update(self.__dict__)
+        other.solver = dict(self.solver)
+        return other
+
+
+class StepRecorder:
+    """Wall-clock times of the steps of one MPC (not state: measurements
+    a caller asks for). ``problems``, when a list, also keeps every step's
+    (x0, params, reference, plan), e.g. to replay them in a benchmark."""
+
+    def __init__(self, keep_problems=False):
+        self.step_times, self.linearize_times = [], []
+        self.solve_times, self.iterations = [], []
+        self.problems = [] if keep_problems else None
+
+
+#: Layout of the ``solver_statistics`` output.
+STATISTICS = ("solves", "failures", "consecutive_failures",
+              "last_iterations")
+
+
+class SolverFailure(RuntimeError):
+    """A solve that did not produce a usable plan (what the fallback is
+    for; programming errors are not caught)."""
+
+
 class FollowerMpc(LeafSystem):
     """Base of the follower MPCs (float only: it calls a solver).
 
@@ -69,10 +123,12 @@ class FollowerMpc(LeafSystem):
     model about the previous plan shifted by one interval, solves one QP
     (or the full NLP for IPOPT/SNOPT) and stores the first input in the
     discrete state behind the ``command`` output, so the output is not
-    direct feedthrough. When a solve fails, returns non-finite values or
-    leaves the input bounds, the shifted previous plan is applied instead
-    and the failure is counted. The QP duals used for the next warm start
-    are a solver cache outside the context.
+    direct feedthrough. When a solve fails (the solver reports failure,
+    returns non-finite values or leaves the input bounds) the shifted
+    previous plan is applied instead and the failure is counted; any other
+    exception propagates. ``solver_statistics`` outputs
+    [solves, failures, consecutive failures, QP iterations of the last
+    step]. State: see the module docstring.
     """
 
     DEFAULT_SOLVER = "riccati"
@@ -98,14 +154,17 @@ class FollowerMpc(LeafSystem):
         self.jacobian_interval = jacobian_interval
         self._command_index = self.DeclareDiscreteState(model.nu)
         self._plan_index = self.DeclareDiscreteState(self.qp.n + 1)
-        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
-        self._y = None
-        # Set to a list to keep every step's (x0, params, reference, plan),
-        # e.g. to replay the same problems in a benchmark.
-        self.record = None
+        self._statistics_index = self.DeclareDiscreteState(len(STATISTICS))
+        self._warm_start_index = self.DeclareAbstractState(
+            AbstractValue.Make(WarmStart()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0,
+                                                    self._update)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
+        #: A `StepRecorder` to time the steps (the caller's; None: untimed).
+        self.recorder = None
         self._warmed_up = False
+        self._default_discrete = None
         self._input_box = self._command_box(model)
-        self.reset_statistics()
 
     def set_bearing_velocity_gain(self, gain):
         """k of the bearing guidance added to the velocity to match."""
@@ -121,7 +180,10 @@ class FollowerMpc(LeafSystem):
                 f"finite, got {distance!r}")
 
     def declare_command_output(self, name="command"):
-        return self.DeclareStateOutputPort(name, self._command_index)
+        port = self.DeclareStateOutputPort(name, self._command_index)
+        self.DeclareStateOutputPort("solver_statistics",
+                                    self._statistics_index)
+        return port
 
     # ---- subclasses -------------------------------------------------
     def read_problem(self, context):
@@ -131,37 +193,35 @@ class FollowerMpc(LeafSystem):
     def initial_input(self, reference):
         raise NotImplementedError
 
+    def update_extra_state(self, context, discrete_state):
+        """Subclasses' own discrete state, updated before each step."""
+
     # ---- the real-time iteration ------------------------------------
-    def reset(self, context):
-        """Clears the plan and the statistics and sets the command to the
-        initial guess of the first solve (call before a run, once the
-        agents' initial states are in the context)."""
+    def _initialize(self, context, state):
+        """Initialization event: every discrete group back to its default,
+        a fresh warm start, the command at the first guess (the agents'
+        initial states are in the context by now)."""
+        if self._default_discrete is None:
+            defaults = self.AllocateDiscreteVariables()
+            self._default_discrete = [
+                defaults.get_vector(i).CopyToVector()
+                for i in range(defaults.num_groups())]
+        discrete = state.get_mutable_discrete_state()
+        for i, value in enumerate(self._default_discrete):
+            discrete.set_value(i, value)
         x0, params, reference = self.read_problem(context)
         if not self._warmed_up:
             # One throw-away step loads the compiled kernels (and LAPACK),
             # so that the first step of the run is timed like the others.
-            self.qp.reset()
-            self.backend = make_backend(self.qp, self.solver_name)
-            record, self.record = self.record, None
-            self.step(x0, params, reference, np.zeros(self.qp.n + 1))
-            self.record, self._warmed_up = record, True
-        self.reset_statistics()
-        self._y = None
-        # A fresh solver: OSQP's step size and the active set adapt during a
-        # run, and the same seed must give the same run.
-        self.qp.reset()
-        self.backend = make_backend(self.qp, self.solver_name)
-        context.SetDiscreteState(self._plan_index,
-                                 np.zeros(self.qp.n + 1))
-        context.SetDiscreteState(
+            recorder, self.recorder = self.recorder, None
+            self.step(x0, params, reference, np.zeros(self.qp.n + 1),
+                      WarmStart())
+            self.recorder, self._warmed_up = recorder, True
+        state.get_mutable_abstract_state(self._warm_start_index).set_value(
+            WarmStart())
+        discrete.set_value(
             self._command_index,
             np.clip(self.initial_input(reference), *self._input_box))
-
-    def reset_statistics(self):
-        self.step_times, self.linearize_times = [], []
-        self.solve_times, self.iterations = [], []
-        self.solves = 0
-        self.failures = 0
 
     def _guess(self, plan, x0, reference):
         qp, N = self.qp, self.qp.N
@@ -183,46 +243,61 @@ class FollowerMpc(LeafSystem):
         return bool((values <= model.input_upper + tol).all()
                     and (values >= model.input_lower - tol).all())
 
-    def step(self, x0, params, reference, plan):
-        """One real-time iteration; returns (command, new plan)."""
-        if self.record is not None:
-            self.record.append((x0.copy(), dict(params), dict(reference),
-                                plan.copy()))
+    def _solve(self, z_guess, warm, x0, params, reference):
+        """The backend's result, or SolverFailure when it is unusable."""
+        y_guess = None if warm.duals is None else \
+            self.qp.shift_duals(warm.duals)
+        if self.solver_name in NLP_SOLVERS:
+            result = self.backend.solve(z_guess, y_guess, x0, params,
+                                        reference)
+        else:
+            result = self.backend.solve(z_guess, y_guess, warm)
+        if not result.success:
+            raise SolverFailure(f"solver reported {result.status}")
+        if not np.all(np.isfinite(result.z)):
+            raise SolverFailure("non-finite solution")
+        _, U = self.qp.split(result.z)
+        if not self._within_bounds(U):
+            raise SolverFailure("solution outside the input bounds")
+        return result
+
+    def step(self, x0, params, reference, plan, warm):
+        """One real-time iteration from `plan` and the `WarmStart` `warm`
+        (updated in place: its arrays replaced, never written into).
+        Returns (command, new plan, solved, QP iterations)."""
+        recorder = self.recorder
+        if recorder is not None and recorder.problems is not None:
+            recorder.problems.append((x0.copy(), dict(params),
+                                      dict(reference), plan.copy()))
         start = time.perf_counter()
         X, U = self._guess(plan, x0, reference)
-        refresh = self.solves % self.jacobian_interval == 0
-        self.qp.linearize(x0, X, U, params, reference, refresh)
+        refresh = warm.jacobians is None or \
+            warm.steps_since_refresh >= self.jacobian_interval
+        self.qp.linearize(x0, X, U, params, reference, refresh, warm)
         linearized = time.perf_counter()
         X[0] = x0
         z_guess = self.qp.stack(X, U)
-        y_guess = None if self._y is None else self.qp.shift_duals(self._y)
         try:
-            if self.solver_name in NLP_SOLVERS:
-                result = self.backend.solve(z_guess, y_guess, x0, params,
-                                            reference)
-            else:
-                result = self.backend.solve(z_guess, y_guess)
-            ok = result.success and np.all(np.isfinite(result.z))
-            X_new, U_new = self.qp.split(result.z)
-            ok = ok and self._within_bounds(U_new)
-        except (RuntimeError, ValueError):
-            ok = False
-        self.solves += 1
-        if ok:
-            self._y = result.y
-            command = np.clip(U_new[0], *self._input_box)
-            new_plan = np.concatenate([[1.0], result.z])
-            self.iterations.append(result.iterations)
-        else:
-            self.failures += 1
-            self._y = None
+            result = self._solve(z_guess, warm, x0, params, reference)
+        except SolverFailure:  # counted: the shifted plan is applied
+            warm.duals = None
             command = np.clip(U[0], *self._input_box)
             new_plan = np.concatenate([[1.0], self.qp.stack(X, U)])
-        done = time.perf_counter()
-        self.step_times.append(done - start)
-        self.linearize_times.append(linearized - start)
-        self.solve_times.append(done - linearized)
-        return command, new_plan
+            solved, iterations = False, 0
+        else:
+            warm.duals = result.y
+            _, U_new = self.qp.split(result.z)
+            command = np.clip(U_new[0], *self._input_box)
+            new_plan = np.concatenate([[1.0], result.z])
+            solved, iterations = True, int(result.iterations)
+        if recorder is not None:
+            done = time.perf_counter()
+            recorder.step_times.append(done - start)
+            recorder.linearize_times.append(linearized - start)
+            recorder.solve_times.append(done - linearized)
+            if solved:
+                recorder.iterations.append(iterations)
+        return command, new_plan, solved, iterations
 
     @staticmethod
     def _command_box(model):
@@ -232,25 +307,38 @@ class FollowerMpc(LeafSystem):
             return model.input_lower, model.input_upper
         return np.full(C.shape[1], -np.inf), np.full(C.shape[1], np.inf)
 
-    def update_extra_state(self, context, discrete_state):
-        """Subclasses' own discrete state, updated before each step."""
-
-    def _update(self, context, discrete_state):
-        self.update_extra_state(context, discrete_state)
+    def _update(self, context, state):
+        discrete = state.get_mutable_discrete_state()
+        self.update_extra_state(context, discrete)
         x0, params, reference = self.read_problem(context)
         plan = context.get_discrete_state(self._plan_index).get_value()
-        command, new_plan = self.step(x0, params, reference, plan)
-        discrete_state.set_value(self._command_index, command)
-        discrete_state.set_value(self._plan_index, new_plan)
+        warm = state.get_mutable_abstract_state(
+            self._warm_start_index).get_mutable_value()
+        command, new_plan, solved, iterations = self.step(
+            x0, params, reference, plan, warm)
+        solves, failures, consecutive, _ = context.get_discrete_state(
+            self._statistics_index).get_value()
+        if solved:
+            consecutive = 0
+        else:
+            failures, consecutive = failures + 1, consecutive + 1
+        discrete.set_value(self._command_index, command)
+        discrete.set_value(self._plan_index, new_plan)
+        discrete.set_value(self._statistics_index,
+                           [solves + 1, failures, consecutive, iterations])
 
-    def statistics(self):
-        """The `summary.json` entry: solves, failures, step times [s]."""
-        times = np.asarray(self.step_times)
+    def statistics(self, context):
+        """The `summary.json` entry from this system's `context` (solves,
+        failures) and its recorder (step times [s])."""
+        solves, failures, _, _ = context.get_discrete_state(
+            self._statistics_index).get_value()
+        times = np.asarray([] if self.recorder is None
+                           else self.recorder.step_times)
         if times.size == 0:
             step = {"median": None, "p95": None, "max": None}
         else:
             step = {"median": float(np.median(times)),
                     "p95": float(np.percentile(times, 95)),
                     "max": float(np.max(times))}
-        return {"solves": int(self.solves), "failures": int(self.failures),
+        return {"solves": int(solves), "failures": int(failures),
                 "solver": self.solver_name, "step_time_s": step}

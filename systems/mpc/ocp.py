@@ -24,6 +24,8 @@ A prediction model provides, for stacked stages (arrays of shape (M, ...)):
 ``input_matrix (nc, nu), input_lower (nc,), input_upper (nc,)``.
 """
 
+import itertools
+
 import numpy as np
 import scipy.sparse as sparse
 
@@ -78,6 +80,10 @@ def rk4_pattern(A_pattern, B_pattern):
         total_B = np.minimum(total_B + inputs, 1)
     return reach.astype(bool), total_B.astype(bool)
 
+
+
+#: Stamps of Jacobian refreshes, unique in the process (cache keys).
+_GENERATIONS = itertools.count(1)
 
 class _SparseLayout:
     """Builds a CSC matrix from blocks whose values change but whose
@@ -172,6 +178,7 @@ class MultipleShootingQp:
         self.z_bar = np.zeros(n)
         self.q = np.zeros(n)
         self._jacobians = None
+        self._source_generation = -1  # key of the loaded Jacobians
         self._layouts_stale = False
         self.matrices_changed = True
         self._initial_bounds = (self.lower.copy(), self.upper.copy())
@@ -236,28 +243,53 @@ class MultipleShootingQp:
         self.z_bar[:] = 0.0
         self.lower[:], self.upper[:] = self._initial_bounds
         self._jacobians = None
+        self._source_generation = -1
         self.matrices_changed = True
 
-    def linearize(self, x0, X, U, params, reference, update_matrices=True):
+    def linearize(self, x0, X, U, params, reference, update_matrices=True,
+                  warm=None):
         """Rewrites the QP about the plan (X (N+1, nx), U (N, nu)).
 
         With ``update_matrices=False`` the Jacobians of the last full
         linearisation are kept (P and A unchanged, so OSQP need not
         factorise again); the defects F(x_k, u_k) and residuals are always
         evaluated at the current plan, so the QP stays exact there.
+
+        ``warm``, a follower's `WarmStart`, holds those Jacobians: they are
+        read from it and a refresh is stored in it, stamped with a
+        ``generation`` unique in the process (copies of a warm start share
+        it with the Jacobians, which are never written into).
+        ``matrices_changed`` then tells the backends whether the matrices
+        differ from those of the previous call, whichever warm start that
+        was.
         """
         model, N, nx = self.model, self.N, self.model.nx
+        reloaded = False
+        if warm is not None:
+            update_matrices = update_matrices or warm.jacobians is None
+            if not update_matrices:
+                reloaded = warm.generation != self._source_generation
+                if reloaded:
+                    self._jacobians = warm.jacobians
+                    self._layouts_stale = True
         if update_matrices or self._jacobians is None:
             X_next, Ad, Bd = rk4_step(model, X[:N], U, params, self.h)
             r, Jx, Ju = model.stage_residuals(X[:N], U, reference)
             rN, JN = model.terminal_residuals(X[N], reference)
             self._set_matrices(Ad, Bd, np.concatenate([Jx, Ju], axis=2), JN)
             self.matrices_changed = True
+            if warm is not None:
+                warm.jacobians = self._jacobians
+                warm.generation = next(_GENERATIONS)
+                warm.steps_since_refresh = 0
         else:
             X_next = rk4_values(model, X[:N], U, params, self.h)
             r = model.stage_residuals(X[:N], U, reference)[0]
             rN = model.terminal_residuals(X[N], reference)[0]
-            self.matrices_changed = False
+            self.matrices_changed = reloaded
+        if warm is not None:
+            warm.steps_since_refresh += 1
+            self._source_generation = warm.generation
         Ad, Bd, J, WJ, JN, WJN = self._jacobians
         # In deviations dz from the plan: dx_0 = x0 - xb_0 and
         # dx_{k+1} - Ad dx_k - Bd du_k = F(xb_k, ub_k) - xb_{k+1}.

@@ -50,9 +50,7 @@ class RiccatiBackend:
             else np.linalg.inv(C)
         self.max_iterations = max_iterations
         load()
-        self._blocks = None
-        self._factor = None  # (free mask, Riccati factor)
-        self._multipliers = None
+        self._blocks = None  # scratch: the QP's matrices in stage blocks
         self.path = {"free": 0, "active": 0}
 
     def _prepare(self):
@@ -67,9 +65,12 @@ class RiccatiBackend:
             Huu = self.C_inv.T @ Huu @ self.C_inv
         self._blocks = tuple(np.ascontiguousarray(b) for b in (
             Ad, Bd, H[:, :nx, :nx], Hxu, Huu, JN.T @ WJN))
-        self._factor = None
 
-    def solve(self, z_guess, y_guess):
+    def solve(self, z_guess, y_guess, warm=None):
+        """One QP. ``warm`` (a follower's `WarmStart`, or None for a cold
+        solve) holds the previous multipliers and the last Riccati factor
+        with the Jacobian generation it belongs to; both are replaced,
+        never written into."""
         qp, model = self.qp, self.qp.model
         N, nx, nu = qp.N, model.nx, model.nu
         if qp.matrices_changed or self._blocks is None:
@@ -78,10 +79,16 @@ class RiccatiBackend:
         gu = qp.q[(N + 1) * nx:].reshape(N, nu)
         if self.C_inv is not None:  # d/dw = C^-T d/du per stage
             gu = gu @ self.C_inv
+        saved = {} if warm is None else warm.solver
+        multipliers = saved.get("multipliers")
         # Warm start: the previous multipliers shifted by one stage.
-        lam = np.zeros((N, nu)) if self._multipliers is None else \
-            np.concatenate([self._multipliers[1:], self._multipliers[-1:]])
-        cached = self._factor
+        lam = np.zeros((N, nu)) if multipliers is None else \
+            np.concatenate([multipliers[1:], multipliers[-1:]])
+        cached = saved.get("factor")
+        if cached is not None and saved.get("generation") != (
+                None if warm is None else warm.generation):
+            cached = None  # the factor of older Jacobians
+        have_factor = cached is not None
         if cached is None:  # typed placeholders; have_factor=False
             cached = (np.ones((N, nu), dtype=bool), (
                 np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
@@ -93,14 +100,14 @@ class RiccatiBackend:
                 qp.lower[nx:(N + 1) * nx].reshape(N, nx),
                 qp.lower[(N + 1) * nx:].reshape(N, nu),
                 qp.upper[(N + 1) * nx:].reshape(N, nu), lam,
-                self.max_iterations, cached[0], cached[1],
-                self._factor is not None)
+                self.max_iterations, cached[0], cached[1], have_factor)
         except np.linalg.LinAlgError:  # a singular Quu: no solution here
-            self._factor = self._multipliers = None
+            saved.clear()
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=0, status="singular Riccati step")
-        self._factor = (free, factor)
-        self._multipliers = lam
+        if warm is not None:
+            warm.solver = {"factor": (free, factor), "multipliers": lam,
+                           "generation": warm.generation}
         self.path["free" if free.all() else "active"] += 1
         du = w if self.C_inv is None else w @ self.C_inv.T
         dz = np.concatenate([dX.ravel(), du.ravel()])

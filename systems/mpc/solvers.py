@@ -53,6 +53,8 @@ class SolveResult:
 class OsqpBackend:
     """Persistent OSQP workspace with primal and dual warm start."""
 
+    RHO = 0.1  # OSQP's default step size, where every solve starts
+
     def __init__(self, qp, eps_abs=1e-6, eps_rel=1e-6, max_iter=400):
         self.qp = qp
         self.solver = osqp.OSQP()
@@ -60,10 +62,17 @@ class OsqpBackend:
             qp.P_layout.csc(), qp.q, qp.A_layout.csc(), qp.lower, qp.upper,
             verbose=False, eps_abs=eps_abs, eps_rel=eps_rel,
             max_iter=max_iter, polishing=False, warm_starting=True,
-            adaptive_rho=True, check_termination=5)
+            adaptive_rho=True, check_termination=5, rho=self.RHO)
+        self._rho_moved = False  # scratch: the workspace's rho adapted
 
-    def solve(self, z_guess, y_guess):
+    def solve(self, z_guess, y_guess, warm=None):
+        """One QP, warm-started from z_guess and the duals y_guess. The
+        workspace is scratch: matrices are rewritten when they differ from
+        the previous call's (``qp.matrices_changed``) and the adaptive step
+        size restarts at RHO, so a result depends on its arguments only."""
         qp = self.qp
+        if self._rho_moved:
+            self.solver.update_settings(rho=self.RHO)
         if qp.matrices_changed:
             self.solver.update(q=qp.q, l=qp.lower, u=qp.upper,
                                Px=qp.P_layout.data(), Ax=qp.A_layout.data())
@@ -75,6 +84,7 @@ class OsqpBackend:
         else:
             self.solver.warm_start(x=dz, y=y_guess)
         result = self.solver.solve(raise_error=False)
+        self._rho_moved = result.info.rho_updates > 0
         status = str(result.info.status)
         success = result.info.status_val in (1, 2)  # solved (inaccurate)
         return SolveResult(z=qp.z_bar + np.asarray(result.x, dtype=float),
@@ -105,7 +115,7 @@ class DrakeQpBackend:
         else:
             self.options = None
 
-    def solve(self, z_guess, y_guess):
+    def solve(self, z_guess, y_guess, warm=None):
         qp = self.qp
         self.cost.evaluator().UpdateCoefficients(
             qp.hessian(), qp.q, 0.0, True)

@@ -1,0 +1,71 @@
+"""State lives in the Context: one built diagram serves many contexts."""
+
+import numpy as np
+from pydrake.common import RandomGenerator
+from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+
+from bearing_formation.diagrams.build import build
+from bearing_formation.diagrams.library import get_scenario
+
+
+def _simulator(built, seed):
+    context = built.diagram.CreateDefaultContext()
+    simulator = Simulator(built.diagram, context)
+    ApplySimulatorConfig(built.scenario.simulator.config(), simulator)
+    context = simulator.get_mutable_context()
+    built.diagram.SetRandomContext(context, RandomGenerator(seed))
+    built.set_initial_conditions(context)
+    simulator.Initialize()
+    return simulator
+
+
+def _poses(built, context):
+    return np.concatenate([
+        handles.system.GetOutputPort("pose").Eval(
+            handles.system.GetMyContextFromRoot(context))
+        for handles in built.agents.values()])
+
+
+def _statistics(built, context):
+    return {name: mpc.GetOutputPort("solver_statistics").Eval(
+        mpc.GetMyContextFromRoot(context)).copy()
+        for name, mpc in built.mpcs.items()}
+
+
+def test_two_contexts_interleaved_match_two_fresh_builds():
+    scenario = get_scenario("team-noise")
+    shared = build(scenario)
+    a, b = _simulator(shared, 1), _simulator(shared, 2)
+    for t in (0.15, 0.3):
+        a.AdvanceTo(t)
+        b.AdvanceTo(t)
+    for seed, simulator in ((1, a), (2, b)):
+        fresh = build(scenario)
+        alone = _simulator(fresh, seed)
+        alone.AdvanceTo(0.3)
+        np.testing.assert_array_equal(
+            _poses(shared, simulator.get_context()),
+            _poses(fresh, alone.get_context()))
+        for name, stats in _statistics(fresh, alone.get_context()).items():
+            np.testing.assert_array_equal(
+                _statistics(shared, simulator.get_context())[name], stats)
+    # The two seeds did differ: the test compares two different runs.
+    assert not np.array_equal(_poses(shared, a.get_context()),
+                              _poses(shared, b.get_context()))
+
+
+def test_a_used_context_set_back_and_initialized_reproduces_the_run():
+    built = build(get_scenario("team"))
+    simulator = _simulator(built, 0)
+    context = simulator.get_mutable_context()
+    initial = context.Clone()
+    simulator.AdvanceTo(0.25)
+    first = _poses(built, context)
+    stats = _statistics(built, context)
+    assert all(s[0] == 250 for s in stats.values())
+    context.SetTimeStateAndParametersFrom(initial)
+    simulator.Initialize()
+    simulator.AdvanceTo(0.25)
+    np.testing.assert_array_equal(_poses(built, context), first)
+    for name, value in _statistics(built, context).items():
+        np.testing.assert_array_equal(value, stats[name])
