@@ -211,12 +211,13 @@ def _assert_at_least_as_good_as(qp, result, clarabel):
 
 def test_riccati_active_set_matches_clarabel_with_saturated_wheels():
     from bearing_formation.systems.mpc.riccati import RiccatiBackend
-    mpc = UnicycleFollowerMpc(horizon=30)
-    # Leader far ahead and to the left: the wheels saturate.
+    # Heavy bearing terms and the leader ahead and to the left, driving
+    # away faster than a unicycle can: they ask more than the wheels give.
+    mpc = UnicycleFollowerMpc(horizon=30, weights={"L": 1e6, "N": 1e6})
     g = np.array([0.9, 0.4, 0.1])
     x0, params, reference = mpc.problem(
         np.array([0, 0, 0, 0.0]), g / np.linalg.norm(g),
-        np.array([0.3, 0.0, 0.0, 0.0, 0.0]), 0.5)
+        np.array([1.0, 0.0, 0.0, 0.0, 0.0]), 0.5, holding=True)
     qp = mpc.qp
     X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
     qp.linearize(x0, X, U, params, reference)
