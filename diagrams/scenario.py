@@ -127,9 +127,11 @@ class MpcSpec:
     # MPC steps between refreshes of the Jacobians (and of OSQP's
     # factorisation); 1 is the thesis' full real-time iteration.
     jacobian_interval: int = 10
-    # k [1/s] of the bearing-only guidance added to the leader's velocity
-    # in the velocity-matching term; 0 gives the thesis' cost; None takes
-    # the follower's default (0 for a quadrotor, 0.5 for a unicycle).
+    # k [1/s] of the bearing-only guidance: for a quadrotor added to the
+    # leader's velocity in the velocity-matching term (0 gives the thesis'
+    # cost), for a unicycle the rate of the error dynamics its bearing
+    # follows; None takes the follower's default (0 for a quadrotor, 1 for
+    # a unicycle).
     bearing_velocity_gain: Optional[float] = None
     # Unicycle followers: time constant [s] of the low-pass filter on the
     # leader velocity they receive.

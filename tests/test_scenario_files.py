@@ -134,5 +134,47 @@ def test_six_agent_formation_converges_over_50_s():
         kind = summary["agents"][edge["from"]]["kind"]
         limit = 0.01 if kind == "quadrotor" else 0.02
         assert edge["bearing_error"]["final"] < limit, edge["from"]
+        if kind == "unicycle":
+            assert edge["bearing_error"]["max_after_20s"] < 0.02, edge["from"]
     assert all(s["failures"] == 0 for s in summary["mpc"].values())
     assert summary["min_separation_m"] > 0.05
+
+
+def _edges_by_follower(summary):
+    return {edge["from"]: edge for edge in summary["edges"]}
+
+
+@pytest.mark.slow
+def test_ugv_convoy_holds_both_bearings_over_50_s():
+    # Ground leader: g*_z = 0 leaves the range free; the bearings settle in
+    # about 2 s (measured 1.86 s, max after 20 s 5e-4, final 4e-6).
+    scenario = load_scenario(EXAMPLES / "scenarios" / "ugv-convoy.yaml")
+    summary = summarize(build(scenario).simulate())
+    assert summary["duration_s"] == pytest.approx(50.0)
+    edges = _edges_by_follower(summary)
+    for name in ("ugv_left", "ugv_right"):
+        error = edges[name]["bearing_error"]
+        assert error["max_after_20s"] < 0.005, name
+        assert error["final"] < 1e-4, name
+        assert error["settling_time_s"] <= 5.0, name
+        assert summary["agents"][name]["actuator_peak"] <= 20.0 + 1e-9
+    assert all(s["failures"] == 0 for s in summary["mpc"].values())
+    assert summary["min_separation_m"] > 0.3
+
+
+@pytest.mark.slow
+def test_ugv_leads_uav_runs_its_full_duration_and_both_followers_converge():
+    # Measured: ugv_follower max after 20 s 4e-4, final 4e-6; the
+    # quadrotor (a level, hovering leader assumed) final 0.029.
+    scenario = load_scenario(EXAMPLES / "scenarios" / "ugv-leads-uav.yaml")
+    summary = summarize(build(scenario).simulate())
+    assert summary["duration_s"] == pytest.approx(50.0)
+    edges = _edges_by_follower(summary)
+    ugv = edges["ugv_follower"]["bearing_error"]
+    assert ugv["max_after_20s"] < 0.005
+    assert ugv["final"] < 1e-4
+    assert summary["agents"]["ugv_follower"]["actuator_peak"] <= 20.0 + 1e-9
+    assert edges["uav_follower"]["bearing_error"]["final"] < 0.1
+    assert summary["agents"]["uav_follower"]["actuator_peak"] <= 1100 + 1e-9
+    assert all(s["failures"] == 0 for s in summary["mpc"].values())
+    assert summary["min_separation_m"] > 0.3
