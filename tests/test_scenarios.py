@@ -260,7 +260,8 @@ def test_team_meets_the_reachable_targets_over_50_s(distance):
 def _assert_unicycles_hold_their_bearing(summary, max_after_20s, final,
                                          settling_s=None):
     unicycles = [name for name, agent in summary["agents"].items()
-                 if agent["kind"] == "unicycle" and agent["role"] == "follower"]
+                 if agent["kind"] == "unicycle"
+                 and agent["role"] == "follower"]
     assert unicycles
     for ugv in unicycles:
         error = _edge(summary, ugv)["bearing_error"]

@@ -96,8 +96,9 @@ def bearing_inversion(g, distance, heading, leader_velocity, g_star, gain,
     the circle about the leader, the one with relative heading 0: arriving
     there leaves the zero dynamics at rest instead of wherever the bearing
     happened to settle (where two followers could meet).
-    Returns (v, w, g_ref, offset, lambda). g* with g*_z = 0 (or a leader at the follower's
-    height) leaves rho free: rho* = rho."""
+
+    g* with g*_z = 0 (or a leader at the follower's height) leaves rho
+    free: rho* = rho. Returns (v, w, g_ref, offset, lambda)."""
     c, s = math.cos(heading), math.sin(heading)
     ax = c * leader_velocity[0] + s * leader_velocity[1]
     ay = -s * leader_velocity[0] + c * leader_velocity[1]
@@ -143,7 +144,8 @@ def bearing_inversion(g, distance, heading, leader_velocity, g_star, gain,
         error = direction - heading
         error = math.atan2(math.sin(error), math.cos(error))
         w_go = min(max(2.0 * gain * error, -top_rate), top_rate)
-        v_go = min(max(0.0, vx * c + vy * s), max_speed - abs(w_go) * half_track)
+        v_go = min(max(0.0, vx * c + vy * s),
+                   max_speed - abs(w_go) * half_track)
         v = lam * v_go + (1.0 - lam) * v
         w = lam * w_go + (1.0 - lam) * w
     g_ref = np.empty((horizon + 1, 3))
