@@ -35,6 +35,10 @@ The cost (weights named as in the thesis, entries ours, see the README):
   its desired value (3); zero for a directed edge;
 * ``N`` and ``KN``: the terminal own-frame and leader-frame bearing errors.
 
+Until it first comes within APPROACH_RADII[0] of the formation point of
+the leader's frame, the follower drives there (see `bearing_inversion`),
+so that the free relative heading starts near rest.
+
 The residuals are nonlinear in (g, theta): Gauss-Newton linearises them
 every step like the dynamics.
 """
@@ -271,8 +275,8 @@ class UnicycleFollowerModel:
         g'     = P (Rz(theta)^T v_l - v e_x) / d - w S g
         theta' = w
 
-    The wheels' 10-ms low-pass filter is not modelled (see the README:
-    modelling it changed no printed digit of the results).
+    The wheels' 10-ms low-pass filter is not modelled (see the README: the
+    plants with a 2-ms filter instead move the errors by a few per cent).
     """
 
     nx, nu = 4, 2
