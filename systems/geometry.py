@@ -135,11 +135,10 @@ def agent_shapes(kind, params=None, colour=None):
     raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
 
 
-def geometry_instance(agent_name, item, proximity):
-    """A GeometryInstance named '<agent_name>::<item.name>' with the
-    illustration role (and proximity, when asked and the item has it)."""
-    instance = GeometryInstance(item.X_BG, item.shape,
-                                f"{agent_name}::{item.name}")
+def geometry_instance(item, name, proximity=False):
+    """A GeometryInstance of `item` named `name` with the illustration role
+    (and proximity, when asked and the item has it)."""
+    instance = GeometryInstance(item.X_BG, item.shape, name)
     instance.set_illustration_properties(MakePhongIllustrationProperties(
         item.colour.rgba))
     if proximity and item.proximity:
@@ -194,7 +193,7 @@ class AgentGeometry(LeafSystem):
         self.geometry_ids = {
             item.name: scene_graph.RegisterGeometry(
                 self.source_id, self.frame_id,
-                geometry_instance(name, item, proximity))
+                geometry_instance(item, f"{name}::{item.name}", proximity))
             for item in shapes}
         self.DeclareVectorInputPort("state", STATE_SIZES[kind])
         self.DeclareAbstractOutputPort(
