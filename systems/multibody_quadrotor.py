@@ -70,8 +70,9 @@ from bearing_formation.systems.quadrotor import (
     RPY,
     VELOCITY,
     QuadrotorParams,
-    euler_rates_from_body_rates,
     make_wrench_mapper,
+    pose_from_state,
+    velocity_from_state,
 )
 
 FREE_BODY_STATE_SIZE = 13  # quaternion (4), p_WB (3), w_WB_W (3), v_WB_W (3)
@@ -128,13 +129,10 @@ def FreeBodyStateConverter_(T):
             output.SetFromVector(self._state(context))
 
         def _calc_pose(self, context, output):
-            x = self._state(context)
-            output.SetFromVector(np.append(x[POSITION], x[5]))
+            output.SetFromVector(pose_from_state(self._state(context)))
 
         def _calc_velocity(self, context, output):
-            x = self._state(context)
-            yaw_rate = euler_rates_from_body_rates(x[RPY], x[BODY_RATES])[2]
-            output.SetFromVector(np.append(x[VELOCITY], yaw_rate))
+            output.SetFromVector(velocity_from_state(self._state(context)))
 
     return Impl
 

@@ -103,6 +103,17 @@ def euler_rates_from_body_rates(rpy, w):
     return np.stack(rates, axis=-1)
 
 
+def pose_from_state(x):
+    """The ``pose`` output ``[p, psi]`` of a 12-state (any scalar type)."""
+    return np.append(x[POSITION], x[5])
+
+
+def velocity_from_state(x):
+    """The ``velocity`` output ``[v, psi']`` of a 12-state."""
+    yaw_rate = euler_rates_from_body_rates(x[RPY], x[BODY_RATES])[2]
+    return np.append(x[VELOCITY], yaw_rate)
+
+
 @TemplateSystem.define("QuadrotorPlant_")
 def QuadrotorPlant_(T):
 
@@ -191,13 +202,10 @@ def QuadrotorPlant_(T):
                 np.concatenate([v, rpy_dot, acceleration, w_dot]))
 
         def _calc_pose(self, context, output):
-            x = self._state(context)
-            output.SetFromVector(np.append(x[POSITION], x[5]))
+            output.SetFromVector(pose_from_state(self._state(context)))
 
         def _calc_velocity(self, context, output):
-            x = self._state(context)
-            yaw_rate = euler_rates_from_body_rates(x[RPY], x[BODY_RATES])[2]
-            output.SetFromVector(np.append(x[VELOCITY], yaw_rate))
+            output.SetFromVector(velocity_from_state(self._state(context)))
 
         def _calc_wrench(self, context, output):
             wrench = self._thrust_and_torques(context)

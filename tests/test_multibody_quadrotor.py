@@ -1,3 +1,7 @@
+import importlib.util
+import pathlib
+import re
+
 import numpy as np
 import pytest
 from pydrake.geometry import Role, SceneGraph
@@ -240,3 +244,35 @@ def test_bad_inputs_raise_value_errors_naming_them():
         uav.SetState(context, np.zeros(13))
     with pytest.raises(ValueError, match="12 finite numbers"):
         uav.SetState(context, np.full(12, np.nan))
+
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_readme_example_flies_the_multibody_quadrotor_beside_a_unicycle():
+    blocks = re.findall(r"```python\n(.*?)```",
+                        (ROOT / "README.md").read_text(), re.S)
+    code = next(b for b in blocks if "MultibodyQuadrotors" in b)
+    namespace = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    uav, ugv, context = (namespace[k] for k in ("uav", "ugv", "context"))
+    x = uav.GetOutputPort("state").Eval(uav.GetMyContextFromRoot(context))
+    # Hover thrust with tau_z = 0.01 N m: yaw = tau_z t^2 / (2 J_zz).
+    np.testing.assert_allclose(x[:3], [0.0, 0.0, 1.0], atol=1e-9)
+    np.testing.assert_allclose(x[5], 0.01 / (2 * 0.055225), rtol=1e-6)
+    pose = ugv.GetOutputPort("pose").Eval(ugv.GetMyContextFromRoot(context))
+    assert pose[0] > 0.1  # the unicycle drove off
+    assert namespace["meshcat"].HasPath("/drake/visualizer/ugv/body")
+
+
+def test_plant_comparison_example_runs_and_the_plants_agree():
+    spec = importlib.util.spec_from_file_location(
+        "compare_quadrotor_plants",
+        ROOT / "examples" / "compare_quadrotor_plants.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    result = example.compare(duration=0.05, agents=2)
+    assert result["agents"] == 2
+    assert result["multibody_over_analytic"] > 0
+    # Same RK3 steps on different coordinates (rpy against a quaternion).
+    assert result["max_state_difference"] < 1e-9
