@@ -317,8 +317,11 @@ class MultibodyQuadrotors:
     recommends a discrete plant, e.g. 1e-3 s, for contact). When the plant
     is registered with a SceneGraph, each quadrotor's primitives
     (``geometry.quadrotor_shapes``) are registered on its body for
-    illustration, and with `proximity` its body and rotor discs also
-    collide.
+    illustration, and with `proximity=True` its body and rotor discs also
+    collide (with terrain, the caller's models and each other). It is off
+    by default: the thesis' uav-uav starts the two quadrotors 0.155 m
+    apart, inside each other's 0.16-m bodies, and contact would throw them
+    apart at the first step.
     """
 
     def __init__(self, builder, plant=None, scene_graph=None, time_step=0.0):
@@ -341,7 +344,7 @@ class MultibodyQuadrotors:
         self.agents = {}
         self.multiplexer = None
 
-    def AddQuadrotor(self, name, params=None, colour=None, proximity=True):
+    def AddQuadrotor(self, name, params=None, colour=None, proximity=False):
         """Adds a free body named 'body' in a new model instance `name`, and
         the agent's port diagram, named `name`, to the builder; returns its
         MultibodyQuadrotor. Call before Finalize."""

@@ -4,9 +4,9 @@ import re
 
 import numpy as np
 import pytest
-from pydrake.geometry import Role, SceneGraph
+from pydrake.geometry import Box, Role, SceneGraph
 from pydrake.math import RigidTransform
-from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.plant import CoulombFriction, MultibodyPlant
 from pydrake.systems.analysis import (
     ApplySimulatorConfig,
     Simulator,
@@ -187,8 +187,8 @@ def test_two_quadrotors_share_one_plant_and_move_independently():
 def test_geometry_is_registered_on_each_body():
     builder = DiagramBuilder()
     team = MultibodyQuadrotors(builder)
-    team.AddQuadrotor("uav_1")
-    team.AddQuadrotor("uav_2", proximity=False)
+    team.AddQuadrotor("uav_1", proximity=True)
+    team.AddQuadrotor("uav_2")
     team.Finalize()
     inspector = team.scene_graph.model_inspector()
     names = {}
@@ -200,6 +200,29 @@ def test_geometry_is_registered_on_each_body():
     assert "uav_2::rotor_3" in names[Role.kIllustration]
     assert names[Role.kProximity] == ["uav_1::body"] + [
         f"uav_1::rotor_{k}" for k in range(4)]
+
+
+def test_a_quadrotor_with_proximity_geometry_lands_on_the_ground():
+    builder = DiagramBuilder()
+    team = MultibodyQuadrotors(builder, time_step=1e-3)
+    plant = team.plant
+    plant.RegisterCollisionGeometry(
+        plant.world_body(), RigidTransform([0.0, 0.0, -0.5]),
+        Box(4.0, 4.0, 1.0), "ground", CoulombFriction(1.0, 1.0))
+    uav = team.AddQuadrotor("uav", proximity=True)
+    team.Finalize()
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    uav.SetState(context, np.concatenate([[0.0, 0.0, 0.2], np.zeros(9)]))
+    uav.GetInputPort("wrench").FixValue(uav.GetMyContextFromRoot(context),
+                                        np.zeros(4))  # rotors off: it drops
+    Simulator(diagram, context).AdvanceTo(1.0)
+    x = uav.GetOutputPort("state").Eval(uav.GetMyContextFromRoot(context))
+    # It rests on its body box (half height 0.025 m) where free fall would
+    # have taken it 4.7 m below the ground (point contact leaves it rocking
+    # at 0.04 rad/s: only the linear velocity is near zero).
+    np.testing.assert_allclose(x[2], 0.025, atol=2e-3)
+    np.testing.assert_allclose(x[6:9], np.zeros(3), atol=1e-2)
 
 
 def test_the_diagram_converts_to_autodiff():
