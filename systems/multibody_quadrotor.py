@@ -23,7 +23,9 @@ every agent to it, their spatial forces combined by one
     # leader.SetState(root_context, x0)  # x0 in the 12-state layout
 
 Use it for what the analytic plant cannot meet: contact, terrain, a user's
-own models in the same plant. The analytic ``QuadrotorPlant`` is faster.
+own models in the same plant. The analytic ``QuadrotorPlant`` also
+converts to Expression and keeps its yaw unwrapped; it is a Python system,
+and no faster (README, "Agents in SceneGraph and in a MultibodyPlant").
 """
 
 import dataclasses
@@ -59,6 +61,7 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem_
 from pydrake.systems.primitives import MatrixGain
 from pydrake.systems.scalar_conversion import TemplateSystem
 
+from bearing_formation.systems.checks import require_nonnegative
 from bearing_formation.systems.geometry import (
     geometry_instance,
     quadrotor_shapes,
@@ -325,6 +328,7 @@ class MultibodyQuadrotors:
     """
 
     def __init__(self, builder, plant=None, scene_graph=None, time_step=0.0):
+        require_nonnegative("time_step", time_step)
         if plant is None:
             if scene_graph is not None:
                 raise ValueError(

@@ -245,6 +245,8 @@ def test_bad_inputs_raise_value_errors_naming_them():
         MultibodyQuadrotors(builder, plant="plant")
     with pytest.raises(ValueError, match="scene_graph given without"):
         MultibodyQuadrotors(builder, scene_graph=SceneGraph())
+    with pytest.raises(ValueError, match="time_step must be non-negative"):
+        MultibodyQuadrotors(builder, time_step=-1e-3)
     team = MultibodyQuadrotors(builder)
     with pytest.raises(ValueError, match="no quadrotor"):
         MultibodyQuadrotors(DiagramBuilder()).Finalize()
