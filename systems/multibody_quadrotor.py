@@ -112,30 +112,30 @@ def FreeBodyStateConverter_(T):
         def _construct(self, converter=None):
             LeafSystem_[T].__init__(self, converter)
             self.DeclareVectorInputPort("body_state", FREE_BODY_STATE_SIZE)
-            self.DeclareVectorOutputPort("state", QUADROTOR_STATE_SIZE,
-                                         self._calc_state)
+            self._state = self.DeclareVectorOutputPort(
+                "state", QUADROTOR_STATE_SIZE, self._calc_state)
+            # pose and velocity read the (cached) state output: one
+            # conversion per step however many readers there are.
             self.DeclareVectorOutputPort("pose", 4, self._calc_pose)
             self.DeclareVectorOutputPort("velocity", 4, self._calc_velocity)
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, converter=converter)
 
-        def _state(self, context):
+        def _calc_state(self, context, output):
             z = self.get_input_port().Eval(context)
             q = z[:4] / np.sqrt(z[:4] @ z[:4])
             R_WB = RotationMatrix_[T](Quaternion_[T](q))
             rpy = RollPitchYaw_[T](R_WB).vector()
             w_B = R_WB.matrix().T @ z[7:10]
-            return np.concatenate([z[4:7], rpy, z[10:13], w_B])
-
-        def _calc_state(self, context, output):
-            output.SetFromVector(self._state(context))
+            output.SetFromVector(np.concatenate([z[4:7], rpy, z[10:13], w_B]))
 
         def _calc_pose(self, context, output):
-            output.SetFromVector(pose_from_state(self._state(context)))
+            output.SetFromVector(pose_from_state(self._state.Eval(context)))
 
         def _calc_velocity(self, context, output):
-            output.SetFromVector(velocity_from_state(self._state(context)))
+            output.SetFromVector(
+                velocity_from_state(self._state.Eval(context)))
 
     return Impl
 
