@@ -1,4 +1,7 @@
-"""Scenario (data) -> one Drake Diagram with named systems and loggers."""
+"""Scenario (data) -> Drake systems: `add_scenario` adds a scenario's
+agents, sensors and controllers to a caller's `DiagramBuilder`; `build`
+and `build_diagram` make a Diagram of it alone, with output ports
+"{agent}.pose" and "{agent}.state"."""
 
 import dataclasses
 import time
@@ -9,7 +12,18 @@ from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
-from bearing_formation.diagrams.scenario import DistanceFollowerSpec, MpcSpec, TrackingSpec
+from bearing_formation.diagrams.formation import FormationScenario, add_formation
+from bearing_formation.diagrams.ports import (
+    AgentPorts,
+    ScenarioPorts,
+    check_free_names,
+)
+from bearing_formation.diagrams.scenario import (
+    DistanceFollowerSpec,
+    MpcSpec,
+    Scenario,
+    TrackingSpec,
+)
 from bearing_formation.systems.distance_follower import (
     DistanceFollowerController,
     DistanceFollowerGains,
@@ -28,6 +42,7 @@ class AgentHandles:
     """What a caller needs of one agent in the built diagram."""
 
     spec: object
+    name: str  # the agent's system name: the builder's prefix + its name
     system: object  # the agent's Diagram (plant + actuator chain)
     plant: object  # the LeafSystem plant inside it
     controller: object = None
@@ -54,18 +69,12 @@ class BuiltScenario:
 
     def set_initial_conditions(self, context):
         """Writes every agent's initial state from the scenario into the
-        root `context`."""
+        root `context` (a new context has them already: they are the
+        plants' default states) and resets the MPCs, whose warm start
+        and statistics still live on the systems, not in the context."""
         for handles in self.agents.values():
-            spec = handles.spec
             plant_context = handles.plant.GetMyMutableContextFromRoot(context)
-            if spec.kind == "unicycle":
-                x0 = [spec.position[0], spec.position[1], spec.heading]
-            else:
-                x0 = np.zeros(12)
-                x0[0:3] = spec.position
-                x0[5] = spec.heading
-                x0[6:9] = spec.velocity
-            plant_context.SetContinuousState(x0)
+            plant_context.SetContinuousState(initial_state(handles.spec))
         for mpc in self.mpcs.values():
             mpc.reset(mpc.GetMyMutableContextFromRoot(context))
 
@@ -94,6 +103,18 @@ class BuiltScenario:
                          time.perf_counter() - start)
         wall = time.perf_counter() - start
         return Run(self, context, duration, wall, seed)
+
+
+def initial_state(agent):
+    """The plant state of an agent spec at t = 0."""
+    if agent.kind == "unicycle":
+        return np.array([agent.position[0], agent.position[1],
+                         agent.heading])
+    x0 = np.zeros(12)
+    x0[0:3] = agent.position
+    x0[5] = agent.heading
+    x0[6:9] = agent.velocity
+    return x0
 
 
 @dataclasses.dataclass
@@ -132,6 +153,19 @@ class Run:
         self.mpc_stats = {name: mpc.statistics()
                           for name, mpc in built.mpcs.items()}
 
+    # A run of robots: `formation run --animate` can replay it.
+    animatable = True
+
+    def summary(self):
+        """The `summary.json` dictionary."""
+        from bearing_formation.diagrams.metrics import summarize
+        return summarize(self)
+
+    def plot(self, folder):
+        """Writes the PNG figures into `folder`; returns their paths."""
+        from bearing_formation.diagrams.plots import plot_run
+        return plot_run(self, folder)
+
     def reference_positions(self, name):
         """The reference positions (3, n) at the agent's log times."""
         log = self.agents[name]
@@ -147,41 +181,41 @@ def reference_for(scenario, agent):
                              start=spec.start, altitude=altitude)
 
 
-def _add_agent(builder, agent, scenario):
-    if agent.kind == "unicycle":
-        params = UnicycleParams()
-        system = builder.AddNamedSystem(agent.name,
-                                        make_unicycle(params, agent.name))
-        actuator = "wheel_speeds"
-    else:
-        params = QuadrotorParams()
-        system = builder.AddNamedSystem(agent.name,
-                                        make_quadrotor(params, agent.name))
-        actuator = "rotor_speeds_squared"
-    handles = AgentHandles(spec=agent, system=system,
+def _add_agent(builder, agent, name, log_period):
+    make = make_unicycle if agent.kind == "unicycle" else make_quadrotor
+    params = UnicycleParams() if agent.kind == "unicycle" \
+        else QuadrotorParams()
+    system = builder.AddNamedSystem(
+        name, make(params, name, initial_state=initial_state(agent)))
+    handles = AgentHandles(spec=agent, name=name, system=system,
                            plant=system.GetSubsystemByName("plant"))
-    period = scenario.log_period
+    if log_period is None:
+        return handles
+    actuator = "wheel_speeds" if agent.kind == "unicycle" \
+        else "rotor_speeds_squared"
     for key, port in (("pose", "pose"), ("velocity", "velocity"),
                       ("actuator", actuator)):
-        logger = LogVectorOutput(system.GetOutputPort(port), builder, period)
-        logger.set_name(f"{agent.name}_{key}_logger")
+        logger = LogVectorOutput(system.GetOutputPort(port), builder,
+                                 log_period)
+        logger.set_name(f"{name}_{key}_logger")
         handles.loggers[key] = logger
     return handles
 
 
-def _add_tracking_controller(builder, handles, scenario, references):
+def _add_tracking_controller(builder, handles, scenario, references, prefix):
     agent = handles.spec
     reference = reference_for(scenario, agent)
     key = reference.altitude
     if key not in references:
         name = "reference" if not references else f"reference_z{key:g}"
         references[key] = builder.AddNamedSystem(
-            name, ReferenceSource(reference))
+            prefix + name, ReferenceSource(reference))
     source = references[key]
     system = handles.system
     if agent.kind == "unicycle":
         controller = builder.AddNamedSystem(
-            f"{agent.name}_tracking_controller", UnicycleTrackingController())
+            f"{handles.name}_tracking_controller",
+            UnicycleTrackingController())
         builder.Connect(system.GetOutputPort("state"),
                         controller.GetInputPort("state"))
         builder.Connect(source.GetOutputPort("pose"),
@@ -192,7 +226,7 @@ def _add_tracking_controller(builder, handles, scenario, references):
         builder.Connect(command, system.GetInputPort("command"))
     else:
         controller = builder.AddNamedSystem(
-            f"{agent.name}_tracking_controller",
+            f"{handles.name}_tracking_controller",
             make_quadrotor_tracking_controller(
                 handles.plant.params, desired_yaw=0.0))
         builder.Connect(system.GetOutputPort("state"),
@@ -209,7 +243,7 @@ def _add_tracking_controller(builder, handles, scenario, references):
 def _add_distance_follower(builder, handles, leader_handles):
     spec = handles.spec.controller
     controller = builder.AddNamedSystem(
-        f"{handles.spec.name}_distance_controller",
+        f"{handles.name}_distance_controller",
         DistanceFollowerController(DistanceFollowerGains(
             desired_distance=spec.desired_distance,
             desired_angle=spec.desired_angle, gain=spec.gain)))
@@ -225,24 +259,35 @@ def _add_distance_follower(builder, handles, leader_handles):
     return controller
 
 
-def build(scenario):
-    """Builds the scenario's diagram; returns a `BuiltScenario` (or a
-    `BuiltFormation` for the formation scenarios of Ch. 4)."""
-    from bearing_formation.diagrams.formation import FormationScenario, build_formation
+def add_scenario(builder, scenario, prefix="", log_period=None):
+    """Adds every agent, sensor and controller of `scenario` to `builder`
+    (a `DiagramBuilder` the caller owns, which may hold other systems).
+
+    Every system's name starts with `prefix`; a name the builder already
+    holds raises a ValueError. With `log_period` [s], loggers record each
+    agent's pose, velocity, actuators and command. Returns `ScenarioPorts`:
+    per agent (by its scenario name) the `pose` [x, y, z, heading] and
+    `state` output ports, and the MPC followers' systems.
+    """
     if isinstance(scenario, FormationScenario):
-        return build_formation(scenario)
-    builder = DiagramBuilder()
-    agents = {agent.name: _add_agent(builder, agent, scenario)
+        return add_formation(builder, scenario, prefix, log_period)
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"add_scenario: not a scenario: {scenario!r}")
+    check_free_names(builder, [prefix + a.name for a in scenario.agents]
+                     + [prefix + "reference"])
+    agents = {agent.name: _add_agent(builder, agent, prefix + agent.name,
+                                     log_period)
               for agent in scenario.agents}
     references = {}
     built = BuiltScenario(scenario=scenario, diagram=None, agents=agents,
-                          reference=None)
+                          reference=reference_for(
+                              scenario, scenario.reference_agent()))
     for agent in scenario.agents:
         handles = agents[agent.name]
         controller = agent.controller
         if isinstance(controller, TrackingSpec):
             handles.controller = _add_tracking_controller(
-                builder, handles, scenario, references)
+                builder, handles, scenario, references, prefix)
         elif isinstance(controller, DistanceFollowerSpec):
             handles.controller = _add_distance_follower(
                 builder, handles, agents[controller.leader])
@@ -250,15 +295,39 @@ def build(scenario):
             from bearing_formation.diagrams.mpc_wiring import add_mpc_follower
             handles.controller = add_mpc_follower(
                 builder, built, handles, agents[controller.leader])
-    for handles in agents.values():
-        # What drives the plant: the command its controller sends.
-        logger = LogVectorOutput(handles.command_output, builder,
-                                 scenario.log_period)
-        logger.set_name(f"{handles.spec.name}_command_logger")
-        handles.loggers["command"] = logger
-    diagram = builder.Build()
-    diagram.set_name(scenario.name)
-    built.diagram = diagram
-    built.reference = reference_for(
-        scenario, next(a for a in scenario.agents if a.role != "follower"))
+        if log_period is not None:
+            # What drives the plant: the command its controller sends.
+            logger = LogVectorOutput(handles.command_output, builder,
+                                     log_period)
+            logger.set_name(f"{handles.name}_command_logger")
+            handles.loggers["command"] = logger
+    return ScenarioPorts(
+        agents={name: AgentPorts(pose=h.system.GetOutputPort("pose"),
+                                 state=h.system.GetOutputPort("state"))
+                for name, h in agents.items()},
+        mpcs=dict(built.mpcs), handles=built)
+
+
+def build(scenario):
+    """The scenario alone in one Diagram (named after it) with loggers, via
+    `add_scenario`; the diagram exports "{agent}.pose" and "{agent}.state"
+    of every agent. Returns a `BuiltScenario` (or a `BuiltFormation` for
+    the formation scenarios of Ch. 4): the diagram, its handles and
+    `simulate()`."""
+    builder = DiagramBuilder()
+    ports = add_scenario(builder, scenario, log_period=scenario.log_period)
+    for name, agent in ports.agents.items():
+        builder.ExportOutput(agent.pose, f"{name}.pose")
+        builder.ExportOutput(agent.state, f"{name}.state")
+    built = ports.handles
+    built.diagram = builder.Build()
+    built.diagram.set_name(scenario.name)
     return built
+
+
+def build_diagram(scenario):
+    """The scenario as a built Diagram with output ports "{agent}.pose"
+    (x, y, z, heading) and "{agent}.state" (the plant's state) for every
+    agent. `Simulator(diagram)`, `Initialize()` and `AdvanceTo(t)` run it
+    from the scenario's initial state."""
+    return build(scenario).diagram

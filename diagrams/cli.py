@@ -47,12 +47,9 @@ def _writable_folder(path):
 
 def _load_scenario(name):
     """A built-in scenario by name, or a scenario file (.yaml/.yml)."""
-    from bearing_formation.diagrams.library import get_scenario
+    import bearing_formation
     try:
-        if name.endswith((".yaml", ".yml")) or os.path.sep in name:
-            from bearing_formation.diagrams.scenario_io import load_scenario
-            return load_scenario(name)
-        return get_scenario(name)
+        return bearing_formation.load_scenario(name)
     except ValueError as error:
         raise UsageError(str(error)) from None
 
@@ -106,7 +103,6 @@ def command_list(args):
 def command_run(args):
     from bearing_formation.diagrams.build import build
     from bearing_formation.diagrams.library import DEFAULT_SCENARIO
-    from bearing_formation.diagrams.metrics import summarize
     scenario = _load_scenario(args.scenario or DEFAULT_SCENARIO)
     scenario = _apply_overrides(scenario, args)
     out = _writable_folder(args.out)
@@ -118,18 +114,17 @@ def command_run(args):
     show_progress = not args.quiet and sys.stderr.isatty() and duration > 2
     run = built.simulate(duration, seed=args.seed,
                          progress=_progress_printer(show_progress))
-    summary = summarize(run)
+    summary = run.summary()
     path = os.path.join(out, "summary.json")
     with open(path, "w") as f:
         json.dump(summary, f, indent=2)
     written = [path]
     figures = []
     if not args.no_plots:
-        from bearing_formation.diagrams.plots import plot_run
-        figures = plot_run(run, out)
+        figures = run.plot(out)
     if args.animate:
         from bearing_formation.diagrams.animation import write_animation
-        if not hasattr(run, "built") or not hasattr(run.built, "agents"):
+        if not run.animatable:
             raise UsageError("--animate works for the robot scenarios, not "
                              "the kinematic formations of Ch. 4")
         written.append(write_animation(run, os.path.join(out,
@@ -308,6 +303,10 @@ def make_parser():
 def main(argv=None):
     parser = make_parser()
     args = parser.parse_args(argv)
+    # The command owns its process: one BLAS thread for the MPCs' small
+    # matrices (BEARING_FORMATION_BLAS_THREADS chooses another count).
+    from bearing_formation.systems.mpc.follower import limit_blas_threads
+    limit_blas_threads()
     try:
         return args.handler(args)
     except UsageError as error:

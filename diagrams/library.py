@@ -1,7 +1,9 @@
-"""The built-in scenarios of SPEC 4, by name."""
+"""The built-in scenarios of SPEC 4, by name; `load_scenario` takes a
+built-in name or a scenario file."""
 
 import dataclasses
 import math
+import os
 
 from bearing_formation.diagrams.formation import FORMATION_SCENARIOS
 from bearing_formation.diagrams.scenario import (
@@ -11,6 +13,14 @@ from bearing_formation.diagrams.scenario import (
     NoiseSpec,
     Scenario,
 )
+from bearing_formation.systems.bearing import normalized_desired_bearing
+
+
+def unit(*g):
+    """A desired bearing as a unit vector: the thesis' values (0.6, 0.6,
+    0.52) have norm 0.995, and built-in scenarios load without the
+    normalisation warning a user's file gets."""
+    return tuple(float(v) for v in normalized_desired_bearing(g, warn=False))
 
 UAV_LEADER = AgentSpec(name="uav_leader", kind="quadrotor", role="leader",
                        position=(0.0, 0.0, 1.0), velocity=(0.1, 0.0, 0.0))
@@ -57,13 +67,14 @@ UAV_FOLLOWER = AgentSpec(
                        desired_bearing=(0.6, 0.6, 0.52915)))
 UGV_1 = AgentSpec(
     name="ugv_1", kind="unicycle", role="follower", position=(-0.3, 0.0, 0.0),
-    controller=MpcSpec(leader="uav_leader", desired_bearing=(0.6, 0.6, 0.52)))
+    controller=MpcSpec(leader="uav_leader",
+                       desired_bearing=unit(0.6, 0.6, 0.52)))
 # The thesis gives no g* for ugv_2: the mirror of ugv_1's keeps the two
 # apart (one bearing would bring both to one point).
 UGV_2 = AgentSpec(
     name="ugv_2", kind="unicycle", role="follower", position=(0.3, 0.0, 0.0),
     controller=MpcSpec(leader="uav_leader",
-                       desired_bearing=(0.6, -0.6, 0.52)))
+                       desired_bearing=unit(0.6, -0.6, 0.52)))
 
 # Sec. 5.5: Simulink band-limited white noise of power 0.001 sampled every
 # 1 ms has sigma = sqrt(0.001 / 0.001) = 1 m/s per sample.
@@ -168,3 +179,17 @@ def get_scenario(name):
         raise ValueError(f"unknown scenario {name!r}; known: "
                          f"{', '.join(SCENARIOS)}") from None
     return factory()
+
+
+def load_scenario(name_or_path):
+    """A built-in scenario by name, or a scenario file (.yaml or .yml, or
+    any path that exists). ValueError naming the known scenarios, or the
+    key path of a bad value in a file."""
+    name = os.fspath(name_or_path)
+    if name in SCENARIOS:
+        return get_scenario(name)
+    if name.endswith((".yaml", ".yml")) or os.path.sep in name or \
+            os.path.exists(name):
+        from bearing_formation.diagrams.scenario_io import load_scenario
+        return load_scenario(name)
+    return get_scenario(name)

@@ -96,24 +96,25 @@ def _add_noise(builder, name, clean, noise):
     return adder.get_output_port()
 
 
-def _gain(spec):
-    """The bearing guidance gain, when the scenario sets one."""
-    if spec.bearing_velocity_gain is None:
-        return {}
-    return {"bearing_velocity_gain": spec.bearing_velocity_gain}
+def _given(spec, *keys):
+    """The settings among `keys` that the scenario sets (not None); the
+    others keep the follower's defaults."""
+    return {key: getattr(spec, key) for key in keys
+            if getattr(spec, key) is not None}
 
 
 def add_mpc_follower(builder, built, follower, leader):
     """Adds the MPC of `follower` (AgentHandles) following `leader`."""
     spec = follower.spec.controller
-    name = follower.spec.name
+    name = follower.name  # with the builder's prefix
     noise = built.scenario.noise
     # What both follower MPCs take from the scenario.
     settings = dict(
         desired_bearing=spec.desired_bearing, horizon=spec.horizon,
         period=spec.period, weights=spec.weights, solver=spec.solver,
         params=follower.plant.params,
-        jacobian_interval=spec.jacobian_interval, **_gain(spec))
+        jacobian_interval=spec.jacobian_interval,
+        **_given(spec, "bearing_velocity_gain"))
     if follower.spec.kind == "quadrotor":
         if leader.spec.kind == "quadrotor":
             message = _quadrotor_message(builder, name, leader)
@@ -127,12 +128,10 @@ def add_mpc_follower(builder, built, follower, leader):
     else:
         message = _unicycle_message(builder, name, leader)
         size = unicycle_follower.MESSAGE_SIZE
-        mpc = UnicycleFollowerMpc(
-            reverse_desired_bearing=spec.reverse_desired_bearing,
-            leader_velocity_filter=spec.leader_velocity_filter,
-            leader_velocity_noise=spec.leader_velocity_noise,
-            leader_position_sigma=spec.leader_position_sigma, **settings)
-    sigmas = noise.velocity.get(name)
+        mpc = UnicycleFollowerMpc(**settings, **_given(
+            spec, "reverse_desired_bearing", "leader_velocity_filter",
+            "leader_velocity_noise", "leader_position_sigma"))
+    sigmas = noise.velocity.get(follower.spec.name)
     if sigmas is not None and max(sigmas) > 0:
         message = _add_noise(
             builder, f"{name}_noisy_leader_message", message,
@@ -141,7 +140,8 @@ def add_mpc_follower(builder, built, follower, leader):
     mpc = builder.AddNamedSystem(f"{name}_mpc", mpc)
     sensor = builder.AddNamedSystem(
         f"{name}_bearing_sensor",
-        BearingSensor(observer=name, neighbors=(leader.spec.name,)))
+        BearingSensor(observer=follower.spec.name,
+                      neighbors=(leader.spec.name,)))
     builder.Connect(follower.system.GetOutputPort("pose"),
                     sensor.GetInputPort("observer_pose"))
     builder.Connect(leader.system.GetOutputPort("pose"),
@@ -163,13 +163,13 @@ def add_mpc_follower(builder, built, follower, leader):
     builder.Connect(command, follower.system.GetInputPort(
         "wrench" if follower.spec.kind == "quadrotor" else "command"))
     follower.command_output = command
-    built.mpcs[name] = mpc
+    built.mpcs[follower.spec.name] = mpc
     return mpc
 
 
 def _add_distance_source(builder, built, follower, leader, spec, sensor,
                          message):
-    name = follower.spec.name
+    name = follower.name
     if spec.distance == "true":
         source = builder.AddNamedSystem(f"{name}_true_distance",
                                         RelativeDistance())
@@ -198,5 +198,5 @@ def _add_distance_source(builder, built, follower, leader, spec, sensor,
     builder.Connect(heading.get_output_port(),
                     estimator.GetInputPort("follower_heading"))
     builder.Connect(message, estimator.GetInputPort("leader_velocity"))
-    built.distance_estimators[name] = estimator
+    built.distance_estimators[follower.spec.name] = estimator
     return estimator.get_output_port()

@@ -3,29 +3,25 @@ reference, errors, velocities, and actuator signals with their limits."""
 
 import os
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from bearing_formation.diagrams.metrics import _bearings, edges_of  # noqa: E402
-from bearing_formation.diagrams.scenario import TrackingSpec  # noqa: E402
-from bearing_formation.systems.bearing import normalized_desired_bearing  # noqa: E402
-from bearing_formation.systems.distance_follower import polar_coordinates  # noqa: E402
+from bearing_formation.diagrams.metrics import _bearings, edges_of
+from bearing_formation.diagrams.scenario import TrackingSpec
+from bearing_formation.systems.bearing import normalized_desired_bearing
+from bearing_formation.systems.distance_follower import polar_coordinates
 
 
 def _save(fig, folder, name):
     path = os.path.join(folder, name)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
 def plot_trajectories(run, folder):
     has_air = any(a.kind == "quadrotor" for a in run.scenario.agents)
-    fig = plt.figure(figsize=(12 if has_air else 7, 5.5))
+    fig = Figure(figsize=(12 if has_air else 7, 5.5))
     ax = fig.add_subplot(1, 2 if has_air else 1, 1)
     tracker = next(a for a in run.scenario.agents if a.role != "follower")
     reference = run.reference_positions(tracker.name)
@@ -57,7 +53,8 @@ def plot_errors(run, folder):
                 if isinstance(a.controller, TrackingSpec)]
     edges = edges_of(run.scenario)
     rows = len(trackers) + len(edges)
-    fig, axes = plt.subplots(rows, 1, figsize=(9, 2.8 * rows), squeeze=False)
+    fig = Figure(figsize=(9, 2.8 * rows))
+    axes = fig.subplots(rows, 1, squeeze=False)
     axes = axes[:, 0]
     k = 0
     for agent in trackers:
@@ -100,7 +97,8 @@ def plot_errors(run, folder):
 
 
 def plot_velocities(run, folder):
-    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    fig = Figure(figsize=(9, 9))
+    axes = fig.subplots(4, 1, sharex=True)
     labels = ["v_x [m/s]", "v_y [m/s]", "v_z [m/s]", "heading rate [rad/s]"]
     for name, log in run.agents.items():
         for i in range(4):
@@ -116,8 +114,8 @@ def plot_velocities(run, folder):
 
 def plot_actuators(run, folder):
     names = list(run.agents)
-    fig, axes = plt.subplots(len(names), 1, figsize=(9, 2.8 * len(names)),
-                             squeeze=False, sharex=True)
+    fig = Figure(figsize=(9, 2.8 * len(names)))
+    axes = fig.subplots(len(names), 1, squeeze=False, sharex=True)
     for ax, name in zip(axes[:, 0], names):
         log = run.agents[name]
         handles = run.built.agents[name]
@@ -146,8 +144,8 @@ def plot_mpc_inputs(run, folder):
     if not followers:
         return None
     rows = len(followers)
-    fig, axes = plt.subplots(rows, 2, figsize=(12, 3.0 * rows),
-                             squeeze=False)
+    fig = Figure(figsize=(12, 3.0 * rows))
+    axes = fig.subplots(rows, 2, squeeze=False)
     for row, name in zip(axes, followers):
         log = run.agents[name]
         model = run.built.mpcs[name].model
@@ -180,10 +178,8 @@ def plot_mpc_inputs(run, folder):
 
 
 def plot_run(run, folder):
-    """Writes every figure into `folder`; returns their paths."""
-    from bearing_formation.diagrams.formation import FormationRun, plot_formation
-    if isinstance(run, FormationRun):
-        return plot_formation(run, folder)
+    """Writes every figure of a robot run into `folder`; returns their
+    paths (a formation run of Ch. 4 plots itself: `run.plot(folder)`)."""
     os.makedirs(folder, exist_ok=True)
     paths = [plot_trajectories(run, folder), plot_errors(run, folder),
              plot_velocities(run, folder), plot_actuators(run, folder)]

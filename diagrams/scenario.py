@@ -9,6 +9,7 @@ so that scenario files get one-line errors.
 
 import dataclasses
 import math
+import warnings
 from typing import Optional, Union
 
 import numpy as np
@@ -117,7 +118,9 @@ class MpcSpec:
     edge follower -> leader in the follower's heading frame."""
 
     leader: str = ""
-    desired_bearing: tuple = (0.6, 0.6, 0.52)
+    # The thesis' (0.6, 0.6, 0.52), normalised.
+    desired_bearing: tuple = (0.6029009032936056, 0.6029009032936056,
+                              0.5225141161877915)
     horizon: int = 80
     period: float = 0.001
     solver: str = "auto"  # the exact Riccati active-set QP solver
@@ -131,34 +134,32 @@ class MpcSpec:
     # the follower's default (0 for a quadrotor, 0.5 for a unicycle).
     bearing_velocity_gain: Optional[float] = None
     # Unicycle followers: time constant [s] of the low-pass filter on the
-    # leader velocity they receive.
-    leader_velocity_filter: float = 0.2
+    # leader velocity they receive; None takes the follower's 0.2 s.
+    leader_velocity_filter: Optional[float] = None
     # Unicycle followers: sigma per axis [m/s] of the noise on the leader
     # velocity they receive; given, they fuse it with the leader position
     # they see (own position + d times the bearing) in a Kalman filter.
     leader_velocity_noise: Optional[tuple] = None
-    # ... and sigma [m] of the leader position they see, for that filter.
-    leader_position_sigma: float = 0.001
+    # ... and sigma [m] of the leader position they see, for that filter;
+    # None takes the follower's 0.001 m.
+    leader_position_sigma: Optional[float] = None
     weights: dict = dataclasses.field(default_factory=dict)
     # Bearing of the leader to the follower, in the leader's frame, when the
     # graph is undirected (App. D); None for the directed edge only.
     reverse_desired_bearing: Optional[tuple] = None
     type: str = "mpc"
 
+    # Settings only a unicycle follower's MPC has.
+    UNICYCLE_ONLY = ("reverse_desired_bearing", "leader_velocity_filter",
+                     "leader_velocity_noise", "leader_position_sigma")
+
     def check(self, path):
         if not isinstance(self.leader, str) or not self.leader:
             _fail(f"{path}.leader", "must name the leader agent")
-        g = np.array(_vector(f"{path}.desired_bearing",
-                             self.desired_bearing, 3))
-        if np.linalg.norm(g) < 1e-9:
-            _fail(f"{path}.desired_bearing",
-                  f"must be nonzero, got {self.desired_bearing!r}")
-        if self.reverse_desired_bearing is not None:
-            r = np.array(_vector(f"{path}.reverse_desired_bearing",
-                                 self.reverse_desired_bearing, 3))
-            if np.linalg.norm(r) < 1e-9:
-                _fail(f"{path}.reverse_desired_bearing",
-                      f"must be nonzero, got {self.reverse_desired_bearing!r}")
+        for key in ("desired_bearing", "reverse_desired_bearing"):
+            if getattr(self, key) is not None:
+                object.__setattr__(self, key, _unit_bearing(
+                    f"{path}.{key}", getattr(self, key)))
         if isinstance(self.horizon, bool) or not isinstance(
                 self.horizon, int) or self.horizon < 1:
             _fail(f"{path}.horizon",
@@ -171,16 +172,18 @@ class MpcSpec:
         if self.bearing_velocity_gain is not None:
             _number(f"{path}.bearing_velocity_gain",
                     self.bearing_velocity_gain, nonnegative=True)
-        _number(f"{path}.leader_velocity_filter",
-                self.leader_velocity_filter, positive=True)
+        if self.leader_velocity_filter is not None:
+            _number(f"{path}.leader_velocity_filter",
+                    self.leader_velocity_filter, positive=True)
         if self.leader_velocity_noise is not None:
             sigma = _vector(f"{path}.leader_velocity_noise",
                             self.leader_velocity_noise, 3)
             if min(sigma) < 0:
                 _fail(f"{path}.leader_velocity_noise",
                       f"must be non-negative, got {sigma!r}")
-        _number(f"{path}.leader_position_sigma", self.leader_position_sigma,
-                positive=True)
+        if self.leader_position_sigma is not None:
+            _number(f"{path}.leader_position_sigma",
+                    self.leader_position_sigma, positive=True)
         from bearing_formation.systems.mpc.solvers import SOLVERS
         _choice(f"{path}.solver", self.solver, SOLVERS)
         _choice(f"{path}.distance", self.distance, DISTANCE_MODES)
@@ -189,6 +192,20 @@ class MpcSpec:
         if not isinstance(self.weights, dict):
             _fail(f"{path}.weights",
                   f"must be a mapping of weight names, got {self.weights!r}")
+
+
+def _unit_bearing(path, value):
+    """A desired bearing as a tuple; one that is not a unit vector is
+    normalised with a warning naming its key path."""
+    g = np.array(_vector(path, value, 3))
+    norm = np.linalg.norm(g)
+    if norm < 1e-9:
+        _fail(path, f"must be nonzero, got {value!r}")
+    if abs(norm - 1.0) > 1e-6:
+        warnings.warn(f"{path}: desired bearing {list(value)!r} has norm "
+                      f"{norm:.6g}; normalised", stacklevel=4)
+        g = g / norm
+    return tuple(float(v) for v in g)
 
 
 def _check_weights(kind, weights, path):
@@ -234,6 +251,9 @@ class AgentSpec:
                            _number(f"{path}.heading", self.heading))
         object.__setattr__(self, "velocity",
                            _vector(f"{path}.velocity", self.velocity, 3))
+        if self.kind == "unicycle" and any(self.velocity):
+            _fail(f"{path}.velocity", "a unicycle starts at rest (its "
+                  f"velocity comes from its wheels), got {self.velocity!r}")
         controller = self.controller
         if isinstance(controller, DistanceFollowerSpec):
             if self.kind != "unicycle":
@@ -244,10 +264,12 @@ class AgentSpec:
             controller.check(f"{path}.controller")
             _check_weights(self.kind, controller.weights,
                            f"{path}.controller")
-            if self.kind != "unicycle" and \
-                    controller.leader_velocity_noise is not None:
-                _fail(f"{path}.controller.leader_velocity_noise",
-                      "only unicycle followers fuse the leader velocity")
+            for key in MpcSpec.UNICYCLE_ONLY:
+                if self.kind != "unicycle" and \
+                        getattr(controller, key) is not None:
+                    _fail(f"{path}.controller.{key}",
+                          f"only a unicycle follower's MPC has it; "
+                          f"{self.name} is a {self.kind}")
         elif not isinstance(controller, TrackingSpec):
             _fail(f"{path}.controller", f"unknown controller {controller!r}")
         if self.role == "follower" and isinstance(controller, TrackingSpec):
@@ -349,26 +371,57 @@ class Scenario:
             if agent.name in names:
                 _fail(f"agents[{k}].name", f"duplicate name {agent.name!r}")
             names.append(agent.name)
-        for k, agent in enumerate(self.agents):
-            leader = getattr(agent.controller, "leader", None)
-            if leader is not None:
-                if leader not in names:
-                    _fail(f"agents[{k}].controller.leader",
-                          f"unknown agent {leader!r}")
-                if leader == agent.name:
-                    _fail(f"agents[{k}].controller.leader",
-                          "an agent cannot follow itself")
+        self._check_sensing_graph()
+        self.noise.check()
         for name in self.noise.velocity:
             if name not in names:
                 _fail(f"noise.velocity.{name}", f"unknown agent {name!r}")
+            agent = self.agent(name)
+            if not isinstance(agent.controller, MpcSpec):
+                _fail(f"noise.velocity.{name}", "only an MPC follower "
+                      f"receives the leader's velocity; {name} is a "
+                      f"{agent.role} with a {agent.controller.type} "
+                      "controller")
+        if self.noise.bearing > 0 and not any(
+                isinstance(a.controller, MpcSpec) for a in self.agents):
+            _fail("noise.bearing", "no MPC follower measures a bearing")
         self.reference.check()
-        self.noise.check()
         if not isinstance(self.simulator, SimulatorSpec):
             _fail("simulator", f"must be a simulator setting, got "
                   f"{self.simulator!r}")
         self.simulator.check()
         _number("duration", self.duration, positive=True)
         _number("log_period", self.log_period, positive=True)
+
+    def _check_sensing_graph(self):
+        """Every follower's leader is another agent, and following the
+        leaders from any follower ends at a tracker or leader."""
+        agents = {a.name: a for a in self.agents}
+        if all(a.role == "follower" for a in self.agents):
+            _fail("agents", "no leader: every agent is a follower (give one "
+                  "the role leader or tracker)")
+        followers = [(k, a) for k, a in enumerate(self.agents)
+                     if a.role == "follower"]
+        for k, agent in followers:
+            leader = agent.controller.leader
+            if leader not in agents:
+                _fail(f"agents[{k}].controller.leader",
+                      f"unknown agent {leader!r}")
+            if leader == agent.name:
+                _fail(f"agents[{k}].controller.leader",
+                      "an agent cannot follow itself")
+        for k, agent in followers:
+            chain = [agent.name]
+            while agents[chain[-1]].role == "follower":
+                leader = agents[chain[-1]].controller.leader
+                if leader in chain:
+                    _fail(f"agents[{k}].controller.leader", "a cycle of "
+                          f"leaders: {' -> '.join(chain + [leader])}")
+                chain.append(leader)
+
+    def reference_agent(self):
+        """The first tracker or leader: the agent on the reference."""
+        return next(a for a in self.agents if a.role != "follower")
 
     def agent(self, name):
         for agent in self.agents:

@@ -1,7 +1,8 @@
 """Scenarios as YAML files: `load_scenario(path)` and `dump_scenario(s)`.
 
-A file holds the fields of `bearing_formation.diagrams.scenario.Scenario` (or, with
-``type: formation``, of `bearing_formation.diagrams.formation.FormationScenario`); each
+A file holds the fields of `bearing_formation.diagrams.scenario.Scenario`
+(or, with ``type: formation``, of
+`bearing_formation.diagrams.formation.FormationScenario`); each
 agent's ``controller`` is a mapping with ``type: tracking | distance |
 mpc`` and that controller's fields. A sensing edge is the follower's
 controller: its ``leader`` and ``desired_bearing``. Errors are one line
@@ -46,6 +47,8 @@ def _to_dict(obj):
     data = {}
     for field in dataclasses.fields(obj):
         value = getattr(obj, field.name)
+        if value is None and field.default is None:
+            continue  # not set: the file leaves the key out
         if dataclasses.is_dataclass(value):
             value = _to_dict(value)
         elif isinstance(value, (list, tuple)) and value and \

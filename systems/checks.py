@@ -34,3 +34,16 @@ def require_shape(name, value, shape):
             f"{name} must have shape {tuple(shape)}, got {array.shape} "
             f"({value!r})")
     return array
+
+
+def initial_state_vector(T, name, value, size):
+    """The default continuous state of a plant as a `BasicVector_[T]` (the
+    model vector Drake copies into every new context): zeros when `value`
+    is None, else `value` checked to be `size` finite numbers."""
+    from pydrake.systems.framework import BasicVector_
+    x0 = np.zeros(size) if value is None else require_shape(
+        name, value, (size,))
+    vector = BasicVector_[T](size)
+    for i, x in enumerate(x0):
+        vector.SetAtIndex(i, T(float(x)))
+    return vector

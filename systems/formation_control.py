@@ -11,6 +11,7 @@ from pydrake.systems.framework import BasicVector_, LeafSystem, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
 from bearing_formation.systems.bearing import S_Z, projection, rotation_z
+from bearing_formation.systems.checks import initial_state_vector
 from bearing_formation.systems.rigidity import check_edges
 
 LAWS = ("leaderless", "proportional", "proportional-integral")
@@ -134,19 +135,22 @@ def YawKinematicsPlant_(T):
 
         State and ``pose`` ``[p (3), psi]``; input ``[u (3), w]``:
         p' = Rz(psi) u, psi' = w. Supports double, AutoDiffXd, Expression.
+        ``initial_state`` (default zeros) is the state of a new context.
         """
 
-        def _construct(self, converter=None):
+        def _construct(self, initial_state=None, converter=None):
             LeafSystem_[T].__init__(self, converter)
-            state = self.DeclareContinuousState(4)
-            del state
+            self.initial_state = initial_state
+            self.DeclareContinuousState(
+                initial_state_vector(T, "initial_state", initial_state, 4),
+                0, 0, 4)
             self.DeclareVectorInputPort("body_velocity_command", 4)
             self.DeclareVectorOutputPort(
                 "pose", BasicVector_[T](4), self._calc_pose,
                 prerequisites_of_calc={self.all_state_ticket()})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, converter=converter)
+            Impl._construct(self, other.initial_state, converter=converter)
 
         def DoCalcTimeDerivatives(self, context, derivatives):
             x = context.get_continuous_state_vector().CopyToVector()

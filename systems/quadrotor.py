@@ -13,7 +13,11 @@ from pydrake.systems.framework import (
 from pydrake.systems.primitives import MatrixGain, Saturation
 from pydrake.systems.scalar_conversion import TemplateSystem
 
-from bearing_formation.systems.checks import require_positive, require_shape
+from bearing_formation.systems.checks import (
+    initial_state_vector,
+    require_positive,
+    require_shape,
+)
 
 QUADROTOR_STATE_SIZE = 12  # p (3), rpy (3), v world (3), w body (3)
 
@@ -135,15 +139,21 @@ def QuadrotorPlant_(T):
         connected. ``pose = [p, psi]``; ``velocity = [v, psi']``;
         ``applied_wrench = [tau_x, tau_y, tau_z, T]`` is what the rotors
         produce (direct feedthrough). Supports double, AutoDiffXd and
-        Expression.
+        Expression. ``initial_state`` (default zeros) is the state of a new
+        context.
         """
 
-        def _construct(self, params=None, converter=None):
+        def _construct(self, params=None, initial_state=None,
+                       converter=None):
             LeafSystem_[T].__init__(self, converter)
             self.params = (params or QuadrotorParams()).validate()
             self._F = self.params.force_matrix()
             self._J = np.asarray(self.params.inertia, dtype=float)
-            self.DeclareContinuousState(QUADROTOR_STATE_SIZE)
+            self.initial_state = initial_state
+            self.DeclareContinuousState(
+                initial_state_vector(T, "initial_state", initial_state,
+                                     QUADROTOR_STATE_SIZE),
+                0, 0, QUADROTOR_STATE_SIZE)
             rotors = self.DeclareVectorInputPort("rotor_speeds_squared", 4)
             self.DeclareVectorInputPort("disturbance_force", 3)
             self.DeclareStateOutputPort("state", ContinuousStateIndex(0))
@@ -159,7 +169,8 @@ def QuadrotorPlant_(T):
                     self.input_port_ticket(rotors.get_index())})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.params, converter=converter)
+            Impl._construct(self, other.params, other.initial_state,
+                            converter=converter)
 
         def _state(self, context):
             return context.get_continuous_state_vector().CopyToVector()
@@ -238,7 +249,7 @@ def make_wrench_mapper(params=None):
     return diagram
 
 
-def make_quadrotor(params=None, name="quadrotor"):
+def make_quadrotor(params=None, name="quadrotor", initial_state=None):
     """The quadrotor plant behind its wrench mapper, as one Diagram.
 
     .. pydrake_system::
@@ -253,11 +264,14 @@ def make_quadrotor(params=None, name="quadrotor"):
         - velocity
         - applied_wrench
         - rotor_speeds_squared
+
+    ``initial_state`` (12, the plant's layout) is the plant's default state.
     """
     params = (params or QuadrotorParams()).validate()
     builder = DiagramBuilder()
     mapper = builder.AddNamedSystem("wrench_mapper", make_wrench_mapper(params))
-    plant = builder.AddNamedSystem("plant", QuadrotorPlant(params))
+    plant = builder.AddNamedSystem("plant",
+                                   QuadrotorPlant(params, initial_state))
     builder.Connect(mapper.get_output_port(), plant.get_input_port(0))
     builder.ExportInput(mapper.get_input_port(), "wrench")
     builder.ExportInput(plant.GetInputPort("disturbance_force"),

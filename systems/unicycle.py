@@ -16,7 +16,7 @@ from pydrake.systems.primitives import (
 )
 from pydrake.systems.scalar_conversion import TemplateSystem
 
-from bearing_formation.systems.checks import require_positive
+from bearing_formation.systems.checks import initial_state_vector, require_positive
 
 UNICYCLE_STATE_SIZE = 3  # x, y, theta
 
@@ -78,14 +78,20 @@ def UnicyclePlant_(T):
         ``pose = [x, y, 0, theta]`` (position and heading, the layout every
         agent shares); ``velocity = [x', y', 0, theta']`` is direct
         feedthrough of the wheel speeds. Supports double, AutoDiffXd and
-        Expression.
+        Expression. ``initial_state`` (default zeros) is the state of a new
+        context.
         """
 
-        def _construct(self, params=None, converter=None):
+        def _construct(self, params=None, initial_state=None,
+                       converter=None):
             LeafSystem_[T].__init__(self, converter)
             self.params = (params or UnicycleParams()).validate()
             self._to_command = self.params.wheel_speeds_to_command()
-            self.DeclareContinuousState(UNICYCLE_STATE_SIZE)
+            self.initial_state = initial_state
+            self.DeclareContinuousState(
+                initial_state_vector(T, "initial_state", initial_state,
+                                     UNICYCLE_STATE_SIZE),
+                0, 0, UNICYCLE_STATE_SIZE)
             wheels = self.DeclareVectorInputPort("wheel_speeds", 2)
             self.DeclareStateOutputPort("state", ContinuousStateIndex(0))
             self.DeclareVectorOutputPort(
@@ -98,7 +104,8 @@ def UnicyclePlant_(T):
                     self.input_port_ticket(wheels.get_index())})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.params, converter=converter)
+            Impl._construct(self, other.params, other.initial_state,
+                            converter=converter)
 
         def _world_velocity(self, context):
             x = context.get_continuous_state_vector().CopyToVector()
@@ -125,7 +132,7 @@ def UnicyclePlant_(T):
 UnicyclePlant = UnicyclePlant_[None]
 
 
-def make_unicycle(params=None, name="unicycle"):
+def make_unicycle(params=None, name="unicycle", initial_state=None):
     """The unicycle with the thesis' actuator chain, as one Diagram.
 
     .. pydrake_system::
@@ -143,7 +150,8 @@ def make_unicycle(params=None, name="unicycle"):
     -> ``Saturation`` to +-wheel_speed_limit -> ``FirstOrderLowPassFilter``
     (Td) -> ``UnicyclePlant``. ``wheel_speeds`` is the filtered signal that
     reaches the plant. The filter's state starts at zero (wheels at rest).
-    The diagram converts to AutoDiffXd and Expression.
+    ``initial_state`` ``[x, y, theta]`` is the plant's default state. The
+    diagram converts to AutoDiffXd and Expression.
     """
     params = (params or UnicycleParams()).validate()
     limit = params.wheel_speed_limit
@@ -157,7 +165,8 @@ def make_unicycle(params=None, name="unicycle"):
     low_pass = builder.AddNamedSystem(
         "wheel_low_pass",
         FirstOrderLowPassFilter(params.filter_time_constant, 2))
-    plant = builder.AddNamedSystem("plant", UnicyclePlant(params))
+    plant = builder.AddNamedSystem("plant",
+                                   UnicyclePlant(params, initial_state))
     builder.Connect(to_wheels.get_output_port(), saturation.get_input_port())
     builder.Connect(saturation.get_output_port(), low_pass.get_input_port())
     builder.Connect(low_pass.get_output_port(), plant.get_input_port())

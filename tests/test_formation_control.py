@@ -3,12 +3,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from bearing_formation.diagrams.formation import (
+from bearing_formation.diagrams.build import build as build_formation
+from bearing_formation.diagrams.formation import summarize_formation
+from bearing_formation.diagrams.formation.library import (
     bearing_leaderless,
     bearing_quadrotors,
     bearing_tracking,
-    build_formation,
-    summarize_formation,
 )
 from bearing_formation.systems.formation_control import (
     BearingFormationController,

@@ -93,7 +93,7 @@ agents:
     (BASE + "- {name: f, kind: quadrotor, role: follower, position: [0, 0, 1],"
      " controller: {type: mpc, leader: uav_leader,"
      " leader_velocity_noise: [1, 1, 0]}}\n",
-     "agents[1].controller.leader_velocity_noise: only unicycle followers"),
+     "agents[1].controller.leader_velocity_noise: only a unicycle follower"),
     (BASE + "simulator: {integration_scheme: euler_forward}\n",
      "simulator.integration_scheme: must be one of"),
     (BASE + "simulator: {max_step_size: 0}\n",

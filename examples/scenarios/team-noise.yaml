@@ -24,12 +24,7 @@ agents:
     distance: 'true'
     nominal_distance: 1.0
     jacobian_interval: 10
-    bearing_velocity_gain: null
-    leader_velocity_filter: 0.2
-    leader_velocity_noise: null
-    leader_position_sigma: 0.001
     weights: {}
-    reverse_desired_bearing: null
     type: mpc
 - name: ugv_1
   kind: unicycle
@@ -39,19 +34,17 @@ agents:
   velocity: [0.0, 0.0, 0.0]
   controller:
     leader: uav_leader
-    desired_bearing: [0.6, 0.6, 0.52]
+    desired_bearing: [0.6029009032936056, 0.6029009032936056, 0.5225141161877915]
     horizon: 80
     period: 0.001
     solver: auto
     distance: 'true'
     nominal_distance: 1.0
     jacobian_interval: 10
-    bearing_velocity_gain: null
     leader_velocity_filter: 1.0
     leader_velocity_noise: [1.0, 0.0, 0.0]
     leader_position_sigma: 0.0001
     weights: {}
-    reverse_desired_bearing: null
     type: mpc
 - name: ugv_2
   kind: unicycle
@@ -61,19 +54,17 @@ agents:
   velocity: [0.0, 0.0, 0.0]
   controller:
     leader: uav_leader
-    desired_bearing: [0.6, -0.6, 0.52]
+    desired_bearing: [0.6029009032936056, -0.6029009032936056, 0.5225141161877915]
     horizon: 80
     period: 0.001
     solver: auto
     distance: 'true'
     nominal_distance: 1.0
     jacobian_interval: 10
-    bearing_velocity_gain: null
     leader_velocity_filter: 1.0
     leader_velocity_noise: [1.0, 1.0, 0.0]
     leader_position_sigma: 0.0001
     weights: {}
-    reverse_desired_bearing: null
     type: mpc
 reference:
   speed: 0.05

@@ -24,12 +24,7 @@ agents:
     distance: 'true'
     nominal_distance: 1.0
     jacobian_interval: 10
-    bearing_velocity_gain: null
-    leader_velocity_filter: 0.2
-    leader_velocity_noise: null
-    leader_position_sigma: 0.001
     weights: {}
-    reverse_desired_bearing: null
     type: mpc
 reference:
   speed: 0.05

@@ -24,10 +24,6 @@ agents:
     distance: 'true'
     nominal_distance: 1.0
     jacobian_interval: 10
-    bearing_velocity_gain: null
-    leader_velocity_filter: 0.2
-    leader_velocity_noise: null
-    leader_position_sigma: 0.001
     weights: {}
     reverse_desired_bearing: [-0.7071067811865475, -0.7071067811865475, -0.0]
     type: mpc

@@ -81,7 +81,6 @@ class FollowerMpc(LeafSystem):
                  terminal_weights, solver="osqp", stage_scale=1.0,
                  jacobian_interval=1):
         super().__init__()
-        limit_blas_threads()
         require_positive("MPC period", period)
         self.model = model
         if solver == "auto":
