@@ -1,5 +1,7 @@
 import pathlib
+import warnings
 
+import numpy as np
 import pytest
 
 from bearing_formation.diagrams.build import build
@@ -67,6 +69,13 @@ agents:
 """
 
 
+FOLLOWER = ("- {{name: {}, kind: unicycle, role: follower, position: "
+            "[0, 0, 0], controller: {{type: mpc, leader: {}}}}}\n")
+QUAD_FOLLOWER = ("- {{name: f, kind: quadrotor, role: follower, position: "
+                 "[0, 0, 1], controller: {{type: mpc, leader: uav_leader, "
+                 "{}}}}}\n")
+
+
 @pytest.mark.parametrize("text, message", [
     (BASE.replace("kind: quadrotor", "kind: boat"),
      "agents[0].kind: must be one of"),
@@ -105,6 +114,42 @@ agents:
      " leader_position_sigma: 0}}\n",
      "agents[1].controller.leader_position_sigma: must be positive"),
     (BASE + "colour: red\n", ".colour: unknown key"),
+    # The sensing graph.
+    ("name: x\ndescription: x\nagents:\n" + FOLLOWER.format("a", "b")
+     + FOLLOWER.format("b", "a"),
+     "agents: no leader: every agent is a follower"),
+    (BASE + FOLLOWER.format("f1", "f2") + FOLLOWER.format("f2", "f1"),
+     "agents[1].controller.leader: a cycle of leaders: f1 -> f2 -> f1"),
+    (BASE + FOLLOWER.format("f", "f"),
+     "agents[1].controller.leader: an agent cannot follow itself"),
+    (BASE + BASE.split("agents:\n")[1],
+     "agents[1].name: duplicate name 'uav_leader'"),
+    (BASE + FOLLOWER.format("f", "uav_leader") + FOLLOWER.format("g", "h"),
+     "agents[2].controller.leader: unknown agent 'h'"),
+    # Keys that would not act.
+    (BASE + QUAD_FOLLOWER.format("reverse_desired_bearing: [-1, 0, 0]"),
+     "agents[1].controller.reverse_desired_bearing: only a unicycle "
+     "follower's MPC has it; f is a quadrotor"),
+    (BASE + QUAD_FOLLOWER.format("leader_velocity_filter: 0.5"),
+     "agents[1].controller.leader_velocity_filter: only a unicycle"),
+    (BASE + QUAD_FOLLOWER.format("leader_position_sigma: 0.01"),
+     "agents[1].controller.leader_position_sigma: only a unicycle"),
+    (BASE + "noise: {velocity: {uav_leader: [1, 0, 0]}}\n",
+     "noise.velocity.uav_leader: only an MPC follower receives the leader's "
+     "velocity; uav_leader is a leader with a tracking controller"),
+    (BASE.replace("role: leader", "role: tracker")
+     + "noise: {velocity: {uav_leader: [1, 0, 0]}}\n",
+     "noise.velocity.uav_leader: only an MPC follower"),
+    (BASE + "- {name: f, kind: unicycle, role: follower, position: [0, 0, 0],"
+     " controller: {type: distance, leader: uav_leader}}\n"
+     "noise: {velocity: {f: [1, 0, 0]}}\n",
+     "noise.velocity.f: only an MPC follower receives the leader's velocity; "
+     "f is a follower with a distance controller"),
+    (BASE + "noise: {bearing: 0.01}\n",
+     "noise.bearing: no MPC follower measures a bearing"),
+    (BASE + "- {name: g, kind: unicycle, role: tracker, position: [0, 0, 0],"
+     " velocity: [0.1, 0, 0]}\n",
+     "agents[1].velocity: a unicycle starts at rest"),
     ("- just a list\n", "must hold a mapping"),
     ("name: [unclosed\n", "not valid YAML"),
 ])
@@ -117,6 +162,29 @@ def test_invalid_files_give_one_line_naming_the_key(text, message, tmp_path,
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert message in err
+
+
+def test_built_in_scenarios_load_and_build_without_warnings():
+    for name in scenario_names():
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            build(get_scenario(name))
+
+
+def test_a_user_file_with_a_non_unit_bearing_warns_naming_the_key(tmp_path):
+    path = tmp_path / "mine.yaml"
+    path.write_text(BASE + FOLLOWER.format("f", "uav_leader").replace(
+        "leader: uav_leader", "leader: uav_leader, "
+        "desired_bearing: [0.6, 0.6, 0.52]"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        scenario = load_scenario(path)
+        build(scenario)
+    assert [str(w.message) for w in caught] == [
+        "agents[1].controller.desired_bearing: desired bearing "
+        "[0.6, 0.6, 0.52] has norm 0.995188; normalised"]
+    np.testing.assert_allclose(np.linalg.norm(
+        scenario.agent("f").controller.desired_bearing), 1.0, rtol=1e-15)
 
 
 def test_missing_file_is_a_usage_error(tmp_path):
