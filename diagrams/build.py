@@ -269,6 +269,14 @@ def add_scenario(builder, scenario, prefix="", log_period=None):
     per agent (by its scenario name) the `pose` [x, y, z, heading] and
     `state` output ports, and the MPC followers' systems.
     """
+    if not isinstance(prefix, str):
+        raise ValueError(f"add_scenario: prefix must be a string, got "
+                         f"{prefix!r}")
+    if log_period is not None and (
+            isinstance(log_period, bool) or not isinstance(
+                log_period, (int, float)) or not 0 < log_period < np.inf):
+        raise ValueError(f"add_scenario: log_period must be positive, got "
+                         f"{log_period!r}")
     if isinstance(scenario, FormationScenario):
         return add_formation(builder, scenario, prefix, log_period)
     if not isinstance(scenario, Scenario):

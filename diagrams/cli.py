@@ -56,9 +56,6 @@ def _load_scenario(name):
 
 def _apply_overrides(scenario, args):
     """--distance, --mpc-solver, --horizon, --mpc-period on every MPC."""
-    import dataclasses
-
-    from bearing_formation.diagrams.scenario import MpcSpec
     changes = {key: value for key, value in (
         ("distance", getattr(args, "distance", None)),
         ("solver", getattr(args, "mpc_solver", None)),
@@ -66,12 +63,8 @@ def _apply_overrides(scenario, args):
         ("period", getattr(args, "mpc_period", None))) if value is not None}
     if not changes:
         return scenario
-    agents = [dataclasses.replace(
-        agent, controller=dataclasses.replace(agent.controller, **changes))
-        if isinstance(agent.controller, MpcSpec) else agent
-        for agent in scenario.agents]
     try:
-        return scenario.replace(agents=agents)
+        return scenario.with_mpc_settings(**changes)
     except ValueError as error:
         raise UsageError(str(error)) from None
 

@@ -434,3 +434,16 @@ class Scenario:
 
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)
+
+    def with_mpc_settings(self, **changes):
+        """The scenario with `changes` (MpcSpec fields) made to every MPC
+        follower; ValueError when it has none (the settings would not
+        act)."""
+        if not any(isinstance(a.controller, MpcSpec) for a in self.agents):
+            raise ValueError(f"{self.name} has no MPC follower: "
+                             f"{', '.join(changes)} would not act")
+        return self.replace(agents=[dataclasses.replace(
+            agent, controller=dataclasses.replace(agent.controller,
+                                                  **changes))
+            if isinstance(agent.controller, MpcSpec) else agent
+            for agent in self.agents])

@@ -148,9 +148,15 @@ def test_two_scenarios_side_by_side_in_one_builder():
     assert diagram.GetSubsystemByName("a_ugv").GetMyContextFromRoot(context)
 
 
-def test_add_scenario_rejects_what_is_not_a_scenario():
+def test_add_scenario_rejects_bad_arguments_by_name():
+    team = bearing_formation.load_scenario("team")
     with pytest.raises(ValueError, match="not a scenario: 'team'"):
         bearing_formation.add_scenario(DiagramBuilder(), "team")
+    with pytest.raises(ValueError, match="prefix must be a string, got 3"):
+        bearing_formation.add_scenario(DiagramBuilder(), team, prefix=3)
+    with pytest.raises(ValueError, match="log_period must be positive, "
+                       "got 0"):
+        bearing_formation.add_scenario(DiagramBuilder(), team, log_period=0)
 
 
 def test_the_command_line_goes_through_the_api(tmp_path, monkeypatch):

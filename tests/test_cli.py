@@ -57,6 +57,10 @@ def test_run_without_plots_and_of_a_formation_scenario(tmp_path):
      "must be positive"),
     (["run", "uav-uav", "--mpc-solver", "cplex", "--out", "{tmp}"],
      "solver"),
+    (["run", "ugv-tracking", "--distance", "nominal", "--out", "{tmp}"],
+     "ugv-tracking has no MPC follower: distance would not act"),
+    (["run", "bearing-leaderless", "--horizon", "10", "--out", "{tmp}"],
+     "bearing-leaderless has no MPC follower: horizon would not act"),
 ])
 def test_bad_arguments_give_one_line_and_exit_code_2(argv, message, tmp_path,
                                                       capsys):

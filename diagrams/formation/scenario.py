@@ -75,6 +75,11 @@ class FormationScenario:
         if self.leader_velocity and not self.leaders:
             raise ValueError("leader_velocity: the formation has no leaders")
 
+    def with_mpc_settings(self, **changes):
+        """As `Scenario.with_mpc_settings`: a formation has no MPC."""
+        raise ValueError(f"{self.name} has no MPC follower: "
+                         f"{', '.join(changes)} would not act")
+
     @property
     def n(self):
         return len(self.target)
