@@ -115,3 +115,15 @@ def test_the_pypi_diagrams_package_and_ours_coexist(tmp_path):
         timeout=600, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "summary.json").exists()
+
+
+def test_importing_the_root_loads_neither_drake_nor_our_systems():
+    code = ("import sys, bearing_formation; "
+            "assert 'pydrake' not in sys.modules; "
+            "assert 'bearing_formation.systems' not in sys.modules; "
+            "assert callable(bearing_formation.add_scenario); "
+            "assert 'pydrake' in sys.modules; print('ok')")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True,
+                            text=True, timeout=600, cwd=os.path.dirname(
+                                os.path.abspath(__file__)))
+    assert result.stdout.strip() == "ok", result.stderr
