@@ -12,7 +12,10 @@ from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
-from bearing_formation.diagrams.formation import FormationScenario, add_formation
+from bearing_formation.diagrams.formation import (
+    FormationScenario,
+    add_formation,
+)
 from bearing_formation.diagrams.ports import (
     AgentPorts,
     ScenarioPorts,

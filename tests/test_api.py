@@ -28,6 +28,12 @@ def _simulate(diagram, scenario, duration, seed=None):
     return context
 
 
+def _output_sizes(diagram):
+    return {diagram.get_output_port(i).get_name():
+            diagram.get_output_port(i).size()
+            for i in range(diagram.num_output_ports())}
+
+
 def test_load_scenario_takes_a_built_in_name_or_a_file(tmp_path):
     team = bearing_formation.load_scenario("team")
     assert [a.name for a in team.agents] == [
@@ -44,21 +50,17 @@ def test_build_diagram_exports_pose_and_state_of_every_agent():
     diagram = bearing_formation.build_diagram(
         bearing_formation.load_scenario("team"))
     assert diagram.get_name() == "team"
-    sizes = {diagram.get_output_port(i).get_name():
-             diagram.get_output_port(i).size()
-             for i in range(diagram.num_output_ports())}
-    assert sizes == {
+    assert _output_sizes(diagram) == {
         "uav_leader.pose": 4, "uav_leader.state": 12,
         "uav_follower.pose": 4, "uav_follower.state": 12,
         "ugv_1.pose": 4, "ugv_1.state": 3, "ugv_2.pose": 4, "ugv_2.state": 3}
     assert diagram.num_input_ports() == 0
     formation = bearing_formation.build_diagram(
         bearing_formation.load_scenario("bearing-leaderless"))
-    sizes = {formation.get_output_port(i).get_name():
-             formation.get_output_port(i).size()
-             for i in range(formation.num_output_ports())}
-    assert sizes == {f"agent_{i}.{port}": 4 if port == "pose" else 2
-                     for i in range(4) for port in ("pose", "state")}
+    # Planar points: pose [x, y, 0, 0], state [x, y].
+    assert _output_sizes(formation) == {
+        f"agent_{i}.{port}": 4 if port == "pose" else 2
+        for i in range(4) for port in ("pose", "state")}
 
 
 def test_a_new_context_starts_from_the_scenario_initial_state():

@@ -25,7 +25,10 @@ from bearing_formation.systems.formation_control import (
     BearingYawFormationController,
     YawKinematicsPlant,
 )
-from bearing_formation.systems.rigidity import bearing_vectors, heading_bearings
+from bearing_formation.systems.rigidity import (
+    bearing_vectors,
+    heading_bearings,
+)
 
 
 def agent_name(i):
@@ -62,7 +65,9 @@ class FormationRun:
 
 
     def summary(self):
-        from bearing_formation.diagrams.formation.summary import summarize_formation
+        from bearing_formation.diagrams.formation.summary import (
+            summarize_formation,
+        )
         return summarize_formation(self)
 
     def plot(self, folder):
