@@ -69,3 +69,32 @@ def test_a_used_context_set_back_and_initialized_reproduces_the_run():
     np.testing.assert_array_equal(_poses(built, context), first)
     for name, value in _statistics(built, context).items():
         np.testing.assert_array_equal(value, stats[name])
+
+
+def test_drake_random_simulation_per_seed_gives_the_formation_run():
+    """One diagram, Drake's own Monte Carlo entry point, the CLI's seeds."""
+    from pydrake.systems.analysis import RandomSimulation
+
+    import bearing_formation
+
+    scenario = bearing_formation.load_scenario("team-noise")
+    diagram = bearing_formation.build_diagram(scenario)
+
+    def make_simulator(generator):
+        simulator = Simulator(diagram)
+        ApplySimulatorConfig(scenario.simulator.config(), simulator)
+        return simulator
+
+    poses = {}
+    for seed in (1, 2):
+        def output(system, context, seed=seed):
+            poses[seed] = np.concatenate([
+                system.GetOutputPort(f"{agent.name}.pose").Eval(context)
+                for agent in scenario.agents])
+            return float(poses[seed][0])
+        RandomSimulation(make_simulator, output, 0.2, RandomGenerator(seed))
+        run = build(scenario).simulate(0.2, seed=seed)
+        expected = np.concatenate([run.agents[agent.name].pose[:, -1]
+                                   for agent in scenario.agents])
+        np.testing.assert_array_equal(poses[seed], expected)
+    assert not np.array_equal(poses[1], poses[2])
