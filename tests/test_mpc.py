@@ -270,12 +270,15 @@ def test_riccati_active_set_matches_clarabel_with_saturated_rotors():
     clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
     assert result.success and clarabel.success
     _, U_new = qp.split(result.z)
+    # Rows: the four rotors' u_i^2 / w_max^2 in [0, 1], then the box.
+    values = U_new @ qp.model.input_matrix.T
     upper = qp.model.input_upper
     lower = qp.model.input_lower
-    at_limit = np.isclose(U_new, upper, atol=1e-9) | np.isclose(
-        U_new, lower, atol=1e-9)
-    assert at_limit[:, 3].any() and not at_limit[:, 3].all()
-    assert np.all(U_new <= upper + 1e-9) and np.all(U_new >= lower - 1e-9)
+    at_limit = np.isclose(values, upper, atol=1e-9) | np.isclose(
+        values, lower, atol=1e-9)
+    rotors = at_limit[:, :4].any(axis=1)
+    assert rotors.any() and not rotors.all()
+    assert np.all(values <= upper + 1e-9) and np.all(values >= lower - 1e-9)
     _assert_at_least_as_good_as(qp, result, clarabel)
 
 

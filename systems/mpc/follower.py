@@ -9,6 +9,7 @@ from pydrake.systems.framework import LeafSystem
 
 from bearing_formation.systems.checks import require_positive
 from bearing_formation.systems.mpc.ocp import MultipleShootingQp
+from bearing_formation.systems.mpc.result import SolverError
 from bearing_formation.systems.mpc.solvers import NLP_SOLVERS, make_backend
 
 
@@ -69,9 +70,10 @@ class FollowerMpc(LeafSystem):
     model about the previous plan shifted by one interval, solves one QP
     (or the full NLP for IPOPT/SNOPT) and stores the first input in the
     discrete state behind the ``command`` output, so the output is not
-    direct feedthrough. When a solve fails, returns non-finite values or
-    leaves the input bounds, the shifted previous plan is applied instead
-    and the failure is counted. The QP duals used for the next warm start
+    direct feedthrough. When a solve fails (the backend reports no success
+    or raises `SolverError`), returns non-finite values or leaves the
+    input bounds, the shifted previous plan is applied instead and the
+    failure is counted; any other exception is a bug and propagates. The QP duals used for the next warm start
     are a solver cache outside the context.
     """
 
@@ -179,7 +181,10 @@ class FollowerMpc(LeafSystem):
     def _within_bounds(self, U):
         model = self.model
         values = U @ np.asarray(model.input_matrix).T
-        tol = 1e-4 * (1.0 + np.abs(model.input_upper))
+        # (An infinite bound on one side: the scale of the other.)
+        scale = np.where(np.isfinite(model.input_upper), model.input_upper,
+                         model.input_lower)
+        tol = 1e-4 * (1.0 + np.abs(scale))
         return bool((values <= model.input_upper + tol).all()
                     and (values >= model.input_lower - tol).all())
 
@@ -202,11 +207,12 @@ class FollowerMpc(LeafSystem):
                                             reference)
             else:
                 result = self.backend.solve(z_guess, y_guess)
-            ok = result.success and np.all(np.isfinite(result.z))
+        except SolverError:
+            result = None
+        ok = result is not None and result.usable
+        if ok:
             X_new, U_new = self.qp.split(result.z)
-            ok = ok and self._within_bounds(U_new)
-        except (RuntimeError, ValueError):
-            ok = False
+            ok = self._within_bounds(U_new)
         self.solves += 1
         if ok:
             self._y = result.y

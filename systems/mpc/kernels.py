@@ -291,6 +291,161 @@ def active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, lower,
     return dx, w, lam, max_iterations, False, factor_free, factor
 
 
+@njit(cache=True)
+def _stage_change_of_variables(C, rows, count):
+    """M^-1 for the inputs w = M u of one stage whose first ``count``
+    entries are the held rows C[rows[:count]] u and whose others complete
+    them to a basis (orthonormal, orthogonal to the held rows): the free
+    entries then move the inputs along the held rows' null space only."""
+    nu = C.shape[1]
+    M = np.zeros((nu, nu))
+    basis = np.zeros((nu, nu))  # orthonormal basis of the rows so far
+    filled = 0
+    for j in range(count):
+        M[j] = C[rows[j]]
+        r = M[j].copy()
+        for b in range(filled):
+            r -= (basis[b] @ M[j]) * basis[b]
+        basis[filled] = r / np.sqrt(r @ r)
+        filled += 1
+    e = 0
+    while filled < nu:
+        r = np.zeros(nu)
+        r[e] = 1.0
+        for b in range(filled):
+            r -= basis[b, e] * basis[b]
+        norm = np.sqrt(r @ r)
+        if norm > 1e-6:
+            basis[filled] = r / norm
+            M[filled] = basis[filled]
+            filled += 1
+        e += 1
+    return np.linalg.inv(M)
+
+
+@njit(cache=True)
+def _independent_rows(C, state, k, rows):
+    """Writes into ``rows`` the rows held at stage k (state != 0), skipping
+    any that depends on those before it (Gram-Schmidt, in row order);
+    clears the state of the skipped ones. Returns their count."""
+    nc, nu = C.shape
+    basis = np.zeros((nu, nu))
+    count = 0
+    for i in range(nc):
+        if state[k, i] == 0:
+            continue
+        r = C[i].copy()
+        for b in range(count):
+            r -= (basis[b] @ C[i]) * basis[b]
+        norm = np.sqrt(r @ r)
+        if count < nu and norm > 1e-9 * np.sqrt(C[i] @ C[i]):
+            basis[count] = r / norm
+            rows[count] = i
+            count += 1
+        else:
+            state[k, i] = 0
+    return count
+
+
+@njit(cache=True)
+def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
+                              defects, C, lower, upper, mu, max_iterations,
+                              free_factor, have_free_factor):
+    """Primal-dual active set on general input limits lower <= C du_k <=
+    upper (C (nc, nu), any nc; lower, upper (N, nc), infinite for none),
+    the counterpart of `active_set_solve` for limits that are no box in
+    any variables (the quadrotor's rotor limits and torque box together).
+
+    Each iteration guesses the held rows from the multipliers mu (N, nc)
+    (warm start) and the current inputs, changes variables per stage to
+    w = M_k du_k whose first entries are the held rows
+    (`_stage_change_of_variables`), holds those at their limits and
+    minimises over the rest by `riccati_solve`; the held entries'
+    multipliers, read off the gradient, are the rows' multipliers. Held
+    rows that depend on others of their stage are released. While no row
+    binds no variables change and ``free_factor`` (the factor of the
+    unconstrained problem) is reused. Returns (dx, du, mu, iterations,
+    converged, free_factor, have_free_factor)."""
+    N, nx, nu = Bd.shape
+    nc = C.shape[0]
+    du = np.zeros((N, nu))
+    state = np.zeros((N, nc), dtype=np.int8)  # +1 upper, -1 lower, 0 free
+    rows = np.zeros((N, nu), dtype=np.int64)
+    counts = np.zeros(N, dtype=np.int64)
+    Minv = np.zeros((N, nu, nu))
+    Bt, Hxut, Huut = np.empty_like(Bd), np.empty_like(Hxu), \
+        np.empty_like(Huu)
+    gut = np.empty_like(gu)
+    free = np.ones((N, nu), dtype=np.bool_)
+    fixed = np.zeros((N, nu))
+    dx = np.zeros((N + 1, nx))
+    for iteration in range(1, max_iterations + 1):
+        all_free = True
+        for k in range(N):
+            for i in range(nc):
+                value = 0.0
+                for j in range(nu):
+                    value += C[i, j] * du[k, j]
+                if mu[k, i] + (value - upper[k, i]) > 0:
+                    state[k, i] = 1
+                elif mu[k, i] + (value - lower[k, i]) < 0:
+                    state[k, i] = -1
+                else:
+                    state[k, i] = 0
+            counts[k] = _independent_rows(C, state, k, rows[k])
+            all_free = all_free and counts[k] == 0
+        if all_free:
+            if not have_free_factor:
+                free[:] = True
+                free_factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN,
+                                             free)
+                have_free_factor = True
+            free[:] = True
+            dx, du_new = riccati_solve(Ad, Bd, Hxu, Huu, free_factor, free,
+                                       fixed, gx, gu, gap, defects)
+            mu_new = np.zeros((N, nc))
+        else:
+            for k in range(N):
+                Minv[k] = _stage_change_of_variables(C, rows[k], counts[k])
+                Bt[k] = Bd[k] @ Minv[k]
+                Hxut[k] = Hxu[k] @ Minv[k]
+                Huut[k] = Minv[k].T @ Huu[k] @ Minv[k]
+                gut[k] = Minv[k].T @ gu[k]
+                for j in range(nu):
+                    free[k, j] = j >= counts[k]
+                    fixed[k, j] = 0.0
+                    if j < counts[k]:
+                        i = rows[k, j]
+                        fixed[k, j] = upper[k, i] if state[k, i] > 0 \
+                            else lower[k, i]
+            factor = riccati_factor(Ad, Bt, Hxx, Hxut, Huut, HN, free)
+            dx, w = riccati_solve(Ad, Bt, Hxut, Huut, factor, free, fixed,
+                                  gx, gut, gap, defects)
+            lam = _held_multipliers(Ad, Bt, Hxx, Hxut, Huut, HN, gx, gut,
+                                    dx, w, free)
+            du_new = np.empty((N, nu))
+            mu_new = np.zeros((N, nc))
+            for k in range(N):
+                du_new[k] = Minv[k] @ w[k]
+                for j in range(counts[k]):
+                    mu_new[k, rows[k, j]] = lam[k, j]
+        same = True
+        for k in range(N):
+            for i in range(nc):
+                value = 0.0
+                for j in range(nu):
+                    value += C[i, j] * du_new[k, j]
+                up = mu_new[k, i] + (value - upper[k, i]) > 0
+                low = mu_new[k, i] + (value - lower[k, i]) < 0
+                if up != (state[k, i] > 0) or low != (state[k, i] < 0):
+                    same = False
+        du, mu = du_new, mu_new
+        if same:
+            return (dx, du, mu, iteration, True, free_factor,
+                    have_free_factor)
+    return dx, du, mu, max_iterations, False, free_factor, have_free_factor
+
+
 _LOADED = False
 
 
@@ -314,4 +469,9 @@ def load():
         active_set_solve(Ad, Bd, Hxx, Hxu, Huu, np.eye(2), np.zeros((2, 2)),
                          du, gap, defects, du - 1.0, du + 1.0, du, 3, free,
                          factor, have_factor)
+        C = np.array([[1.0], [2.0]])
+        polytope_active_set_solve(
+            Ad, Bd, Hxx, Hxu, Huu, np.eye(2), np.zeros((2, 2)), du, gap,
+            defects, C, np.full((1, 2), -1.0), np.full((1, 2), np.inf),
+            np.zeros((1, 2)), 3, factor, have_factor)
     _LOADED = True

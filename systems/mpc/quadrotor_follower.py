@@ -153,6 +153,33 @@ def _dynamics_jacobians(x, u, leader_velocity, distance, constants):
     return A, B
 
 
+def rotor_limited_inputs(params, box_lower, box_upper):
+    """The input constraint (C, lower, upper) on u = [tau_x, tau_y, tau_z,
+    T]: the rotor limits 0 <= u_i^2 <= w_max^2, linear in u through the
+    wrench mapper M (u^2 = M u), scaled by w_max^2 (rows M / w_max^2 in
+    [0, 1]), intersected with the box ``box_lower <= u <= box_upper``.
+
+    A side of the box that the rotor limits imply is left out (its bound
+    infinite; a row with neither side is dropped): within the rotor limits
+    entry j of the wrench ranges over [sum(min(F_j, 0)), sum(max(F_j, 0))]
+    w_max^2 (F = M^-1). With Table 2.2, |tau_z| <= 0.848 N m and T <= 28.27
+    N follow from the rotor limits, so the thesis' |tau_z| <= 1 and T <=
+    28.27 add nothing; an implied side kept would make the active set
+    degenerate (T = 28.27 is all four rotors at their limit)."""
+    square = params.max_rotor_speed**2
+    mapper = params.wrench_mapper_matrix()
+    wrench = np.linalg.inv(mapper)  # [tau, T] = wrench @ u^2
+    reach_low = np.minimum(wrench, 0.0).sum(axis=1) * square
+    reach_high = np.maximum(wrench, 0.0).sum(axis=1) * square
+    tol = 1e-9 * (1.0 + np.abs(reach_high - reach_low))
+    lower = np.where(box_lower <= reach_low + tol, -np.inf, box_lower)
+    upper = np.where(box_upper >= reach_high - tol, np.inf, box_upper)
+    kept = np.isfinite(lower) | np.isfinite(upper)
+    C = np.vstack([mapper / square, np.eye(4)[kept]])
+    return (C, np.concatenate([np.zeros(4), lower[kept]]),
+            np.concatenate([np.ones(4), upper[kept]]))
+
+
 class QuadrotorFollowerModel:
     """Prediction model: bearing rate (SPEC 1) + quadrotor dynamics.
 
@@ -175,13 +202,21 @@ class QuadrotorFollowerModel:
         self._constants = np.concatenate(
             [[self.params.mass, self.params.gravity],
              np.asarray(self.params.inertia, dtype=float)])
+        for name, value in (("max_torque", max_torque),
+                            ("min_thrust", min_thrust),
+                            ("max_thrust", max_thrust)):
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be positive and finite, got "
+                                 f"{value!r}")
         top = min(max_thrust, self.params.max_total_thrust)
         if not min_thrust < top:
             raise ValueError(f"min_thrust {min_thrust!r} must be below the "
                              f"largest thrust {top!r}")
-        self.input_matrix = np.eye(4)
-        self.input_lower = np.array([-max_torque] * 3 + [min_thrust])
-        self.input_upper = np.array([max_torque] * 3 + [top])
+        # The thesis' box on [tau, T] (SPEC 4.1) ...
+        self.box_lower = np.array([-max_torque] * 3 + [min_thrust])
+        self.box_upper = np.array([max_torque] * 3 + [top])
+        self.input_matrix, self.input_lower, self.input_upper = \
+            rotor_limited_inputs(self.params, self.box_lower, self.box_upper)
         A = np.zeros((12, 12), dtype=bool)
         A[G, :] = True
         A[G, W.start] = False  # psi' depends on w_y, w_z only

@@ -1,14 +1,18 @@
 """Exact QP backend of the follower MPCs: a primal-dual active-set method
 whose every iteration is one Riccati solve.
 
-For a model whose input-constraint matrix C is square and invertible (the
-quadrotor: C = I on (tau, T); the unicycle: C maps (v, w) to wheel speeds)
-the deviation QP of `MultipleShootingQp`,
+The deviation QP of `MultipleShootingQp`,
 
     min 1/2 dz^T H dz + q^T dz   s.t.  dynamics, gap,  l <= C du_k <= u,
 
-becomes, in w_k = C du_k, a linear-quadratic problem with box limits on
-its inputs. ADMM (OSQP) needs tens to hundreds of iterations on it (the
+is a linear-quadratic problem with limits on its inputs. For a model whose
+input-constraint matrix C is square and invertible (the unicycle: C maps
+(v, w) to wheel speeds) it becomes, in w_k = C du_k, one with box limits
+(`kernels.active_set_solve`); a C with more rows than inputs (the
+quadrotor: four rotor limits and the thesis' torque and thrust box) is no
+box in any variables, and each iteration changes variables per stage so
+that the rows held at their limits are inputs of their own
+(`kernels.polytope_active_set_solve`). ADMM (OSQP) needs tens to hundreds of iterations on it (the
 inputs act on the bearing only through h = 1 ms steps, the weights span
 six orders of magnitude); it is solved exactly instead.
 
@@ -28,8 +32,12 @@ loop is one compiled call (`kernels.active_set_solve`).
 
 import numpy as np
 
-from bearing_formation.systems.mpc.kernels import active_set_solve, load
-from bearing_formation.systems.mpc.solvers import SolveResult
+from bearing_formation.systems.mpc.kernels import (
+    active_set_solve,
+    load,
+    polytope_active_set_solve,
+)
+from bearing_formation.systems.mpc.result import SolveResult
 
 
 class RiccatiBackend:
@@ -41,13 +49,16 @@ class RiccatiBackend:
     def __init__(self, qp, max_iterations=30):
         self.qp = qp
         C = np.asarray(qp.model.input_matrix, dtype=float)
-        if C.shape[0] != C.shape[1] or abs(np.linalg.det(C)) < 1e-12:
-            raise ValueError("the riccati backend needs a square, "
-                             "invertible input constraint matrix; got "
-                             f"shape {C.shape}")
-        # w = C u; identity (the quadrotor) needs no change of variables.
-        self.C_inv = None if np.array_equal(C, np.eye(C.shape[0])) \
-            else np.linalg.inv(C)
+        nc, nu = C.shape
+        if nc < nu or np.linalg.matrix_rank(C) < nu:
+            raise ValueError("the riccati backend needs an input constraint "
+                             "matrix of full column rank; got shape "
+                             f"{C.shape} and rank {np.linalg.matrix_rank(C)}")
+        # A square C: w = C u, box limits (identity needs no change).
+        self.box = nc == nu
+        self.C = np.ascontiguousarray(C)
+        self.C_inv = None if not self.box or np.array_equal(
+            C, np.eye(nu)) else np.linalg.inv(C)
         self.max_iterations = max_iterations
         load()
         self._blocks = None
@@ -70,10 +81,13 @@ class RiccatiBackend:
         self._factor = None
 
     def solve(self, z_guess, y_guess):
-        qp, model = self.qp, self.qp.model
-        N, nx, nu = qp.N, model.nx, model.nu
+        qp = self.qp
         if qp.matrices_changed or self._blocks is None:
             self._prepare()
+        if not self.box:
+            return self._solve_polytope(z_guess)
+        model = qp.model
+        N, nx, nu = qp.N, model.nx, model.nu
         gx = qp.q[:(N + 1) * nx].reshape(N + 1, nx)
         gu = qp.q[(N + 1) * nx:].reshape(N, nu)
         if self.C_inv is not None:  # d/dw = C^-T d/du per stage
@@ -103,6 +117,38 @@ class RiccatiBackend:
         self._multipliers = lam
         self.path["free" if free.all() else "active"] += 1
         du = w if self.C_inv is None else w @ self.C_inv.T
+        dz = np.concatenate([dX.ravel(), du.ravel()])
+        success = success and bool(np.all(np.isfinite(dz)))
+        return SolveResult(z=qp.z_bar + dz, y=None, success=success,
+                           iterations=int(iterations),
+                           status="solved" if success else
+                           "active set did not settle")
+
+    def _solve_polytope(self, z_guess):
+        qp = self.qp
+        N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
+        lam = np.zeros((N, nc)) if self._multipliers is None else \
+            np.concatenate([self._multipliers[1:], self._multipliers[-1:]])
+        have_factor = self._factor is not None
+        factor = self._factor if have_factor else (
+            np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
+            np.zeros((N, nu, nx)), np.zeros((N, nu, nx)))
+        try:
+            dX, du, lam, iterations, success, factor, have_factor = \
+                polytope_active_set_solve(
+                    *self._blocks, qp.q[:(N + 1) * nx].reshape(N + 1, nx),
+                    qp.q[(N + 1) * nx:].reshape(N, nu), qp.lower[:nx],
+                    qp.lower[nx:(N + 1) * nx].reshape(N, nx), self.C,
+                    qp.lower[(N + 1) * nx:].reshape(N, nc),
+                    qp.upper[(N + 1) * nx:].reshape(N, nc), lam,
+                    self.max_iterations, factor, have_factor)
+        except np.linalg.LinAlgError:  # a singular Quu: no solution here
+            self._factor = self._multipliers = None
+            return SolveResult(z=z_guess, y=None, success=False,
+                               iterations=0, status="singular Riccati step")
+        self._factor = factor if have_factor else None
+        self._multipliers = lam
+        self.path["active" if np.any(lam != 0.0) else "free"] += 1
         dz = np.concatenate([dX.ravel(), du.ravel()])
         success = success and bool(np.all(np.isfinite(dz)))
         return SolveResult(z=qp.z_bar + dz, y=None, success=success,

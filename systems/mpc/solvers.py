@@ -17,8 +17,6 @@
   parameters, solved to convergence every step. For reference: slow.
 """
 
-import dataclasses
-
 import numpy as np
 import osqp
 from pydrake.autodiffutils import (
@@ -35,19 +33,12 @@ from pydrake.solvers import (
 )
 
 from bearing_formation.systems.mpc.ocp import rk4_step
+from bearing_formation.systems.mpc.result import SolveResult, SolverError
+from bearing_formation.systems.mpc.riccati import RiccatiBackend
 
 QP_SOLVERS = ("riccati", "osqp", "drake-osqp", "clarabel")
 NLP_SOLVERS = ("ipopt", "snopt")
 SOLVERS = ("auto",) + QP_SOLVERS + NLP_SOLVERS
-
-
-@dataclasses.dataclass
-class SolveResult:
-    z: np.ndarray  # stacked [X, U]
-    y: np.ndarray  # constraint duals (QP backends), or None
-    success: bool
-    iterations: int
-    status: str
 
 
 class OsqpBackend:
@@ -64,17 +55,21 @@ class OsqpBackend:
 
     def solve(self, z_guess, y_guess):
         qp = self.qp
-        if qp.matrices_changed:
-            self.solver.update(q=qp.q, l=qp.lower, u=qp.upper,
-                               Px=qp.P_layout.data(), Ax=qp.A_layout.data())
-        else:  # same KKT matrix: no factorisation
-            self.solver.update(q=qp.q, l=qp.lower, u=qp.upper)
-        dz = z_guess - qp.z_bar
-        if y_guess is None:
-            self.solver.warm_start(x=dz)
-        else:
-            self.solver.warm_start(x=dz, y=y_guess)
-        result = self.solver.solve(raise_error=False)
+        try:
+            if qp.matrices_changed:
+                self.solver.update(q=qp.q, l=qp.lower, u=qp.upper,
+                                   Px=qp.P_layout.data(),
+                                   Ax=qp.A_layout.data())
+            else:  # same KKT matrix: no factorisation
+                self.solver.update(q=qp.q, l=qp.lower, u=qp.upper)
+            dz = z_guess - qp.z_bar
+            if y_guess is None:
+                self.solver.warm_start(x=dz)
+            else:
+                self.solver.warm_start(x=dz, y=y_guess)
+            result = self.solver.solve(raise_error=False)
+        except ValueError as error:  # OSQP rejects the data (e.g. NaN)
+            raise SolverError(f"osqp: {error}") from error
         status = str(result.info.status)
         success = result.info.status_val in (1, 2)  # solved (inaccurate)
         return SolveResult(z=qp.z_bar + np.asarray(result.x, dtype=float),
@@ -107,12 +102,16 @@ class DrakeQpBackend:
 
     def solve(self, z_guess, y_guess):
         qp = self.qp
-        self.cost.evaluator().UpdateCoefficients(
-            qp.hessian(), qp.q, 0.0, True)
-        self.constraint.evaluator().UpdateCoefficients(
-            qp.A_layout.csc(), qp.lower, qp.upper)
-        result = self.solver.Solve(self.prog, z_guess - qp.z_bar,
-                                   self.options)
+        try:
+            self.cost.evaluator().UpdateCoefficients(
+                qp.hessian(), qp.q, 0.0, True)
+            self.constraint.evaluator().UpdateCoefficients(
+                qp.A_layout.csc(), qp.lower, qp.upper)
+            result = self.solver.Solve(self.prog, z_guess - qp.z_bar,
+                                       self.options)
+        except RuntimeError as error:  # Drake rejects the data or fails
+            raise SolverError(f"{self.solver.solver_id().name()}: "
+                              f"{error}") from error
         z = qp.z_bar + result.GetSolution(self.z)
         return SolveResult(z=z, y=None, success=result.is_success(),
                            iterations=0,
@@ -201,7 +200,11 @@ class NlpBackend:
         X_guess, U_guess = self.qp.split(z_guess)
         self.prog.SetInitialGuess(self.X, X_guess)
         self.prog.SetInitialGuess(self.U, U_guess)
-        result = self.solver.Solve(self.prog)
+        try:
+            result = self.solver.Solve(self.prog)
+        except RuntimeError as error:
+            raise SolverError(f"{self.solver.solver_id().name()}: "
+                              f"{error}") from error
         z = np.concatenate([result.GetSolution(self.X).ravel(),
                             result.GetSolution(self.U).ravel()])
         return SolveResult(z=z, y=None, success=result.is_success(),
@@ -213,7 +216,6 @@ def make_backend(qp, solver):
     if solver == "osqp":
         return OsqpBackend(qp)
     if solver == "riccati":
-        from bearing_formation.systems.mpc.riccati import RiccatiBackend
         return RiccatiBackend(qp)
     if solver in ("drake-osqp", "clarabel"):
         return DrakeQpBackend(qp, solver)
