@@ -12,6 +12,10 @@ import numpy as np
 from bearing_formation.diagrams.scenario import DistanceFollowerSpec, MpcSpec, TrackingSpec
 from bearing_formation.systems.bearing import normalized_desired_bearing
 from bearing_formation.systems.distance_follower import polar_coordinates
+from bearing_formation.systems.quadrotor import mapper_clips
+
+# rotor_clip_fraction counts the time after the start-up second.
+CLIP_AFTER_S = 1.0
 
 
 def _final_and_max_after(times, values, after):
@@ -76,6 +80,11 @@ def summarize(run):
             entry["tracking_error_m"] = {"final": final, "max_after_10s": late}
         if agent.kind == "quadrotor":
             entry["max_abs_yaw_rad"] = float(np.max(np.abs(log.pose[3])))
+            # The command logged is the wrench into the mapper.
+            late = log.times >= CLIP_AFTER_S
+            clips = mapper_clips(handles.plant.params, log.command[:, late])
+            entry["rotor_clip_fraction"] = float(np.mean(clips)) \
+                if clips.size else 0.0
         summary["agents"][agent.name] = entry
     for observer, target, desired, kind in edges_of(scenario):
         a, b = run.agents[observer], run.agents[target]

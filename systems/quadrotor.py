@@ -209,6 +209,22 @@ def QuadrotorPlant_(T):
 QuadrotorPlant = QuadrotorPlant_[None]
 
 
+def mapper_clips(params, wrench, tolerance=1e-6):
+    """Whether the wrench mapper clips a rotor, for wrenches [tau_x, tau_y,
+    tau_z, T] (4, n): True where some u_i^2 = (M wrench)_i leaves [0,
+    w_max^2] by more than ``tolerance`` w_max^2 (1e-6: 1.2 rad^2/s^2 with
+    Table 2.2, below 1e-3 rad/s of rotor speed)."""
+    wrench = np.asarray(wrench, dtype=float)
+    if wrench.ndim != 2 or wrench.shape[0] != 4:
+        raise ValueError(f"wrench must have shape (4, n), got {wrench.shape}")
+    if not tolerance >= 0:
+        raise ValueError(f"tolerance must be non-negative, got {tolerance!r}")
+    square = params.max_rotor_speed**2
+    speeds = params.wrench_mapper_matrix() @ wrench
+    margin = tolerance * square
+    return np.any((speeds < -margin) | (speeds > square + margin), axis=0)
+
+
 def make_wrench_mapper(params=None):
     """Wrench [tau_x, tau_y, tau_z, T] -> clipped rotor speeds squared.
 

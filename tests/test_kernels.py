@@ -5,6 +5,7 @@ import pytest
 
 from bearing_formation.systems.mpc.kernels import (
     adjoint_sweep,
+    polytope_active_set_solve,
     riccati_factor,
     riccati_solve,
 )
@@ -123,3 +124,99 @@ def test_riccati_reports_a_singular_input_hessian(lq):
         riccati_factor(lq["Ad"], np.zeros_like(lq["Bd"]), lq["Hxx"],
                        lq["Hxu"] * 0, lq["Huu"] * 0, lq["HN"],
                        np.ones((N, NU), dtype=bool))
+
+
+def _dense_polytope_qp(lq, C, lower, upper):
+    """The LQ problem with lower <= C du_k <= upper, states eliminated,
+    solved by Clarabel through a MathematicalProgram (the definition)."""
+    from pydrake.solvers import ClarabelSolver, MathematicalProgram
+    H, f = _dense_problem(lq)
+    prog = MathematicalProgram()
+    du = prog.NewContinuousVariables(N * NU, "du")
+    prog.AddQuadraticCost(H, f, du, is_convex=True)
+    for k in range(N):
+        prog.AddLinearConstraint(C, lower[k], upper[k],
+                                 du[k * NU:(k + 1) * NU])
+    result = ClarabelSolver().Solve(prog)
+    assert result.is_success()
+    return result.GetSolution(du).reshape(N, NU), H, f
+
+
+def _polytope(lq, C, lower, upper, mu=None, factor=None):
+    free = np.ones((N, NU), dtype=bool)
+    have = factor is not None
+    if factor is None:
+        factor = riccati_factor(lq["Ad"], lq["Bd"], lq["Hxx"], lq["Hxu"],
+                                lq["Huu"], lq["HN"], free)
+    return polytope_active_set_solve(
+        lq["Ad"], lq["Bd"], lq["Hxx"], lq["Hxu"], lq["Huu"], lq["HN"],
+        lq["gx"], lq["gu"], lq["gap"], lq["defects"], C, lower, upper,
+        np.zeros((N, C.shape[0])) if mu is None else mu, 50, factor, have)
+
+
+def _weakly_coupled_lq(seed):
+    """An LQ problem whose inputs act weakly on the states (the MPC's: 1-ms
+    steps). On strongly coupled random ones the primal-dual active set may
+    not settle (it is not globally convergent; the backend then hands the
+    QP to an interior point method, tested in test_mpc)."""
+    rng = np.random.default_rng(seed)
+    Hxx, Huu = [], []
+    for _ in range(N):
+        R = rng.normal(size=(NX, NX))
+        Hxx.append(R @ R.T + 0.5 * np.eye(NX))
+        R = rng.normal(size=(NU, NU))
+        Huu.append(R @ R.T + 0.5 * np.eye(NU))
+    R = rng.normal(size=(NX, NX))
+    return dict(Ad=np.eye(NX) + 0.1 * rng.normal(size=(N, NX, NX)),
+                Bd=0.1 * rng.normal(size=(N, NX, NU)), Hxx=np.array(Hxx),
+                Hxu=0.1 * rng.normal(size=(N, NX, NU)), Huu=np.array(Huu),
+                HN=R @ R.T + np.eye(NX), gap=rng.normal(size=NX),
+                defects=rng.normal(size=(N, NX)),
+                gx=rng.normal(size=(N + 1, NX)), gu=rng.normal(size=(N, NU)))
+
+
+def test_polytope_active_set_solves_the_constrained_problem():
+    lq = _weakly_coupled_lq(21)
+    # Three rows on two inputs (no box in any variables), one side open.
+    C = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    _, unconstrained = _riccati(lq, np.ones((N, NU), dtype=bool),
+                                np.zeros((N, NU)))
+    scale = np.abs(unconstrained).max()
+    lower = np.tile([-0.3 * scale, -np.inf, -0.4 * scale], (N, 1))
+    upper = np.tile([0.3 * scale, 0.3 * scale, 0.4 * scale], (N, 1))
+    expected, H, f = _dense_polytope_qp(lq, C, lower, upper)
+    dx, du, mu, iterations, converged, _, _ = _polytope(lq, C, lower, upper)
+    assert converged and iterations >= 2
+    values = du @ C.T
+    held = np.isclose(values, upper, atol=1e-9) | np.isclose(
+        values, lower, atol=1e-9)
+    assert held.any() and not held.all()
+    assert np.all(values <= upper + 1e-9) and np.all(values >= lower - 1e-9)
+    np.testing.assert_allclose(du, expected, atol=1e-6)
+    np.testing.assert_allclose(dx, _rollout(lq, du), atol=1e-12)
+    # KKT: the cost gradient is -C^T mu per stage, mu >= 0 at an upper
+    # limit, <= 0 at a lower one, 0 where no row is held.
+    gradient = (H @ du.ravel() + f).reshape(N, NU)
+    np.testing.assert_allclose(gradient, -mu @ C, atol=1e-8)
+    assert np.all(mu[np.isclose(values, upper, atol=1e-9)] >= -1e-10)
+    assert np.all(mu[np.isclose(values, lower, atol=1e-9)] <= 1e-10)
+    assert np.all(mu[~held] == 0.0)
+    # Warm-started from its own multipliers: the same solution, sooner.
+    again = _polytope(lq, C, lower, upper, mu=mu)
+    assert again[4] and again[3] < iterations
+    np.testing.assert_allclose(again[1], du, atol=1e-10)
+
+
+def test_polytope_active_set_without_binding_rows_reuses_the_factor(lq):
+    C = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, -1.0]])
+    lower, upper = np.full((N, 3), -1e6), np.full((N, 3), 1e6)
+    free = np.ones((N, NU), dtype=bool)
+    factor = riccati_factor(lq["Ad"], lq["Bd"], lq["Hxx"], lq["Hxu"],
+                            lq["Huu"], lq["HN"], free)
+    _, du, mu, iterations, converged, returned, have = _polytope(
+        lq, C, lower, upper, factor=factor)
+    assert converged and iterations == 1 and have
+    assert returned[0] is factor[0]  # the cached factor, not a new one
+    np.testing.assert_allclose(du, _riccati(lq, free, np.zeros((N, NU)))[1],
+                               atol=1e-12)
+    assert np.all(mu == 0.0)

@@ -246,7 +246,7 @@ def test_in_formation_one_riccati_solve_is_the_qp_solution(make):
     backend = RiccatiBackend(qp)
     result = backend.solve(qp.z_bar, None)
     assert result.success and result.iterations == 1
-    assert backend.path == {"free": 1, "active": 0}
+    assert backend.path == {"free": 1, "active": 0, "interior_point": 0}
     clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
     np.testing.assert_allclose(result.z, clarabel.z, atol=1e-5)
 
@@ -339,3 +339,177 @@ def test_distance_estimator_holds_without_excitation():
 def test_bad_mpc_settings_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         QuadrotorFollowerMpc(horizon=5, **kwargs)
+
+
+# ---- the rotor limits as input constraints (SPEC 4.1) ------------------
+def _yawing_leader_problem(horizon=30):
+    """The leader spins up in yaw (rates 3 rad/s, tau_z = 1 N m at hover
+    thrust): the thesis' box alone would plan tau_z = 1 N m, which needs
+    a negative u_1^2 at hover."""
+    mpc = QuadrotorFollowerMpc(horizon=horizon)
+    g = np.array([0.8, 0.3, 0.2])
+    message = np.concatenate([np.zeros(3), [0.0, 0.0, 3.0], np.zeros(3),
+                              [0.0, 0.0, 1.0, 14.715]])
+    x0, params, reference = mpc.problem(np.zeros(12), g / np.linalg.norm(g),
+                                        message, 0.4)
+    qp = mpc.qp
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    qp.linearize(x0, X, U, params, reference)
+    return mpc, x0, params, reference
+
+
+def _rotor_speeds_squared(U):
+    from bearing_formation.systems.quadrotor import QuadrotorParams
+    return U @ QuadrotorParams().wrench_mapper_matrix().T
+
+
+def test_rotor_limits_and_the_box_are_the_input_constraints():
+    from bearing_formation.systems.mpc.quadrotor_follower import (
+        rotor_limited_inputs,
+    )
+    from bearing_formation.systems.quadrotor import QuadrotorParams
+    params = QuadrotorParams()
+    model = QuadrotorFollowerModel(params)
+    C, lower, upper = model.input_matrix, model.input_lower, model.input_upper
+    square = 1100.0**2
+    # Rows 0-3: u_i^2 / w_max^2 in [0, 1]; then tau_x, tau_y in [-1, 1] and
+    # T >= 6 N. |tau_z| <= 1 and T <= 28.27 N follow from the rotor limits.
+    np.testing.assert_allclose(C[:4] * square, params.wrench_mapper_matrix(),
+                               rtol=1e-12)
+    np.testing.assert_allclose(C[4:], np.eye(4)[[0, 1, 3]])
+    np.testing.assert_allclose(lower, [0, 0, 0, 0, -1, -1, 6])
+    np.testing.assert_allclose(upper, [1, 1, 1, 1, 1, 1, np.inf])
+    # The rotor limits imply |tau_z| <= 0.848 N m (two rotors at w_max).
+    reach = 2 * 5.84e-6 * 0.06 * square
+    corners = np.array([[0, 0, reach, 14.715], [0, 0, -reach, 14.715]])
+    np.testing.assert_allclose(corners @ C[:4].T,
+                               np.clip(corners @ C[:4].T, 0, 1), atol=0.5)
+    at_hover = np.array([0.0, 0.0, 1.0, 14.715]) @ C.T
+    assert at_hover[:4].min() < 0 and at_hover[:4].max() > 1
+    # A box the rotors cannot reach anywhere is kept whole.
+    C2, lower2, upper2 = rotor_limited_inputs(
+        params, np.array([-0.1, -0.1, -0.1, 10.0]),
+        np.array([0.1, 0.1, 0.1, 20.0]))
+    assert C2.shape == (8, 4)
+    np.testing.assert_allclose(lower2[4:], [-0.1, -0.1, -0.1, 10.0])
+
+
+def test_the_thesis_box_alone_would_plan_what_the_rotors_cannot_do():
+    from bearing_formation.systems.mpc.ocp import MultipleShootingQp
+    mpc, x0, params, reference = _yawing_leader_problem()
+    box = QuadrotorFollowerModel()
+    box.input_matrix = np.eye(4)
+    box.input_lower, box.input_upper = box.box_lower, box.box_upper
+    qp = MultipleShootingQp(box, mpc.qp.N, mpc.period, mpc.qp.W, mpc.qp.WN)
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    qp.linearize(x0, X, U, params, reference)
+    result = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
+    assert result.success
+    speeds = _rotor_speeds_squared(qp.split(result.z)[1])
+    assert speeds.min() < -1e5 and speeds.max() > 1100.0**2 + 1e5
+
+
+@pytest.mark.parametrize("solver", ["riccati", "osqp", "clarabel",
+                                    "drake-osqp"])
+def test_planned_wrench_maps_to_rotor_speeds_within_the_limits(solver):
+    from bearing_formation.systems.mpc.solvers import make_backend
+    mpc, x0, params, reference = _yawing_leader_problem()
+    qp = mpc.qp
+    clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
+    backend = make_backend(qp, solver)
+    if solver == "osqp":
+        backend = OsqpBackend(qp, eps_abs=1e-9, eps_rel=1e-9, max_iter=40000)
+    result = backend.solve(qp.z_bar, None)
+    assert result.success and clarabel.success
+    speeds = _rotor_speeds_squared(qp.split(result.z)[1])
+    square = 1100.0**2
+    # Within [0, w_max^2] (to the backend's tolerance) and at the limits.
+    assert speeds.min() >= -1e-4 * square and speeds.max() <= square * (
+        1 + 1e-4)
+    assert np.isclose(speeds, 0.0, atol=1e-3 * square).any()
+    assert np.isclose(speeds, square, rtol=1e-3).any()
+    values = qp.split(result.z)[1] @ qp.model.input_matrix.T
+    assert np.all(values >= qp.model.input_lower - 1e-4)
+    assert np.all(values <= qp.model.input_upper + 1e-4)
+    # Every backend finds the same plan.
+    atol = 1e-3 if solver == "drake-osqp" else 2e-4
+    np.testing.assert_allclose(qp.split(result.z)[1],
+                               qp.split(clarabel.z)[1], atol=atol)
+    if solver == "riccati":
+        assert backend.path == {"free": 0, "active": 1, "interior_point": 0}
+        _assert_at_least_as_good_as(qp, result, clarabel)
+
+
+def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
+    mpc = QuadrotorFollowerMpc(horizon=30)
+    # Leader tilting, spinning and climbing at once: rotors and torque box
+    # bind together and the active set does not settle in 30 iterations.
+    g = np.array([0.8, 0.3, 0.2])
+    message = np.concatenate([[-1.0, 2.0, -2.0], [2.0, -2.0, 3.0],
+                              [0.2, -0.2, 0.0], [1.0, -1.0, 1.0, 14.715]])
+    x0, params, reference = mpc.problem(np.zeros(12), g / np.linalg.norm(g),
+                                        message, 0.4)
+    qp = mpc.qp
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    qp.linearize(x0, X, U, params, reference)
+    backend = RiccatiBackend(qp)
+    result = backend.solve(qp.z_bar, None)
+    assert backend.path["interior_point"] == 1 and result.success
+    assert result.iterations >= backend.max_iterations
+    clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
+    np.testing.assert_allclose(result.z, clarabel.z, atol=1e-9)
+    values = qp.split(result.z)[1] @ qp.model.input_matrix.T
+    assert np.all(values >= qp.model.input_lower - 1e-8)
+    assert np.all(values <= qp.model.input_upper + 1e-8)
+
+
+# ---- the fallback catches solver failures only --------------------------
+def test_a_solver_error_applies_the_shifted_previous_plan():
+    from bearing_formation.systems.mpc.result import SolverError
+    mpc, x0, params, reference = _fixed_quadrotor_problem(horizon=20)
+    command, plan = mpc.step(x0, params, reference,
+                             np.zeros(mpc.qp.n + 1))
+    _, U = mpc.qp.split(plan[1:])
+
+    def failing(z, y):
+        raise SolverError("osqp: data contains NaN")
+    mpc.backend.solve = failing
+    command2, _ = mpc.step(x0, params, reference, plan)
+    assert mpc.failures == 1 and mpc.solves == 2
+    np.testing.assert_allclose(command2, U[1])
+
+
+@pytest.mark.parametrize("error", [ValueError, TypeError, IndexError,
+                                   RuntimeError])
+def test_a_programming_error_in_a_step_raises(error):
+    mpc, x0, params, reference = _fixed_quadrotor_problem(horizon=20)
+
+    def broken(z, y):
+        raise error("operands could not be broadcast together")
+    mpc.backend.solve = broken
+    with pytest.raises(error, match="broadcast"):
+        mpc.step(x0, params, reference, np.zeros(mpc.qp.n + 1))
+    assert mpc.failures == 0
+
+
+def test_a_non_finite_problem_counts_as_a_failed_solve():
+    mpc, x0, params, reference = _fixed_quadrotor_problem(horizon=20)
+    for solver in ("riccati", "osqp"):
+        from bearing_formation.systems.mpc.solvers import make_backend
+        mpc.backend = make_backend(mpc.qp, solver)
+        bad = dict(reference, bearing=np.full((1, 3), np.nan))
+        command, plan = mpc.step(x0, params, bad, np.zeros(mpc.qp.n + 1))
+        assert np.all(np.isfinite(command)) and np.all(np.isfinite(plan))
+    assert mpc.failures == 2
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"max_torque": 0.0}, "max_torque"),
+    ({"min_thrust": float("nan")}, "min_thrust"),
+    ({"max_thrust": -1.0}, "max_thrust"),
+    ({"min_thrust": 30.0}, "min_thrust 30.0"),
+])
+def test_bad_quadrotor_input_limits_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        QuadrotorFollowerModel(**kwargs)

@@ -10,6 +10,7 @@ from bearing_formation.systems.quadrotor import (
     euler_rates_from_body_rates,
     make_quadrotor,
     make_wrench_mapper,
+    mapper_clips,
 )
 
 TABLE_2_2_MAPPER = np.array([
@@ -68,6 +69,27 @@ def test_wrench_mapper_clips_rotor_speeds():
                                np.full(4, 1100.0**2))
     mapper.get_input_port().FixValue(context, [0, 0, 5.0, 0.0])
     assert np.all(mapper.get_output_port().Eval(context) >= 0.0)
+
+
+def test_mapper_clips_says_when_the_mapper_changes_the_wrench():
+    params = QuadrotorParams()
+    mapper = make_wrench_mapper(params)
+    context = mapper.CreateDefaultContext()
+    wrenches = np.array([[0, 0, 0, 14.715], [0, 0, 1.0, 14.715],
+                         [0, 0, 0.3, 14.715], [0, 0, 0, 28.0],
+                         [0, 0, 0, 28.5], [0.5, -0.3, 0.1, 10.0]]).T
+    clipped = []
+    for wrench in wrenches.T:
+        mapper.get_input_port().FixValue(context, wrench)
+        speeds = mapper.get_output_port().Eval(context)
+        clipped.append(not np.allclose(
+            speeds, params.wrench_mapper_matrix() @ wrench, rtol=1e-9))
+    np.testing.assert_array_equal(mapper_clips(params, wrenches), clipped)
+    assert clipped == [False, True, False, False, True, False]
+    with pytest.raises(ValueError, match=r"shape \(4, n\)"):
+        mapper_clips(params, np.zeros(4))
+    with pytest.raises(ValueError, match="tolerance"):
+        mapper_clips(params, wrenches, tolerance=-1.0)
 
 
 def test_derivatives_match_hand_derived_values_at_random_states():

@@ -44,7 +44,9 @@ class RiccatiBackend:
     """Exact solver of the (deviation) QP of a `MultipleShootingQp`.
 
     ``path`` counts the solves by the number of limits binding: "free"
-    (none) and "active" (some)."""
+    (none) and "active" (some), and those handed to an interior point
+    method ("interior_point", general limits only, see
+    `_solve_by_interior_point`)."""
 
     def __init__(self, qp, max_iterations=30):
         self.qp = qp
@@ -64,7 +66,8 @@ class RiccatiBackend:
         self._blocks = None
         self._factor = None  # (free mask, Riccati factor)
         self._multipliers = None
-        self.path = {"free": 0, "active": 0}
+        self.path = {"free": 0, "active": 0, "interior_point": 0}
+        self._interior_point = None
 
     def _prepare(self):
         """Stage blocks of the new matrices, in w = C u."""
@@ -147,11 +150,24 @@ class RiccatiBackend:
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=0, status="singular Riccati step")
         self._factor = factor if have_factor else None
+        dz = np.concatenate([dX.ravel(), du.ravel()])
+        if not (success and np.all(np.isfinite(dz))):
+            return self._solve_by_interior_point(z_guess, iterations)
         self._multipliers = lam
         self.path["active" if np.any(lam != 0.0) else "free"] += 1
-        dz = np.concatenate([dX.ravel(), du.ravel()])
-        success = success and bool(np.all(np.isfinite(dz)))
-        return SolveResult(z=qp.z_bar + dz, y=None, success=success,
-                           iterations=int(iterations),
-                           status="solved" if success else
-                           "active set did not settle")
+        return SolveResult(z=qp.z_bar + dz, y=None, success=True,
+                           iterations=int(iterations), status="solved")
+
+    def _solve_by_interior_point(self, z_guess, iterations):
+        """The same QP by Clarabel (a `MathematicalProgram`, built at the
+        first call): the primal-dual active set is fast but, for limits
+        that are no box, not guaranteed to settle (seen only on problems
+        built to be hard; counted in ``path["interior_point"]``)."""
+        from bearing_formation.systems.mpc.solvers import DrakeQpBackend
+        if self._interior_point is None:
+            self._interior_point = DrakeQpBackend(self.qp, "clarabel")
+        self._multipliers = None
+        self.path["interior_point"] += 1
+        result = self._interior_point.solve(z_guess, None)
+        result.iterations += int(iterations)
+        return result
