@@ -1,7 +1,10 @@
 import numpy as np
 import pytest
 
+from bearing_formation.diagrams.build import build
+from bearing_formation.diagrams.library import get_scenario
 from bearing_formation.systems.mpc.distance import DistanceEstimator
+from bearing_formation.systems.mpc.follower import WarmStart
 from bearing_formation.systems.mpc.ocp import rk4_step
 from bearing_formation.systems.mpc.quadrotor_follower import (
     QuadrotorFollowerModel,
@@ -284,21 +287,53 @@ def test_riccati_active_set_matches_clarabel_with_saturated_rotors():
 
 def test_failed_solve_applies_the_shifted_previous_plan():
     mpc, x0, params, reference = _fixed_unicycle_problem(horizon=20)
+    warm = WarmStart()
     plan = np.zeros(mpc.qp.n + 1)
-    command, plan = mpc.step(x0, params, reference, plan)
+    command, plan, solved, _ = mpc.step(x0, params, reference, plan, warm)
+    assert solved
     _, U = mpc.qp.split(plan[1:])
     good = mpc.backend.solve
 
-    def failing(z, y):
-        result = good(z, y)
+    def failing(z, y, warm=None):
+        result = good(z, y, warm)
         result.z[:] = np.nan
         return result
     mpc.backend.solve = failing
-    command2, plan2 = mpc.step(x0, params, reference, plan)
-    assert mpc.failures == 1 and mpc.solves == 2
+    command2, plan2, solved2, _ = mpc.step(x0, params, reference, plan,
+                                           warm)
+    assert not solved2 and warm.duals is None
     np.testing.assert_allclose(command2, U[1])
     assert np.all(np.isfinite(plan2))
-    assert mpc.statistics()["failures"] == 1
+
+
+def test_a_programming_error_in_a_solve_is_raised_not_counted():
+    mpc, x0, params, reference = _fixed_unicycle_problem(horizon=20)
+
+    def broken(z, y, warm=None):
+        raise TypeError("a bug, not a failed solve")
+    mpc.backend.solve = broken
+    with pytest.raises(TypeError, match="a bug"):
+        mpc.step(x0, params, reference, np.zeros(mpc.qp.n + 1), WarmStart())
+
+
+def test_solver_statistics_output_counts_failures_in_a_run():
+    built = build(get_scenario("uav-ugv"))
+    mpc = built.mpcs["ugv_1"]
+    good = mpc.backend.solve
+    calls = []
+
+    def fail_from_the_fifth(z, y, warm=None):
+        result = good(z, y, warm)
+        calls.append(1)
+        if len(calls) > 5:
+            result.success = False
+        return result
+    mpc.backend.solve = fail_from_the_fifth
+    run = built.simulate(0.012)
+    # One warm-up call at Initialize, then 12 steps: calls 6 to 13 fail.
+    assert len(calls) == 13
+    assert run.mpc_stats["ugv_1"]["solves"] == 12
+    assert run.mpc_stats["ugv_1"]["failures"] == 8
 
 
 def test_distance_estimator_converges_under_relative_motion():
@@ -442,6 +477,7 @@ def test_planned_wrench_maps_to_rotor_speeds_within_the_limits(solver):
 
 def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
     from bearing_formation.systems.mpc.riccati import RiccatiBackend
+    from bearing_formation.systems.mpc.solvers import make_backend
     mpc = QuadrotorFollowerMpc(horizon=30)
     # Leader tilting, spinning and climbing at once: rotors and torque box
     # bind together and the active set does not settle in 30 iterations.
@@ -453,7 +489,10 @@ def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
     qp = mpc.qp
     X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
     qp.linearize(x0, X, U, params, reference)
-    backend = RiccatiBackend(qp)
+    # Without a fallback that is a failed solve; make_backend's hands it
+    # to Clarabel.
+    assert not RiccatiBackend(qp).solve(qp.z_bar, None).success
+    backend = make_backend(qp, "riccati")
     result = backend.solve(qp.z_bar, None)
     assert backend.path["interior_point"] == 1 and result.success
     assert result.iterations >= backend.max_iterations
@@ -465,43 +504,45 @@ def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
 
 
 # ---- the fallback catches solver failures only --------------------------
-def test_a_solver_error_applies_the_shifted_previous_plan():
-    from bearing_formation.systems.mpc.result import SolverError
+def test_a_solver_failure_raised_by_a_backend_applies_the_shifted_plan():
+    from bearing_formation.systems.mpc.result import SolverFailure
     mpc, x0, params, reference = _fixed_quadrotor_problem(horizon=20)
-    command, plan = mpc.step(x0, params, reference,
-                             np.zeros(mpc.qp.n + 1))
+    warm = WarmStart()
+    _, plan, solved, _ = mpc.step(x0, params, reference,
+                                  np.zeros(mpc.qp.n + 1), warm)
+    assert solved
     _, U = mpc.qp.split(plan[1:])
 
-    def failing(z, y):
-        raise SolverError("osqp: data contains NaN")
+    def failing(z, y, warm=None):
+        raise SolverFailure("osqp: data contains NaN")
     mpc.backend.solve = failing
-    command2, _ = mpc.step(x0, params, reference, plan)
-    assert mpc.failures == 1 and mpc.solves == 2
-    np.testing.assert_allclose(command2, U[1])
+    command, _, solved, _ = mpc.step(x0, params, reference, plan, warm)
+    assert not solved
+    np.testing.assert_allclose(command, U[1])
 
 
-@pytest.mark.parametrize("error", [ValueError, TypeError, IndexError,
-                                   RuntimeError])
-def test_a_programming_error_in_a_step_raises(error):
+@pytest.mark.parametrize("error", [ValueError, IndexError, KeyError,
+                                   RuntimeError, np.linalg.LinAlgError])
+def test_a_programming_error_in_a_quadrotor_step_raises(error):
     mpc, x0, params, reference = _fixed_quadrotor_problem(horizon=20)
 
-    def broken(z, y):
+    def broken(z, y, warm=None):
         raise error("operands could not be broadcast together")
     mpc.backend.solve = broken
     with pytest.raises(error, match="broadcast"):
-        mpc.step(x0, params, reference, np.zeros(mpc.qp.n + 1))
-    assert mpc.failures == 0
+        mpc.step(x0, params, reference, np.zeros(mpc.qp.n + 1), WarmStart())
 
 
-def test_a_non_finite_problem_counts_as_a_failed_solve():
+@pytest.mark.parametrize("solver", ["riccati", "osqp", "clarabel"])
+def test_a_non_finite_problem_is_a_failed_solve(solver):
+    from bearing_formation.systems.mpc.solvers import make_backend
     mpc, x0, params, reference = _fixed_quadrotor_problem(horizon=20)
-    for solver in ("riccati", "osqp"):
-        from bearing_formation.systems.mpc.solvers import make_backend
-        mpc.backend = make_backend(mpc.qp, solver)
-        bad = dict(reference, bearing=np.full((1, 3), np.nan))
-        command, plan = mpc.step(x0, params, bad, np.zeros(mpc.qp.n + 1))
-        assert np.all(np.isfinite(command)) and np.all(np.isfinite(plan))
-    assert mpc.failures == 2
+    mpc.backend = make_backend(mpc.qp, solver)
+    bad = dict(reference, bearing=np.full((1, 3), np.nan))
+    command, plan, solved, _ = mpc.step(x0, params, bad,
+                                        np.zeros(mpc.qp.n + 1), WarmStart())
+    assert not solved
+    assert np.all(np.isfinite(command)) and np.all(np.isfinite(plan))
 
 
 @pytest.mark.parametrize("kwargs, match", [

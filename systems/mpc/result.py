@@ -1,16 +1,17 @@
 """What a QP or NLP backend returns, and the one exception that counts as
-a failed solve (`FollowerMpc.step` applies its fallback for it and for an
-unsuccessful or non-finite result; any other exception is a bug and
-propagates)."""
+a failed solve (`FollowerMpc.step` applies its fallback for it, raised by
+a backend or for an unsuccessful, non-finite or out-of-bounds result; any
+other exception is a bug and propagates)."""
 
 import dataclasses
 
 import numpy as np
 
 
-class SolverError(RuntimeError):
-    """A solver could not solve the problem it was given (a library error
-    of OSQP, Drake's solvers or LAPACK, or non-finite problem data)."""
+class SolverFailure(RuntimeError):
+    """A solve that did not produce a usable plan: the solver library
+    rejected the problem (OSQP, Drake's solvers) or its result is
+    unusable."""
 
 
 @dataclasses.dataclass
@@ -20,8 +21,3 @@ class SolveResult:
     success: bool
     iterations: int
     status: str
-
-    @property
-    def usable(self):
-        """Solved, with finite values."""
-        return bool(self.success and np.all(np.isfinite(self.z)))

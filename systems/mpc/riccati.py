@@ -48,7 +48,7 @@ class RiccatiBackend:
     method ("interior_point", general limits only, see
     `_solve_by_interior_point`)."""
 
-    def __init__(self, qp, max_iterations=30):
+    def __init__(self, qp, max_iterations=30, fallback=None):
         self.qp = qp
         C = np.asarray(qp.model.input_matrix, dtype=float)
         nc, nu = C.shape
@@ -63,11 +63,12 @@ class RiccatiBackend:
             C, np.eye(nu)) else np.linalg.inv(C)
         self.max_iterations = max_iterations
         load()
-        self._blocks = None
-        self._factor = None  # (free mask, Riccati factor)
-        self._multipliers = None
+        self._blocks = None  # scratch: the QP's matrices in stage blocks
+        # For general limits: makes the backend that takes a QP whose
+        # active set did not settle (`make_backend` gives Clarabel's).
+        self._fallback = fallback
+        self._interior_point = None  # scratch: built at its first use
         self.path = {"free": 0, "active": 0, "interior_point": 0}
-        self._interior_point = None
 
     def _prepare(self):
         """Stage blocks of the new matrices, in w = C u."""
@@ -81,24 +82,32 @@ class RiccatiBackend:
             Huu = self.C_inv.T @ Huu @ self.C_inv
         self._blocks = tuple(np.ascontiguousarray(b) for b in (
             Ad, Bd, H[:, :nx, :nx], Hxu, Huu, JN.T @ WJN))
-        self._factor = None
 
-    def solve(self, z_guess, y_guess):
-        qp = self.qp
+    def solve(self, z_guess, y_guess, warm=None):
+        """One QP. ``warm`` (a follower's `WarmStart`, or None for a cold
+        solve) holds the previous multipliers and the last Riccati factor
+        with the Jacobian generation it belongs to; both are replaced,
+        never written into."""
+        qp, model = self.qp, self.qp.model
+        N, nx, nu = qp.N, model.nx, model.nu
         if qp.matrices_changed or self._blocks is None:
             self._prepare()
         if not self.box:
-            return self._solve_polytope(z_guess)
-        model = qp.model
-        N, nx, nu = qp.N, model.nx, model.nu
+            return self._solve_polytope(z_guess, warm)
         gx = qp.q[:(N + 1) * nx].reshape(N + 1, nx)
         gu = qp.q[(N + 1) * nx:].reshape(N, nu)
         if self.C_inv is not None:  # d/dw = C^-T d/du per stage
             gu = gu @ self.C_inv
+        saved = {} if warm is None else warm.solver
+        multipliers = saved.get("multipliers")
         # Warm start: the previous multipliers shifted by one stage.
-        lam = np.zeros((N, nu)) if self._multipliers is None else \
-            np.concatenate([self._multipliers[1:], self._multipliers[-1:]])
-        cached = self._factor
+        lam = np.zeros((N, nu)) if multipliers is None else \
+            np.concatenate([multipliers[1:], multipliers[-1:]])
+        cached = saved.get("factor")
+        if cached is not None and saved.get("generation") != (
+                None if warm is None else warm.generation):
+            cached = None  # the factor of older Jacobians
+        have_factor = cached is not None
         if cached is None:  # typed placeholders; have_factor=False
             cached = (np.ones((N, nu), dtype=bool), (
                 np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
@@ -110,14 +119,14 @@ class RiccatiBackend:
                 qp.lower[nx:(N + 1) * nx].reshape(N, nx),
                 qp.lower[(N + 1) * nx:].reshape(N, nu),
                 qp.upper[(N + 1) * nx:].reshape(N, nu), lam,
-                self.max_iterations, cached[0], cached[1],
-                self._factor is not None)
+                self.max_iterations, cached[0], cached[1], have_factor)
         except np.linalg.LinAlgError:  # a singular Quu: no solution here
-            self._factor = self._multipliers = None
+            saved.clear()
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=0, status="singular Riccati step")
-        self._factor = (free, factor)
-        self._multipliers = lam
+        if warm is not None:
+            warm.solver = {"factor": (free, factor), "multipliers": lam,
+                           "generation": warm.generation}
         self.path["free" if free.all() else "active"] += 1
         du = w if self.C_inv is None else w @ self.C_inv.T
         dz = np.concatenate([dX.ravel(), du.ravel()])
@@ -127,15 +136,23 @@ class RiccatiBackend:
                            status="solved" if success else
                            "active set did not settle")
 
-    def _solve_polytope(self, z_guess):
+    def _solve_polytope(self, z_guess, warm):
+        """`solve` for general limits (the factor kept is the one of the
+        unconstrained problem, used while no row binds)."""
         qp = self.qp
         N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
-        lam = np.zeros((N, nc)) if self._multipliers is None else \
-            np.concatenate([self._multipliers[1:], self._multipliers[-1:]])
-        have_factor = self._factor is not None
-        factor = self._factor if have_factor else (
-            np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
-            np.zeros((N, nu, nx)), np.zeros((N, nu, nx)))
+        saved = {} if warm is None else warm.solver
+        multipliers = saved.get("multipliers")
+        lam = np.zeros((N, nc)) if multipliers is None else \
+            np.concatenate([multipliers[1:], multipliers[-1:]])
+        factor = saved.get("factor")
+        if factor is not None and saved.get("generation") != (
+                None if warm is None else warm.generation):
+            factor = None  # the factor of older Jacobians
+        have_factor = factor is not None
+        if factor is None:  # typed placeholders; have_factor=False
+            factor = (np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
+                      np.zeros((N, nu, nx)), np.zeros((N, nu, nx)))
         try:
             dX, du, lam, iterations, success, factor, have_factor = \
                 polytope_active_set_solve(
@@ -146,27 +163,33 @@ class RiccatiBackend:
                     qp.upper[(N + 1) * nx:].reshape(N, nc), lam,
                     self.max_iterations, factor, have_factor)
         except np.linalg.LinAlgError:  # a singular Quu: no solution here
-            self._factor = self._multipliers = None
+            saved.clear()
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=0, status="singular Riccati step")
-        self._factor = factor if have_factor else None
         dz = np.concatenate([dX.ravel(), du.ravel()])
-        if not (success and np.all(np.isfinite(dz))):
+        settled = success and bool(np.all(np.isfinite(dz)))
+        if warm is not None:
+            warm.solver = {"generation": warm.generation,
+                           "factor": factor if have_factor else None,
+                           "multipliers": lam if settled else None}
+        if not settled:
             return self._solve_by_interior_point(z_guess, iterations)
-        self._multipliers = lam
         self.path["active" if np.any(lam != 0.0) else "free"] += 1
         return SolveResult(z=qp.z_bar + dz, y=None, success=True,
                            iterations=int(iterations), status="solved")
 
     def _solve_by_interior_point(self, z_guess, iterations):
-        """The same QP by Clarabel (a `MathematicalProgram`, built at the
-        first call): the primal-dual active set is fast but, for limits
-        that are no box, not guaranteed to settle (seen only on problems
-        built to be hard; counted in ``path["interior_point"]``)."""
-        from bearing_formation.systems.mpc.solvers import DrakeQpBackend
+        """The same QP by the ``fallback`` backend (Clarabel through a
+        `MathematicalProgram`, built at the first call): the primal-dual
+        active set is fast but, for limits that are no box, not guaranteed
+        to settle (seen only on problems built to be hard; counted in
+        ``path["interior_point"]``). Without a fallback: a failed solve."""
+        if self._fallback is None:
+            return SolveResult(z=z_guess, y=None, success=False,
+                               iterations=int(iterations),
+                               status="active set did not settle")
         if self._interior_point is None:
-            self._interior_point = DrakeQpBackend(self.qp, "clarabel")
-        self._multipliers = None
+            self._interior_point = self._fallback(self.qp)
         self.path["interior_point"] += 1
         result = self._interior_point.solve(z_guess, None)
         result.iterations += int(iterations)

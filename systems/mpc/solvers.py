@@ -33,7 +33,7 @@ from pydrake.solvers import (
 )
 
 from bearing_formation.systems.mpc.ocp import rk4_step
-from bearing_formation.systems.mpc.result import SolveResult, SolverError
+from bearing_formation.systems.mpc.result import SolveResult, SolverFailure
 from bearing_formation.systems.mpc.riccati import RiccatiBackend
 
 QP_SOLVERS = ("riccati", "osqp", "drake-osqp", "clarabel")
@@ -44,6 +44,8 @@ SOLVERS = ("auto",) + QP_SOLVERS + NLP_SOLVERS
 class OsqpBackend:
     """Persistent OSQP workspace with primal and dual warm start."""
 
+    RHO = 0.1  # OSQP's default step size, where every solve starts
+
     def __init__(self, qp, eps_abs=1e-6, eps_rel=1e-6, max_iter=400):
         self.qp = qp
         self.solver = osqp.OSQP()
@@ -51,11 +53,18 @@ class OsqpBackend:
             qp.P_layout.csc(), qp.q, qp.A_layout.csc(), qp.lower, qp.upper,
             verbose=False, eps_abs=eps_abs, eps_rel=eps_rel,
             max_iter=max_iter, polishing=False, warm_starting=True,
-            adaptive_rho=True, check_termination=5)
+            adaptive_rho=True, check_termination=5, rho=self.RHO)
+        self._rho_moved = False  # scratch: the workspace's rho adapted
 
-    def solve(self, z_guess, y_guess):
+    def solve(self, z_guess, y_guess, warm=None):
+        """One QP, warm-started from z_guess and the duals y_guess. The
+        workspace is scratch: matrices are rewritten when they differ from
+        the previous call's (``qp.matrices_changed``) and the adaptive step
+        size restarts at RHO, so a result depends on its arguments only."""
         qp = self.qp
         try:
+            if self._rho_moved:
+                self.solver.update_settings(rho=self.RHO)
             if qp.matrices_changed:
                 self.solver.update(q=qp.q, l=qp.lower, u=qp.upper,
                                    Px=qp.P_layout.data(),
@@ -69,7 +78,8 @@ class OsqpBackend:
                 self.solver.warm_start(x=dz, y=y_guess)
             result = self.solver.solve(raise_error=False)
         except ValueError as error:  # OSQP rejects the data (e.g. NaN)
-            raise SolverError(f"osqp: {error}") from error
+            raise SolverFailure(f"osqp: {error}") from error
+        self._rho_moved = result.info.rho_updates > 0
         status = str(result.info.status)
         success = result.info.status_val in (1, 2)  # solved (inaccurate)
         return SolveResult(z=qp.z_bar + np.asarray(result.x, dtype=float),
@@ -100,7 +110,7 @@ class DrakeQpBackend:
         else:
             self.options = None
 
-    def solve(self, z_guess, y_guess):
+    def solve(self, z_guess, y_guess, warm=None):
         qp = self.qp
         try:
             self.cost.evaluator().UpdateCoefficients(
@@ -110,7 +120,7 @@ class DrakeQpBackend:
             result = self.solver.Solve(self.prog, z_guess - qp.z_bar,
                                        self.options)
         except RuntimeError as error:  # Drake rejects the data or fails
-            raise SolverError(f"{self.solver.solver_id().name()}: "
+            raise SolverFailure(f"{self.solver.solver_id().name()}: "
                               f"{error}") from error
         z = qp.z_bar + result.GetSolution(self.z)
         return SolveResult(z=z, y=None, success=result.is_success(),
@@ -203,7 +213,7 @@ class NlpBackend:
         try:
             result = self.solver.Solve(self.prog)
         except RuntimeError as error:
-            raise SolverError(f"{self.solver.solver_id().name()}: "
+            raise SolverFailure(f"{self.solver.solver_id().name()}: "
                               f"{error}") from error
         z = np.concatenate([result.GetSolution(self.X).ravel(),
                             result.GetSolution(self.U).ravel()])
@@ -216,7 +226,8 @@ def make_backend(qp, solver):
     if solver == "osqp":
         return OsqpBackend(qp)
     if solver == "riccati":
-        return RiccatiBackend(qp)
+        return RiccatiBackend(
+            qp, fallback=lambda qp: DrakeQpBackend(qp, "clarabel"))
     if solver in ("drake-osqp", "clarabel"):
         return DrakeQpBackend(qp, solver)
     if solver in NLP_SOLVERS:
