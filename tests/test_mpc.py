@@ -554,3 +554,13 @@ def test_a_non_finite_problem_is_a_failed_solve(solver):
 def test_bad_quadrotor_input_limits_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         QuadrotorFollowerModel(**kwargs)
+
+
+def test_riccati_imports_nothing_of_the_other_backends():
+    import subprocess
+    import sys
+    code = ("import sys; import bearing_formation.systems.mpc.riccati; "
+            "print('bearing_formation.systems.mpc.solvers' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True,
+                         text=True, check=True).stdout.strip()
+    assert out == "False"

@@ -136,3 +136,6 @@ def test_six_agent_formation_converges_over_50_s():
         assert edge["bearing_error"]["final"] < limit, edge["from"]
     assert all(s["failures"] == 0 for s in summary["mpc"].values())
     assert summary["min_separation_m"] > 0.05
+    # The quadrotor followers plan within the rotor limits (issue 10).
+    for name in ("uav_left", "uav_right"):
+        assert summary["agents"][name]["rotor_clip_fraction"] < 0.01, name

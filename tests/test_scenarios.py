@@ -192,6 +192,21 @@ def test_bad_mpc_weights_in_a_scenario_are_rejected_at_build():
         build(scenario.replace(agents=agents))
 
 
+def test_summary_counts_the_time_the_wrench_mapper_clips():
+    from bearing_formation.systems.quadrotor import QuadrotorParams, mapper_clips
+    built = build(get_scenario("uav-uav"))
+    run = built.simulate(1.6)
+    summary = summarize(run)
+    for name in ("uav_leader", "uav_follower"):
+        log = run.agents[name]
+        late = log.times >= 1.0
+        expected = np.mean(mapper_clips(QuadrotorParams(),
+                                        log.command[:, late]))
+        assert summary["agents"][name]["rotor_clip_fraction"] == expected
+    # The follower plans within the rotor limits: nothing to clip.
+    assert summary["agents"]["uav_follower"]["rotor_clip_fraction"] == 0.0
+
+
 # ---- the 50-s MPC runs (pytest -m slow; minutes each) ------------------
 def _edge(summary, observer):
     return next(e for e in summary["edges"] if e["from"] == observer)
@@ -208,6 +223,16 @@ def test_uav_uav_meets_its_targets_over_50_s():
     assert follower["max_abs_yaw_rad"] < 0.1
     assert follower["actuator_peak"] <= 1100.0 + 1e-9
     assert summary["mpc"]["uav_follower"]["failures"] == 0
+    _assert_quadrotor_holds_its_bearing(summary, "uav_follower")
+
+
+def _assert_quadrotor_holds_its_bearing(summary, follower):
+    """Issue 10: no ripple after 20 s, and the rotors do what was planned."""
+    error = _edge(summary, follower)["bearing_error"]
+    assert error["max_after_20s"] < 0.015
+    assert error["max_last_10s"] < 0.003
+    assert error["final"] < 0.002
+    assert summary["agents"][follower]["rotor_clip_fraction"] < 0.01
 
 
 @pytest.mark.slow
@@ -229,6 +254,7 @@ def test_team_meets_the_reachable_targets_over_50_s(distance):
     assert uav["bearing_error"]["max_after_20s"] < 0.05
     assert uav["velocity_error_mps"]["max_after_20s"] < 0.02
     assert summary["agents"]["uav_follower"]["max_abs_yaw_rad"] < 0.1
+    _assert_quadrotor_holds_its_bearing(summary, "uav_follower")
     for ugv in ("ugv_1", "ugv_2"):
         assert _edge(summary, ugv)["bearing_error"]["final"] < 0.02
         assert summary["agents"][ugv]["actuator_peak"] <= 20.0 + 1e-9
