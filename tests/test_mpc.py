@@ -259,8 +259,9 @@ def test_riccati_active_set_matches_clarabel_with_saturated_rotors():
     mpc = QuadrotorFollowerMpc(horizon=30)
     state = np.zeros(12)
     g = np.array([0.8, 0.3, 0.2])
-    # The leader climbs fast: the thrust hits its limit.
-    message = np.concatenate([[2.0, -1.0, 3.0], np.zeros(6),
+    # The leader climbs fast: the rotors hit their limits (twice as fast,
+    # the active set does not settle: see the interior point test below).
+    message = np.concatenate([[1.0, -0.5, 1.5], np.zeros(6),
                               [0, 0, 0, 14.715]])
     x0, params, reference = mpc.problem(state, g / np.linalg.norm(g),
                                         message, 0.4)
@@ -306,13 +307,19 @@ def test_failed_solve_applies_the_shifted_previous_plan():
     assert np.all(np.isfinite(plan2))
 
 
-def test_a_programming_error_in_a_solve_is_raised_not_counted():
-    mpc, x0, params, reference = _fixed_unicycle_problem(horizon=20)
+@pytest.mark.parametrize("make", [_fixed_unicycle_problem,
+                                  _fixed_quadrotor_problem])
+@pytest.mark.parametrize("error", [TypeError, ValueError, IndexError,
+                                   KeyError, RuntimeError,
+                                   np.linalg.LinAlgError])
+def test_a_programming_error_in_a_solve_is_raised_not_counted(make, error):
+    # (A ValueError is what numpy raises for mismatched shapes.)
+    mpc, x0, params, reference = make(horizon=20)
 
     def broken(z, y, warm=None):
-        raise TypeError("a bug, not a failed solve")
+        raise error("a bug, not a failed solve")
     mpc.backend.solve = broken
-    with pytest.raises(TypeError, match="a bug"):
+    with pytest.raises(error, match="a bug"):
         mpc.step(x0, params, reference, np.zeros(mpc.qp.n + 1), WarmStart())
 
 
@@ -479,11 +486,11 @@ def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
     from bearing_formation.systems.mpc.riccati import RiccatiBackend
     from bearing_formation.systems.mpc.solvers import make_backend
     mpc = QuadrotorFollowerMpc(horizon=30)
-    # Leader tilting, spinning and climbing at once: rotors and torque box
-    # bind together and the active set does not settle in 30 iterations.
+    # The leader climbs at 3 m/s: the rotors bind at 20 of 30 stages and
+    # the active set does not settle in 30 iterations.
     g = np.array([0.8, 0.3, 0.2])
-    message = np.concatenate([[-1.0, 2.0, -2.0], [2.0, -2.0, 3.0],
-                              [0.2, -0.2, 0.0], [1.0, -1.0, 1.0, 14.715]])
+    message = np.concatenate([[2.0, -1.0, 3.0], np.zeros(6),
+                              [0, 0, 0, 14.715]])
     x0, params, reference = mpc.problem(np.zeros(12), g / np.linalg.norm(g),
                                         message, 0.4)
     qp = mpc.qp
@@ -519,18 +526,6 @@ def test_a_solver_failure_raised_by_a_backend_applies_the_shifted_plan():
     command, _, solved, _ = mpc.step(x0, params, reference, plan, warm)
     assert not solved
     np.testing.assert_allclose(command, U[1])
-
-
-@pytest.mark.parametrize("error", [ValueError, IndexError, KeyError,
-                                   RuntimeError, np.linalg.LinAlgError])
-def test_a_programming_error_in_a_quadrotor_step_raises(error):
-    mpc, x0, params, reference = _fixed_quadrotor_problem(horizon=20)
-
-    def broken(z, y, warm=None):
-        raise error("operands could not be broadcast together")
-    mpc.backend.solve = broken
-    with pytest.raises(error, match="broadcast"):
-        mpc.step(x0, params, reference, np.zeros(mpc.qp.n + 1), WarmStart())
 
 
 @pytest.mark.parametrize("solver", ["riccati", "osqp", "clarabel"])

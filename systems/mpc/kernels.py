@@ -348,6 +348,20 @@ def _independent_rows(C, state, k, rows):
 
 
 @njit(cache=True)
+def _row_state(C, du, mu, lower, upper, k, i):
+    """The guess for row i of stage k from the inputs du and multipliers
+    mu: +1 held at its upper limit, -1 at its lower one, 0 free."""
+    value = 0.0
+    for j in range(C.shape[1]):
+        value += C[i, j] * du[k, j]
+    if mu[k, i] + (value - upper[k, i]) > 0:
+        return 1
+    if mu[k, i] + (value - lower[k, i]) < 0:
+        return -1
+    return 0
+
+
+@njit(cache=True)
 def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                               defects, C, lower, upper, mu, max_iterations,
                               free_factor, have_free_factor):
@@ -383,15 +397,7 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
         all_free = True
         for k in range(N):
             for i in range(nc):
-                value = 0.0
-                for j in range(nu):
-                    value += C[i, j] * du[k, j]
-                if mu[k, i] + (value - upper[k, i]) > 0:
-                    state[k, i] = 1
-                elif mu[k, i] + (value - lower[k, i]) < 0:
-                    state[k, i] = -1
-                else:
-                    state[k, i] = 0
+                state[k, i] = _row_state(C, du, mu, lower, upper, k, i)
             counts[k] = _independent_rows(C, state, k, rows[k])
             all_free = all_free and counts[k] == 0
         if all_free:
@@ -432,12 +438,8 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
         same = True
         for k in range(N):
             for i in range(nc):
-                value = 0.0
-                for j in range(nu):
-                    value += C[i, j] * du_new[k, j]
-                up = mu_new[k, i] + (value - upper[k, i]) > 0
-                low = mu_new[k, i] + (value - lower[k, i]) < 0
-                if up != (state[k, i] > 0) or low != (state[k, i] < 0):
+                if _row_state(C, du_new, mu_new, lower, upper, k,
+                              i) != state[k, i]:
                     same = False
         du, mu = du_new, mu_new
         if same:

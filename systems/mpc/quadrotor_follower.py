@@ -27,11 +27,17 @@ THESIS_WEIGHTS = {
     "I": [700.0, 700.0, 18250.0],
 }
 
-# Ours (README, "MPC tuning"): the thesis weights velocity matching far
-# above the bearing, which converges too slowly (bearing error 0.23 at
-# 20 s); a terminal bearing weight G of 7e4 meets the targets with the true
-# and the estimated distance, while 4e5 makes the follower oscillate.
-TUNED_WEIGHTS = dict(THESIS_WEIGHTS, G=[7.0e4] * 3)
+# Ours (README, "Quadrotor follower"): the thesis weights velocity matching
+# far above the bearing, which converges too slowly (bearing error 0.23 at
+# 20 s), and its weight on matching the leader's roll and pitch rates (700)
+# leaves the bearing loop a mode at 0.39 Hz damped at zeta = 0.01 (the
+# ripple of issue 10): the rates are how the follower tilts to brake. With
+# 70 there the mode is gone and a terminal bearing weight G of 2e5 (7e4
+# before; 4e5 made the old loop unstable) converges within 20 s with the
+# true and the estimated distance.
+TUNED_WEIGHTS = dict(
+    THESIS_WEIGHTS, D=[16500.0, 16500.0, 30500.0, 70.0, 70.0, 18250.0],
+    G=[2.0e5] * 3)
 
 
 @njit(cache=True)

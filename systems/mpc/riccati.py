@@ -83,6 +83,20 @@ class RiccatiBackend:
         self._blocks = tuple(np.ascontiguousarray(b) for b in (
             Ad, Bd, H[:, :nx, :nx], Hxu, Huu, JN.T @ WJN))
 
+    def _warm_start(self, warm, width):
+        """(the saved entries, the previous multipliers (N, width) shifted
+        by one stage or zeros, the saved factor or None when it belongs to
+        older Jacobians)."""
+        saved = {} if warm is None else warm.solver
+        multipliers = saved.get("multipliers")
+        lam = np.zeros((self.qp.N, width)) if multipliers is None else \
+            np.concatenate([multipliers[1:], multipliers[-1:]])
+        factor = saved.get("factor")
+        if factor is not None and saved.get("generation") != (
+                None if warm is None else warm.generation):
+            factor = None  # the factor of older Jacobians
+        return saved, lam, factor
+
     def solve(self, z_guess, y_guess, warm=None):
         """One QP. ``warm`` (a follower's `WarmStart`, or None for a cold
         solve) holds the previous multipliers and the last Riccati factor
@@ -98,15 +112,7 @@ class RiccatiBackend:
         gu = qp.q[(N + 1) * nx:].reshape(N, nu)
         if self.C_inv is not None:  # d/dw = C^-T d/du per stage
             gu = gu @ self.C_inv
-        saved = {} if warm is None else warm.solver
-        multipliers = saved.get("multipliers")
-        # Warm start: the previous multipliers shifted by one stage.
-        lam = np.zeros((N, nu)) if multipliers is None else \
-            np.concatenate([multipliers[1:], multipliers[-1:]])
-        cached = saved.get("factor")
-        if cached is not None and saved.get("generation") != (
-                None if warm is None else warm.generation):
-            cached = None  # the factor of older Jacobians
+        saved, lam, cached = self._warm_start(warm, nu)
         have_factor = cached is not None
         if cached is None:  # typed placeholders; have_factor=False
             cached = (np.ones((N, nu), dtype=bool), (
@@ -141,14 +147,7 @@ class RiccatiBackend:
         unconstrained problem, used while no row binds)."""
         qp = self.qp
         N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
-        saved = {} if warm is None else warm.solver
-        multipliers = saved.get("multipliers")
-        lam = np.zeros((N, nc)) if multipliers is None else \
-            np.concatenate([multipliers[1:], multipliers[-1:]])
-        factor = saved.get("factor")
-        if factor is not None and saved.get("generation") != (
-                None if warm is None else warm.generation):
-            factor = None  # the factor of older Jacobians
+        saved, lam, factor = self._warm_start(warm, nc)
         have_factor = factor is not None
         if factor is None:  # typed placeholders; have_factor=False
             factor = (np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
