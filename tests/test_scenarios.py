@@ -193,7 +193,10 @@ def test_bad_mpc_weights_in_a_scenario_are_rejected_at_build():
 
 
 def test_summary_counts_the_time_the_wrench_mapper_clips():
-    from bearing_formation.systems.quadrotor import QuadrotorParams, mapper_clips
+    from bearing_formation.systems.quadrotor import (
+        QuadrotorParams,
+        mapper_clips,
+    )
     built = build(get_scenario("uav-uav"))
     run = built.simulate(1.6)
     summary = summarize(run)

@@ -12,9 +12,12 @@ input-constraint matrix C is square and invertible (the unicycle: C maps
 quadrotor: four rotor limits and the thesis' torque and thrust box) is no
 box in any variables, and each iteration changes variables per stage so
 that the rows held at their limits are inputs of their own
-(`kernels.polytope_active_set_solve`). ADMM (OSQP) needs tens to hundreds of iterations on it (the
-inputs act on the bearing only through h = 1 ms steps, the weights span
-six orders of magnitude); it is solved exactly instead.
+(`kernels.polytope_active_set_solve`). ADMM (OSQP) needs tens to
+hundreds of iterations on it (the inputs act on the bearing only through
+h = 1 ms steps, the weights span six orders of magnitude); it is solved
+exactly instead. The primal-dual active set is not globally convergent:
+for general limits a QP whose guess does not settle goes to the backend's
+``fallback`` (Clarabel, from `solvers.make_backend`).
 
 Primal-dual active set (warm-started from the previous multipliers shifted
 by one stage): guess which limits bind, hold those inputs at their limits,
