@@ -384,20 +384,26 @@ def test_bad_mpc_settings_raise(kwargs, match):
 
 
 # ---- the rotor limits as input constraints (SPEC 4.1) ------------------
-def _yawing_leader_problem(horizon=30):
-    """The leader spins up in yaw (rates 3 rad/s, tau_z = 1 N m at hover
-    thrust): the thesis' box alone would plan tau_z = 1 N m, which needs
-    a negative u_1^2 at hover."""
+def _linearized_quadrotor_problem(message, horizon=30):
+    """A quadrotor follower at rest with the leader's `message`, its QP
+    linearised about the first guess."""
     mpc = QuadrotorFollowerMpc(horizon=horizon)
     g = np.array([0.8, 0.3, 0.2])
-    message = np.concatenate([np.zeros(3), [0.0, 0.0, 3.0], np.zeros(3),
-                              [0.0, 0.0, 1.0, 14.715]])
     x0, params, reference = mpc.problem(np.zeros(12), g / np.linalg.norm(g),
-                                        message, 0.4)
+                                        np.asarray(message, dtype=float), 0.4)
     qp = mpc.qp
     X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
     qp.linearize(x0, X, U, params, reference)
     return mpc, x0, params, reference
+
+
+def _yawing_leader_problem(horizon=30):
+    """The leader spins up in yaw (rates 3 rad/s, tau_z = 1 N m at hover
+    thrust): the thesis' box alone would plan tau_z = 1 N m, which needs
+    a negative u_1^2 at hover."""
+    return _linearized_quadrotor_problem(np.concatenate([
+        np.zeros(3), [0.0, 0.0, 3.0], np.zeros(3), [0.0, 0.0, 1.0, 14.715]]),
+        horizon)
 
 
 def _rotor_speeds_squared(U):
@@ -485,17 +491,11 @@ def test_planned_wrench_maps_to_rotor_speeds_within_the_limits(solver):
 def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
     from bearing_formation.systems.mpc.riccati import RiccatiBackend
     from bearing_formation.systems.mpc.solvers import make_backend
-    mpc = QuadrotorFollowerMpc(horizon=30)
     # The leader climbs at 3 m/s: the rotors bind at 20 of 30 stages and
     # the active set does not settle in 30 iterations.
-    g = np.array([0.8, 0.3, 0.2])
-    message = np.concatenate([[2.0, -1.0, 3.0], np.zeros(6),
-                              [0, 0, 0, 14.715]])
-    x0, params, reference = mpc.problem(np.zeros(12), g / np.linalg.norm(g),
-                                        message, 0.4)
+    mpc, _, _, _ = _linearized_quadrotor_problem(np.concatenate([
+        [2.0, -1.0, 3.0], np.zeros(6), [0, 0, 0, 14.715]]))
     qp = mpc.qp
-    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
-    qp.linearize(x0, X, U, params, reference)
     # Without a fallback that is a failed solve; make_backend's hands it
     # to Clarabel.
     assert not RiccatiBackend(qp).solve(qp.z_bar, None).success
