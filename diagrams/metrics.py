@@ -96,10 +96,12 @@ def edges_of(scenario):
 
 
 def summarize(run):
-    """The summary dictionary of a run."""
-    from bearing_formation.diagrams.formation import FormationRun, summarize_formation
-    if isinstance(run, FormationRun):
-        return summarize_formation(run)
+    """The summary dictionary of a run of either family (`run.summary()`)."""
+    return run.summary()
+
+
+def summarize_agents(run):
+    """The summary dictionary of a run of an agent scenario."""
     scenario = run.scenario
     summary = {
         "scenario": scenario.name,

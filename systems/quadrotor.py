@@ -13,7 +13,11 @@ from pydrake.systems.framework import (
 from pydrake.systems.primitives import MatrixGain, Saturation
 from pydrake.systems.scalar_conversion import TemplateSystem
 
-from bearing_formation.systems.checks import require_positive, require_shape
+from bearing_formation.systems.checks import (
+    initial_state_vector,
+    require_positive,
+    require_shape,
+)
 
 QUADROTOR_STATE_SIZE = 12  # p (3), rpy (3), v world (3), w body (3)
 
@@ -103,6 +107,17 @@ def euler_rates_from_body_rates(rpy, w):
     return np.stack(rates, axis=-1)
 
 
+def pose_from_state(x):
+    """The ``pose`` output ``[p, psi]`` of a 12-state (any scalar type)."""
+    return np.append(x[POSITION], x[5])
+
+
+def velocity_from_state(x):
+    """The ``velocity`` output ``[v, psi']`` of a 12-state."""
+    yaw_rate = euler_rates_from_body_rates(x[RPY], x[BODY_RATES])[2]
+    return np.append(x[VELOCITY], yaw_rate)
+
+
 @TemplateSystem.define("QuadrotorPlant_")
 def QuadrotorPlant_(T):
 
@@ -135,15 +150,21 @@ def QuadrotorPlant_(T):
         connected. ``pose = [p, psi]``; ``velocity = [v, psi']``;
         ``applied_wrench = [tau_x, tau_y, tau_z, T]`` is what the rotors
         produce (direct feedthrough). Supports double, AutoDiffXd and
-        Expression.
+        Expression. ``initial_state`` (default zeros) is the state of a new
+        context.
         """
 
-        def _construct(self, params=None, converter=None):
+        def _construct(self, params=None, initial_state=None,
+                       converter=None):
             LeafSystem_[T].__init__(self, converter)
             self.params = (params or QuadrotorParams()).validate()
             self._F = self.params.force_matrix()
             self._J = np.asarray(self.params.inertia, dtype=float)
-            self.DeclareContinuousState(QUADROTOR_STATE_SIZE)
+            self.initial_state = initial_state
+            self.DeclareContinuousState(
+                initial_state_vector(T, "initial_state", initial_state,
+                                     QUADROTOR_STATE_SIZE),
+                0, 0, QUADROTOR_STATE_SIZE)
             rotors = self.DeclareVectorInputPort("rotor_speeds_squared", 4)
             self.DeclareVectorInputPort("disturbance_force", 3)
             self.DeclareStateOutputPort("state", ContinuousStateIndex(0))
@@ -159,7 +180,8 @@ def QuadrotorPlant_(T):
                     self.input_port_ticket(rotors.get_index())})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.params, converter=converter)
+            Impl._construct(self, other.params, other.initial_state,
+                            converter=converter)
 
         def _state(self, context):
             return context.get_continuous_state_vector().CopyToVector()
@@ -191,13 +213,10 @@ def QuadrotorPlant_(T):
                 np.concatenate([v, rpy_dot, acceleration, w_dot]))
 
         def _calc_pose(self, context, output):
-            x = self._state(context)
-            output.SetFromVector(np.append(x[POSITION], x[5]))
+            output.SetFromVector(pose_from_state(self._state(context)))
 
         def _calc_velocity(self, context, output):
-            x = self._state(context)
-            yaw_rate = euler_rates_from_body_rates(x[RPY], x[BODY_RATES])[2]
-            output.SetFromVector(np.append(x[VELOCITY], yaw_rate))
+            output.SetFromVector(velocity_from_state(self._state(context)))
 
         def _calc_wrench(self, context, output):
             wrench = self._thrust_and_torques(context)
@@ -254,7 +273,7 @@ def make_wrench_mapper(params=None):
     return diagram
 
 
-def make_quadrotor(params=None, name="quadrotor"):
+def make_quadrotor(params=None, name="quadrotor", initial_state=None):
     """The quadrotor plant behind its wrench mapper, as one Diagram.
 
     .. pydrake_system::
@@ -269,11 +288,14 @@ def make_quadrotor(params=None, name="quadrotor"):
         - velocity
         - applied_wrench
         - rotor_speeds_squared
+
+    ``initial_state`` (12, the plant's layout) is the plant's default state.
     """
     params = (params or QuadrotorParams()).validate()
     builder = DiagramBuilder()
     mapper = builder.AddNamedSystem("wrench_mapper", make_wrench_mapper(params))
-    plant = builder.AddNamedSystem("plant", QuadrotorPlant(params))
+    plant = builder.AddNamedSystem("plant",
+                                   QuadrotorPlant(params, initial_state))
     builder.Connect(mapper.get_output_port(), plant.get_input_port(0))
     builder.ExportInput(mapper.get_input_port(), "wrench")
     builder.ExportInput(plant.GetInputPort("disturbance_force"),
