@@ -21,6 +21,7 @@ from pydrake.systems.framework import LeafSystem
 
 from bearing_formation.systems.checks import require_positive
 from bearing_formation.systems.mpc.ocp import MultipleShootingQp
+from bearing_formation.systems.mpc.result import SolverFailure
 from bearing_formation.systems.mpc.solvers import NLP_SOLVERS, make_backend
 
 
@@ -111,11 +112,6 @@ STATISTICS = ("solves", "failures", "consecutive_failures",
               "last_iterations")
 
 
-class SolverFailure(RuntimeError):
-    """A solve that did not produce a usable plan (what the fallback is
-    for; programming errors are not caught)."""
-
-
 class FollowerMpc(LeafSystem):
     """Base of the follower MPCs (float only: it calls a solver).
 
@@ -123,10 +119,10 @@ class FollowerMpc(LeafSystem):
     model about the previous plan shifted by one interval, solves one QP
     (or the full NLP for IPOPT/SNOPT) and stores the first input in the
     discrete state behind the ``command`` output, so the output is not
-    direct feedthrough. When a solve fails (the solver reports failure,
-    returns non-finite values or leaves the input bounds) the shifted
-    previous plan is applied instead and the failure is counted; any other
-    exception propagates. ``solver_statistics`` outputs
+    direct feedthrough. When a solve fails (the solver reports failure or
+    raises `SolverFailure`, returns non-finite values or leaves the input
+    bounds) the shifted previous plan is applied instead and the failure
+    is counted; any other exception propagates. ``solver_statistics`` outputs
     [solves, failures, consecutive failures, QP iterations of the last
     step]. State: see the module docstring.
     """
@@ -238,7 +234,10 @@ class FollowerMpc(LeafSystem):
     def _within_bounds(self, U):
         model = self.model
         values = U @ np.asarray(model.input_matrix).T
-        tol = 1e-4 * (1.0 + np.abs(model.input_upper))
+        # (An infinite bound on one side: the scale of the other.)
+        scale = np.where(np.isfinite(model.input_upper), model.input_upper,
+                         model.input_lower)
+        tol = 1e-4 * (1.0 + np.abs(scale))
         return bool((values <= model.input_upper + tol).all()
                     and (values >= model.input_lower - tol).all())
 

@@ -1,16 +1,23 @@
 """Exact QP backend of the follower MPCs: a primal-dual active-set method
 whose every iteration is one Riccati solve.
 
-For a model whose input-constraint matrix C is square and invertible (the
-quadrotor: C = I on (tau, T); the unicycle: C maps (v, w) to wheel speeds)
-the deviation QP of `MultipleShootingQp`,
+The deviation QP of `MultipleShootingQp`,
 
     min 1/2 dz^T H dz + q^T dz   s.t.  dynamics, gap,  l <= C du_k <= u,
 
-becomes, in w_k = C du_k, a linear-quadratic problem with box limits on
-its inputs. ADMM (OSQP) needs tens to hundreds of iterations on it (the
-inputs act on the bearing only through h = 1 ms steps, the weights span
-six orders of magnitude); it is solved exactly instead.
+is a linear-quadratic problem with limits on its inputs. For a model whose
+input-constraint matrix C is square and invertible (the unicycle: C maps
+(v, w) to wheel speeds) it becomes, in w_k = C du_k, one with box limits
+(`kernels.active_set_solve`); a C with more rows than inputs (the
+quadrotor: four rotor limits and the thesis' torque and thrust box) is no
+box in any variables, and each iteration changes variables per stage so
+that the rows held at their limits are inputs of their own
+(`kernels.polytope_active_set_solve`). ADMM (OSQP) needs tens to
+hundreds of iterations on it (the inputs act on the bearing only through
+h = 1 ms steps, the weights span six orders of magnitude); it is solved
+exactly instead. The primal-dual active set is not globally convergent:
+for general limits a QP whose guess does not settle goes to the backend's
+``fallback`` (Clarabel, from `solvers.make_backend`).
 
 Primal-dual active set (warm-started from the previous multipliers shifted
 by one stage): guess which limits bind, hold those inputs at their limits,
@@ -28,30 +35,43 @@ loop is one compiled call (`kernels.active_set_solve`).
 
 import numpy as np
 
-from bearing_formation.systems.mpc.kernels import active_set_solve, load
-from bearing_formation.systems.mpc.solvers import SolveResult
+from bearing_formation.systems.mpc.kernels import (
+    active_set_solve,
+    load,
+    polytope_active_set_solve,
+)
+from bearing_formation.systems.mpc.result import SolveResult
 
 
 class RiccatiBackend:
     """Exact solver of the (deviation) QP of a `MultipleShootingQp`.
 
     ``path`` counts the solves by the number of limits binding: "free"
-    (none) and "active" (some)."""
+    (none) and "active" (some), and those handed to an interior point
+    method ("interior_point", general limits only, see
+    `_solve_by_interior_point`)."""
 
-    def __init__(self, qp, max_iterations=30):
+    def __init__(self, qp, max_iterations=30, fallback=None):
         self.qp = qp
         C = np.asarray(qp.model.input_matrix, dtype=float)
-        if C.shape[0] != C.shape[1] or abs(np.linalg.det(C)) < 1e-12:
-            raise ValueError("the riccati backend needs a square, "
-                             "invertible input constraint matrix; got "
-                             f"shape {C.shape}")
-        # w = C u; identity (the quadrotor) needs no change of variables.
-        self.C_inv = None if np.array_equal(C, np.eye(C.shape[0])) \
-            else np.linalg.inv(C)
+        nc, nu = C.shape
+        if nc < nu or np.linalg.matrix_rank(C) < nu:
+            raise ValueError("the riccati backend needs an input constraint "
+                             "matrix of full column rank; got shape "
+                             f"{C.shape} and rank {np.linalg.matrix_rank(C)}")
+        # A square C: w = C u, box limits (identity needs no change).
+        self.box = nc == nu
+        self.C = np.ascontiguousarray(C)
+        self.C_inv = None if not self.box or np.array_equal(
+            C, np.eye(nu)) else np.linalg.inv(C)
         self.max_iterations = max_iterations
         load()
         self._blocks = None  # scratch: the QP's matrices in stage blocks
-        self.path = {"free": 0, "active": 0}
+        # For general limits: makes the backend that takes a QP whose
+        # active set did not settle (`make_backend` gives Clarabel's).
+        self._fallback = fallback
+        self._interior_point = None  # scratch: built at its first use
+        self.path = {"free": 0, "active": 0, "interior_point": 0}
 
     def _prepare(self):
         """Stage blocks of the new matrices, in w = C u."""
@@ -66,6 +86,20 @@ class RiccatiBackend:
         self._blocks = tuple(np.ascontiguousarray(b) for b in (
             Ad, Bd, H[:, :nx, :nx], Hxu, Huu, JN.T @ WJN))
 
+    def _warm_start(self, warm, width):
+        """(the saved entries, the previous multipliers (N, width) shifted
+        by one stage or zeros, the saved factor or None when it belongs to
+        older Jacobians)."""
+        saved = {} if warm is None else warm.solver
+        multipliers = saved.get("multipliers")
+        lam = np.zeros((self.qp.N, width)) if multipliers is None else \
+            np.concatenate([multipliers[1:], multipliers[-1:]])
+        factor = saved.get("factor")
+        if factor is not None and saved.get("generation") != (
+                None if warm is None else warm.generation):
+            factor = None  # the factor of older Jacobians
+        return saved, lam, factor
+
     def solve(self, z_guess, y_guess, warm=None):
         """One QP. ``warm`` (a follower's `WarmStart`, or None for a cold
         solve) holds the previous multipliers and the last Riccati factor
@@ -75,19 +109,13 @@ class RiccatiBackend:
         N, nx, nu = qp.N, model.nx, model.nu
         if qp.matrices_changed or self._blocks is None:
             self._prepare()
+        if not self.box:
+            return self._solve_polytope(z_guess, warm)
         gx = qp.q[:(N + 1) * nx].reshape(N + 1, nx)
         gu = qp.q[(N + 1) * nx:].reshape(N, nu)
         if self.C_inv is not None:  # d/dw = C^-T d/du per stage
             gu = gu @ self.C_inv
-        saved = {} if warm is None else warm.solver
-        multipliers = saved.get("multipliers")
-        # Warm start: the previous multipliers shifted by one stage.
-        lam = np.zeros((N, nu)) if multipliers is None else \
-            np.concatenate([multipliers[1:], multipliers[-1:]])
-        cached = saved.get("factor")
-        if cached is not None and saved.get("generation") != (
-                None if warm is None else warm.generation):
-            cached = None  # the factor of older Jacobians
+        saved, lam, cached = self._warm_start(warm, nu)
         have_factor = cached is not None
         if cached is None:  # typed placeholders; have_factor=False
             cached = (np.ones((N, nu), dtype=bool), (
@@ -116,3 +144,55 @@ class RiccatiBackend:
                            iterations=int(iterations),
                            status="solved" if success else
                            "active set did not settle")
+
+    def _solve_polytope(self, z_guess, warm):
+        """`solve` for general limits (the factor kept is the one of the
+        unconstrained problem, used while no row binds)."""
+        qp = self.qp
+        N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
+        saved, lam, factor = self._warm_start(warm, nc)
+        have_factor = factor is not None
+        if factor is None:  # typed placeholders; have_factor=False
+            factor = (np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
+                      np.zeros((N, nu, nx)), np.zeros((N, nu, nx)))
+        try:
+            dX, du, lam, iterations, success, factor, have_factor = \
+                polytope_active_set_solve(
+                    *self._blocks, qp.q[:(N + 1) * nx].reshape(N + 1, nx),
+                    qp.q[(N + 1) * nx:].reshape(N, nu), qp.lower[:nx],
+                    qp.lower[nx:(N + 1) * nx].reshape(N, nx), self.C,
+                    qp.lower[(N + 1) * nx:].reshape(N, nc),
+                    qp.upper[(N + 1) * nx:].reshape(N, nc), lam,
+                    self.max_iterations, factor, have_factor)
+        except np.linalg.LinAlgError:  # a singular Quu: no solution here
+            saved.clear()
+            return SolveResult(z=z_guess, y=None, success=False,
+                               iterations=0, status="singular Riccati step")
+        dz = np.concatenate([dX.ravel(), du.ravel()])
+        settled = success and bool(np.all(np.isfinite(dz)))
+        if warm is not None:
+            warm.solver = {"generation": warm.generation,
+                           "factor": factor if have_factor else None,
+                           "multipliers": lam if settled else None}
+        if not settled:
+            return self._solve_by_interior_point(z_guess, iterations)
+        self.path["active" if np.any(lam != 0.0) else "free"] += 1
+        return SolveResult(z=qp.z_bar + dz, y=None, success=True,
+                           iterations=int(iterations), status="solved")
+
+    def _solve_by_interior_point(self, z_guess, iterations):
+        """The same QP by the ``fallback`` backend (Clarabel through a
+        `MathematicalProgram`, built at the first call): the primal-dual
+        active set is fast but, for limits that are no box, not guaranteed
+        to settle (seen only on problems built to be hard; counted in
+        ``path["interior_point"]``). Without a fallback: a failed solve."""
+        if self._fallback is None:
+            return SolveResult(z=z_guess, y=None, success=False,
+                               iterations=int(iterations),
+                               status="active set did not settle")
+        if self._interior_point is None:
+            self._interior_point = self._fallback(self.qp)
+        self.path["interior_point"] += 1
+        result = self._interior_point.solve(z_guess, None)
+        result.iterations += int(iterations)
+        return result

@@ -17,8 +17,6 @@
   parameters, solved to convergence every step. For reference: slow.
 """
 
-import dataclasses
-
 import numpy as np
 import osqp
 from pydrake.autodiffutils import (
@@ -35,19 +33,12 @@ from pydrake.solvers import (
 )
 
 from bearing_formation.systems.mpc.ocp import rk4_step
+from bearing_formation.systems.mpc.result import SolveResult, SolverFailure
+from bearing_formation.systems.mpc.riccati import RiccatiBackend
 
 QP_SOLVERS = ("riccati", "osqp", "drake-osqp", "clarabel")
 NLP_SOLVERS = ("ipopt", "snopt")
 SOLVERS = ("auto",) + QP_SOLVERS + NLP_SOLVERS
-
-
-@dataclasses.dataclass
-class SolveResult:
-    z: np.ndarray  # stacked [X, U]
-    y: np.ndarray  # constraint duals (QP backends), or None
-    success: bool
-    iterations: int
-    status: str
 
 
 class OsqpBackend:
@@ -71,19 +62,23 @@ class OsqpBackend:
         the previous call's (``qp.matrices_changed``) and the adaptive step
         size restarts at RHO, so a result depends on its arguments only."""
         qp = self.qp
-        if self._rho_moved:
-            self.solver.update_settings(rho=self.RHO)
-        if qp.matrices_changed:
-            self.solver.update(q=qp.q, l=qp.lower, u=qp.upper,
-                               Px=qp.P_layout.data(), Ax=qp.A_layout.data())
-        else:  # same KKT matrix: no factorisation
-            self.solver.update(q=qp.q, l=qp.lower, u=qp.upper)
-        dz = z_guess - qp.z_bar
-        if y_guess is None:
-            self.solver.warm_start(x=dz)
-        else:
-            self.solver.warm_start(x=dz, y=y_guess)
-        result = self.solver.solve(raise_error=False)
+        try:
+            if self._rho_moved:
+                self.solver.update_settings(rho=self.RHO)
+            if qp.matrices_changed:
+                self.solver.update(q=qp.q, l=qp.lower, u=qp.upper,
+                                   Px=qp.P_layout.data(),
+                                   Ax=qp.A_layout.data())
+            else:  # same KKT matrix: no factorisation
+                self.solver.update(q=qp.q, l=qp.lower, u=qp.upper)
+            dz = z_guess - qp.z_bar
+            if y_guess is None:
+                self.solver.warm_start(x=dz)
+            else:
+                self.solver.warm_start(x=dz, y=y_guess)
+            result = self.solver.solve(raise_error=False)
+        except ValueError as error:  # OSQP rejects the data (e.g. NaN)
+            raise SolverFailure(f"osqp: {error}") from error
         self._rho_moved = result.info.rho_updates > 0
         status = str(result.info.status)
         success = result.info.status_val in (1, 2)  # solved (inaccurate)
@@ -117,12 +112,16 @@ class DrakeQpBackend:
 
     def solve(self, z_guess, y_guess, warm=None):
         qp = self.qp
-        self.cost.evaluator().UpdateCoefficients(
-            qp.hessian(), qp.q, 0.0, True)
-        self.constraint.evaluator().UpdateCoefficients(
-            qp.A_layout.csc(), qp.lower, qp.upper)
-        result = self.solver.Solve(self.prog, z_guess - qp.z_bar,
-                                   self.options)
+        try:
+            self.cost.evaluator().UpdateCoefficients(
+                qp.hessian(), qp.q, 0.0, True)
+            self.constraint.evaluator().UpdateCoefficients(
+                qp.A_layout.csc(), qp.lower, qp.upper)
+            result = self.solver.Solve(self.prog, z_guess - qp.z_bar,
+                                       self.options)
+        except RuntimeError as error:  # Drake rejects the data or fails
+            raise SolverFailure(f"{self.solver.solver_id().name()}: "
+                              f"{error}") from error
         z = qp.z_bar + result.GetSolution(self.z)
         return SolveResult(z=z, y=None, success=result.is_success(),
                            iterations=0,
@@ -211,7 +210,11 @@ class NlpBackend:
         X_guess, U_guess = self.qp.split(z_guess)
         self.prog.SetInitialGuess(self.X, X_guess)
         self.prog.SetInitialGuess(self.U, U_guess)
-        result = self.solver.Solve(self.prog)
+        try:
+            result = self.solver.Solve(self.prog)
+        except RuntimeError as error:
+            raise SolverFailure(f"{self.solver.solver_id().name()}: "
+                              f"{error}") from error
         z = np.concatenate([result.GetSolution(self.X).ravel(),
                             result.GetSolution(self.U).ravel()])
         return SolveResult(z=z, y=None, success=result.is_success(),
@@ -223,8 +226,8 @@ def make_backend(qp, solver):
     if solver == "osqp":
         return OsqpBackend(qp)
     if solver == "riccati":
-        from bearing_formation.systems.mpc.riccati import RiccatiBackend
-        return RiccatiBackend(qp)
+        return RiccatiBackend(
+            qp, fallback=lambda qp: DrakeQpBackend(qp, "clarabel"))
     if solver in ("drake-osqp", "clarabel"):
         return DrakeQpBackend(qp, solver)
     if solver in NLP_SOLVERS:
