@@ -240,6 +240,85 @@ def command_rigidity(args):
     return 0
 
 
+# --- formation sweep (Monte Carlo and parameter studies on Dask) ---------
+
+
+def command_sweep(args):
+    if args.example:
+        from bearing_formation.diagrams.sweep_file import EXAMPLE
+        print(EXAMPLE, end="")
+        return 0
+    if args.bench:
+        from bearing_formation.diagrams.sweep_bench import (
+            format_bench,
+            run_sweep_bench,
+        )
+        print(format_bench(run_sweep_bench(runs=args.bench_runs,
+                                           duration=args.bench_duration)))
+        return 0
+    if args.file is None or args.out is None:
+        raise UsageError("sweep needs a SWEEP.yaml and --out DIR (or "
+                         "--example, or --bench)")
+    if args.workers is not None and args.scheduler is not None:
+        raise UsageError("--workers sizes the local cluster; with "
+                         "--scheduler the cluster has its own workers")
+    if args.scheduler is not None and "://" not in args.scheduler:
+        raise UsageError(f"--scheduler must be an address like "
+                         f"tcp://HOST:8786, got {args.scheduler!r}")
+    from bearing_formation.diagrams.sweep import SchedulerError, run_sweep
+    from bearing_formation.diagrams.sweep_file import load_sweep
+    try:
+        sweep = load_sweep(args.file)
+    except ValueError as error:
+        raise UsageError(f"{args.file}: {error}") from None
+    out = _writable_folder(args.out)
+    try:
+        outcome = run_sweep(sweep, out, workers=args.workers,
+                            scheduler=args.scheduler,
+                            progress=not args.quiet)
+    except SchedulerError as error:
+        raise UsageError(str(error)) from None
+    except KeyboardInterrupt:
+        print(f"formation: interrupted; finished runs are kept in {out}; "
+              "the same command resumes", file=sys.stderr)
+        return 130
+    if not args.quiet:
+        counts = outcome.counts
+        print(f"{sweep.name}: {outcome.runs} runs ({outcome.skipped} done "
+              f"before), {counts['ok']} ok, {counts['failed']} failed, "
+              f"{counts['rejected']} rejected, in {outcome.wall_time_s:.1f} s")
+        for item in outcome.written:
+            print(f"wrote {item}")
+    return 1 if outcome.counts["failed"] else 0
+
+
+def _add_sweep_parser(commands):
+    sweep = commands.add_parser(
+        "sweep", help="run a Monte Carlo or parameter study on Dask; write "
+        "runs.parquet, sweep.json and sweep.md")
+    sweep.add_argument("file", nargs="?", metavar="SWEEP.yaml",
+                       help="the sweep file (see --example)")
+    sweep.add_argument("--out", help="output folder (reruns resume it)")
+    sweep.add_argument("--workers", type=_positive_int,
+                       help="local worker processes (default: the cores)")
+    sweep.add_argument("--scheduler", metavar="ADDRESS",
+                       help="an existing Dask scheduler, tcp://HOST:PORT")
+    sweep.add_argument("--quiet", action="store_true",
+                       help="no progress bar and no messages")
+    sweep.add_argument("--example", action="store_true",
+                       help="print a commented example sweep file")
+    sweep.add_argument("--bench", action="store_true",
+                       help="measure sweep throughput with 1 and 2 workers")
+    sweep.add_argument("--bench-runs", type=_positive_int, default=8,
+                       help="runs per bench sweep (default 8)")
+    sweep.add_argument("--bench-duration", type=_positive_float,
+                       default=2.0, help="simulated seconds per bench run "
+                       "(default 2)")
+    sweep.set_defaults(handler=command_sweep)
+
+# --- end of formation sweep ----------------------------------------------
+
+
 def make_parser():
     parser = argparse.ArgumentParser(
         prog="formation",
@@ -302,6 +381,7 @@ def make_parser():
     rigidity.add_argument("file", help="YAML with dimension, positions, "
                           "edges (and headings, leaders, leader_positions)")
     rigidity.set_defaults(handler=command_rigidity)
+    _add_sweep_parser(commands)
     return parser
 
 
