@@ -56,6 +56,18 @@ _INDEX = re.compile(r"\[([^\[\]]+)\]")
 _PERTURB_STREAM = 0x5EED
 
 
+class _Loader(yaml.SafeLoader):
+    """YAML 1.1 reads `5.0e4` and `1e-3` as strings; sweep values are
+    numbers: floats in exponent form without a sign or dot resolve too."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)
+                   (?:[eE][-+]?[0-9]+)$""", re.X),
+    list("-+0123456789."))
+
+
 class SweepFileError(ValueError):
     """A sweep file that cannot run; the message names the key path."""
 
@@ -394,7 +406,7 @@ def load_sweep(path):
     """Reads and checks a sweep file; SweepFileError on any problem."""
     try:
         with open(path) as f:
-            data = yaml.safe_load(f)
+            data = yaml.load(f, Loader=_Loader)
     except OSError as error:
         raise SweepFileError(f"cannot read {path!r}: {error.strerror}") \
             from None
