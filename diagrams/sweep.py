@@ -49,6 +49,7 @@ class SweepOutcome:
     counts: dict  # status -> runs of this sweep, on disk now
     written: list
     wall_time_s: float
+    run_time_s: float = 0.0  # first task sent to last result received
 
 
 def _duration_text(seconds):
@@ -205,13 +206,16 @@ def run_sweep(sweep, folder, workers=None, scheduler=None, client=None,
             todo.append(task)
     bar.show()
     own = cluster = None
+    run_time = 0.0
     try:
         if todo:
             if client is None:
                 client, cluster = connect(workers, scheduler)
                 own = client
             _check_versions(client, stream)
+            started = time.monotonic()
             _execute(client, todo, store, bar)
+            run_time = time.monotonic() - started
     finally:
         store.write_table()
         if own is not None:
@@ -226,4 +230,5 @@ def run_sweep(sweep, folder, workers=None, scheduler=None, client=None,
               for status in (STATUS_OK, STATUS_FAILED, STATUS_REJECTED)}
     return SweepOutcome(runs=len(tasks), skipped=len(done), counts=counts,
                         written=written,
-                        wall_time_s=time.monotonic() - start)
+                        wall_time_s=time.monotonic() - start,
+                        run_time_s=run_time)
