@@ -369,3 +369,36 @@ def test_progress_bar_counts_runs_and_estimates_the_time_left():
     quiet = io.StringIO()
     Progress(total=1, done=0, stream=quiet, enabled=False).update("ok")
     assert quiet.getvalue() == ""
+
+
+def test_a_worker_killed_mid_run_has_its_task_retried(tmp_path):
+    from bearing_formation.diagrams.sweep import connect, run_sweep
+    import signal
+    import threading
+    sweep = parse_sweep(dict(SWEEP, duration=0.3, grid={K: [1000.0]},
+                             seeds=[1, 2]))
+    client, cluster = connect(workers=2)
+    try:
+        pids = client.run(os.getpid)
+        outcome = {}
+        thread = threading.Thread(target=lambda: outcome.update(
+            done=run_sweep(sweep, str(tmp_path), client=client,
+                           progress=False)))
+        thread.start()
+        deadline = time.monotonic() + 120
+        busy = {}
+        while not busy and time.monotonic() < deadline:
+            busy = {w: keys for w, keys in client.processing().items()
+                    if keys}
+            time.sleep(0.05)
+        assert busy, "no task started within 120 s"
+        victim = next(iter(busy))
+        os.kill(pids[victim], signal.SIGKILL)  # a worker this test started
+        thread.join(timeout=300)
+        assert not thread.is_alive()
+    finally:
+        client.close()
+        cluster.close()
+    assert outcome["done"].counts == {"ok": 2, "failed": 0, "rejected": 0}
+    rows = _rows(tmp_path)
+    assert all(r["worker"].split(":")[1] != str(pids[victim]) for r in rows)
