@@ -106,9 +106,9 @@ def _fmt(value):
 
 
 def _varied(sweep, rows):
-    """(label, values per row) of every varied parameter: the point's key
-    paths and, per perturbed agent, the size of its offset."""
-    axes = [(path, [r.get(PARAM_PREFIX + path) for r in rows])
+    """(name, label, values per row) of every varied parameter: the
+    point's key paths and, per perturbed agent, the size of its offset."""
+    axes = [(path, path, [r.get(PARAM_PREFIX + path) for r in rows])
             for path in sweep.parameters]
     for name in sweep.perturb:
         norms = []
@@ -116,7 +116,8 @@ def _varied(sweep, rows):
             offset = [row.get(f"{PERTURB_PREFIX}{name}[{k}]") or 0.0
                       for k in range(3)]
             norms.append(float(np.linalg.norm(offset)))
-        axes.append((f"|perturbation of {name}| [m]", norms))
+        axes.append((f"perturb.{name}", f"|perturbation of {name}| [m]",
+                     norms))
     return axes
 
 
@@ -159,14 +160,15 @@ def plot_final_errors(rows, folder):
                 alpha=0.6)
     ax.set_xticks(range(1, len(columns) + 1),
                   [_EDGE.match(c).group(1) for c in columns])
-    if all(v.size and v.min() > 0 for v in data):
-        ax.set_yscale("log")
+    if all(v.size and v.min() > 0 for v in data) and \
+            max(v.max() for v in data) > 20 * min(v.min() for v in data):
+        ax.set_yscale("log")  # spread over more than a decade
     ax.set_ylabel("final bearing error (chord)")
     ax.set_title(f"final bearing error per edge ({len(rows)} runs)")
     return _save(figure, folder, "final_bearing_error.png")
 
 
-def plot_against(label, values, rows, figures, folder, index):
+def plot_against(name, label, values, rows, figures, folder):
     """Every main figure of the ok runs against one varied parameter:
     each run a dot, the mean per value a line."""
     from matplotlib.figure import Figure
@@ -174,13 +176,17 @@ def plot_against(label, values, rows, figures, folder, index):
     columns = 2 if len(figures) > 1 else 1
     lines = math.ceil(len(figures) / columns)
     figure = Figure(figsize=(5.5 * columns, 3.2 * lines))
-    for k, name in enumerate(figures):
+    for k, column in enumerate(figures):
         ax = figure.add_subplot(lines, columns, k + 1)
-        y = np.array([np.nan if r.get(name) is None else r[name]
+        y = np.array([np.nan if r.get(column) is None else r[column]
                       for r in rows], dtype=float)
         ax.plot(x, y, "o", alpha=0.6)
         distinct = np.unique(x[np.isfinite(y)])
-        if distinct.size < len(rows):
+        if distinct.size == 0:
+            ax.text(0.5, 0.5, "no run has a value" + (
+                " (none settled)" if column.endswith("settling_time_s")
+                else ""), transform=ax.transAxes, ha="center")
+        elif distinct.size < len(rows):
             ax.plot(distinct, [np.nanmean(y[x == v]) for v in distinct],
                     "-", color="k", lw=1, label="mean")
             ax.legend(loc="best", fontsize=8)
@@ -188,8 +194,9 @@ def plot_against(label, values, rows, figures, folder, index):
             ax.set_xticks(range(len(labels)), labels, rotation=20,
                           fontsize=8)
         ax.set_xlabel(label)
-        ax.set_title(name, fontsize=9)
-    return _save(figure, folder, f"against_{index}.png")
+        ax.set_title(column, fontsize=9)
+    slug = re.sub(r"[^A-Za-z0-9]+", "_", name).strip("_")
+    return _save(figure, folder, f"against_{slug}.png")
 
 
 def write_sweep_report(sweep, rows, folder):
@@ -202,9 +209,9 @@ def write_sweep_report(sweep, rows, folder):
     images = []
     if ok:
         images.append(plot_final_errors(ok, folder))
-        for k, (label, values) in enumerate(_varied(sweep, ok)):
-            images.append(plot_against(label, values, ok, figures, folder,
-                                       k))
+        for name, label, values in _varied(sweep, ok):
+            images.append(plot_against(name, label, values, ok, figures,
+                                       folder))
     md_path = os.path.join(folder, "sweep.md")
     write_atomically(md_path, _markdown(sweep, stats, images))
     return [json_path, md_path] + [os.path.join(folder, i) for i in images

@@ -133,8 +133,9 @@ def test_sweep_json_and_report_hold_statistics_and_figures(local_sweep):
               if line.startswith("![")]
     # The final-error distribution, then one figure per varied parameter
     # (K and the size of ugv_1's perturbation).
-    assert images == ["final_bearing_error.png", "against_0.png",
-                      "against_1.png"]
+    assert images == ["final_bearing_error.png",
+                      "against_agents_1_controller_weights_K.png",
+                      "against_perturb_ugv_1.png"]
     for image in images:
         assert (out / image).stat().st_size > 5000
 
