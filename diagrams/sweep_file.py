@@ -26,20 +26,21 @@ import numpy as np
 import yaml
 
 EXAMPLE = """\
-# A sweep for `formation sweep FILE --out DIR` (every key but scenario
-# and seeds is optional).
-name: g-and-speed            # a title for sweep.md (default: the file name)
-scenario: uav-ugv            # built-in name (`formation list`) or a scenario file
-duration: 5.0                # simulated seconds of every run (default: the scenario's)
-seeds: [1, 2, 3]             # or {count: 10, start: 1}: seeds 1..10
-grid:                        # every combination of these values
+# A sweep for `formation sweep FILE --out DIR`; every key but scenario
+# and seeds is optional.
+name: g-and-speed        # the title of sweep.md (default: the file name)
+scenario: uav-ugv        # built-in name (`formation list`) or scenario file
+duration: 5.0            # simulated seconds per run (default: scenario's)
+seeds: [1, 2, 3]         # or {count: 10, start: 1}: seeds 1..10
+grid:                    # every combination of these values
   agents[1].controller.weights.K: [500.0, 1000.0]
-random:                      # samples drawn from their own seed
+random:                  # samples drawn from their own seed
   count: 2
-  seed: 0                    # default 0
-  parameters:                # {uniform: [a, b]}, {log_uniform: [a, b]}, {choice: [...]}
+  seed: 0                # default 0
+  parameters:            # {uniform: [a, b]}, {log_uniform: [a, b]},
+                         # or {choice: [values]}
     reference.speed: {uniform: [0.04, 0.08]}
-perturb:                     # per agent, per run: initial position + U(-h, h) per axis
+perturb:                 # per run, from its seed: position + U(-h, h)
   ugv_1: {uniform_box: [0.05, 0.05, 0.0]}   # half-widths x, y, z [m]
 # 2 grid values x 2 samples = 4 points, x 3 seeds = 12 runs. Key paths are
 # those of the scenario's fields (`formation export uav-ugv`); agents by
@@ -197,19 +198,25 @@ def _number(path, value, positive=False):
     return float(value)
 
 
-def _count(path, value):
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        _fail(path, f"must be a positive integer, got {value!r}")
+def _integer(path, value, minimum=0):
+    if isinstance(value, bool) or not isinstance(value, int) or \
+            value < minimum:
+        kind = "positive" if minimum == 1 else "non-negative"
+        _fail(path, f"must be a {kind} integer, got {value!r}")
     return value
 
 
-def _mapping(path, value, keys=None):
+def _mapping(path, value, keys=None, required=()):
+    """A mapping with only `keys` (any when None), `required` among them."""
     if not isinstance(value, dict):
         _fail(path, f"must be a mapping, got {value!r}")
     for key in value:
         if keys is not None and key not in keys:
             _fail(f"{path}.{key}" if path else key,
                   f"unknown key (expected one of {', '.join(keys)})")
+    for key in required:
+        if key not in value:
+            _fail(f"{path}.{key}" if path else key, "missing")
     return value
 
 
@@ -218,23 +225,14 @@ def _seeds(value):
         if not value:
             _fail("seeds", "must not be empty")
         for k, seed in enumerate(value):
-            if isinstance(seed, bool) or not isinstance(seed, int) or \
-                    seed < 0:
-                _fail(f"seeds[{k}]", f"must be a non-negative integer, "
-                      f"got {seed!r}")
+            _integer(f"seeds[{k}]", seed)
         if len(set(value)) != len(value):
             _fail("seeds", f"repeats a seed: {value!r}")
         return tuple(value)
     if isinstance(value, dict):
-        _mapping("seeds", value, ("count", "start"))
-        if "count" not in value:
-            _fail("seeds.count", "missing")
-        count = _count("seeds.count", value["count"])
-        start = value.get("start", 0)
-        if isinstance(start, bool) or not isinstance(start, int) or \
-                start < 0:
-            _fail("seeds.start", f"must be a non-negative integer, got "
-                  f"{start!r}")
+        _mapping("seeds", value, ("count", "start"), ("count",))
+        count = _integer("seeds.count", value["count"], 1)
+        start = _integer("seeds.start", value.get("start", 0))
         return tuple(range(start, start + count))
     _fail("seeds", f"must be a list of integers or {{count, start}}, got "
           f"{value!r}")
@@ -269,7 +267,7 @@ def _grid(value, base):
     return axes
 
 
-def _draw(rng, where, spec):
+def _draw(rng, spec):
     kind, args = next(iter(spec.items()))
     if kind == "choice":
         return args[int(rng.integers(len(args)))]
@@ -299,14 +297,9 @@ def _distribution(where, spec):
 
 
 def _random(value, base):
-    _mapping("random", value, RANDOM_KEYS)
-    for key in ("count", "parameters"):
-        if key not in value:
-            _fail(f"random.{key}", "missing")
-    count = _count("random.count", value["count"])
-    seed = value.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        _fail("random.seed", f"must be a non-negative integer, got {seed!r}")
+    _mapping("random", value, RANDOM_KEYS, ("count", "parameters"))
+    count = _integer("random.count", value["count"], 1)
+    seed = _integer("random.seed", value.get("seed", 0))
     parameters = _mapping("random.parameters", value["parameters"])
     if not parameters:
         _fail("random.parameters", "must name at least one key path")
@@ -314,10 +307,10 @@ def _random(value, base):
     for path, spec in parameters.items():
         where = f"random.parameters.{path}"
         _distribution(where, spec)
-        _check_path(where, path, _draw(np.random.default_rng(0), where,
-                                       spec), base)
-    return [{path: _draw(rng, f"random.parameters.{path}", spec)
-             for path, spec in parameters.items()} for _ in range(count)]
+        _check_path(where, path, _draw(np.random.default_rng(0), spec),
+                    base)
+    return [{path: _draw(rng, spec) for path, spec in parameters.items()}
+            for _ in range(count)]
 
 
 def _perturb(value, base):
@@ -329,9 +322,7 @@ def _perturb(value, base):
         if name not in agents:
             _fail(where, f"unknown agent {name!r}; agents: "
                   f"{', '.join(agents)}")
-        _mapping(where, spec, ("uniform_box",))
-        if "uniform_box" not in spec:
-            _fail(f"{where}.uniform_box", "missing")
+        _mapping(where, spec, ("uniform_box",), ("uniform_box",))
         box = spec["uniform_box"]
         if not isinstance(box, list) or len(box) != 3:
             _fail(f"{where}.uniform_box", f"must be 3 half-widths [hx, hy, "
@@ -371,10 +362,7 @@ def parse_sweep(data, name="sweep", folder="."):
     if not isinstance(data, dict):
         raise SweepFileError("a sweep file holds a mapping with keys "
                              f"{', '.join(TOP_KEYS)}")
-    _mapping("", data, TOP_KEYS)
-    for key in ("scenario", "seeds"):
-        if key not in data:
-            _fail(key, "missing")
+    _mapping("", data, TOP_KEYS, ("scenario", "seeds"))
     base = _base_scenario(data["scenario"], folder)
     if base.get("type") == "formation":
         _fail("scenario", "sweeps run the robot scenarios, not the "

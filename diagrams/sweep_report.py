@@ -16,6 +16,7 @@ import re
 
 import numpy as np
 
+from bearing_formation.diagrams.report import _fmt
 from bearing_formation.diagrams.sweep_store import (
     PARAM_PREFIX,
     PERTURB_PREFIX,
@@ -95,14 +96,6 @@ def aggregate(sweep, rows):
             "parameters": sweep.parameters,
             "perturb": {name: list(h) for name, h in sweep.perturb.items()},
             "all": _group(rows, figures), "points": points}
-
-
-def _fmt(value):
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return f"{value:.4g}"
-    return str(value)
 
 
 def _varied(sweep, rows):

@@ -20,7 +20,10 @@ from bearing_formation.diagrams.build import build
 from bearing_formation.diagrams.cli import main
 from bearing_formation.diagrams.library import get_scenario
 from bearing_formation.diagrams.metrics import summarize
-from bearing_formation.diagrams.scenario_io import dump_scenario, scenario_to_dict
+from bearing_formation.diagrams.scenario_io import (
+    dump_scenario,
+    scenario_to_dict,
+)
 from bearing_formation.diagrams.sweep import Progress
 from bearing_formation.diagrams.sweep_file import (
     EXAMPLE,
