@@ -406,3 +406,18 @@ def test_a_worker_killed_mid_run_has_its_task_retried(tmp_path):
     assert outcome["done"].counts == {"ok": 2, "failed": 0, "rejected": 0}
     rows = _rows(tmp_path)
     assert all(r["worker"].split(":")[1] != str(pids[victim]) for r in rows)
+
+
+def test_bench_reports_runs_per_minute():
+    from bearing_formation.diagrams.sweep_bench import (
+        bench_sweep,
+        format_bench,
+    )
+    result = bench_sweep(runs=2, duration=0.05, workers=1)
+    assert result["workers"] == 1 and result["runs_per_minute"] > 0
+    np.testing.assert_allclose(result["runs_per_minute"],
+                               120.0 / result["wall_s"], rtol=1e-12)
+    text = format_bench({"runs": 2, "scenario": "uav-ugv", "duration_s": 0.05,
+                         "machine": {"cores": 2}, "speedup_2_vs_1": 1.9,
+                         "results": [result, dict(result, workers=2)]})
+    assert "2 workers / 1 worker: 1.90x" in text
