@@ -113,6 +113,13 @@ class Progress:
         self.stream.flush()
 
 
+def available_cores():
+    """The cores this process may run on (its affinity where known)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 def connect(workers=None, scheduler=None):
     """A Dask client and the cluster it owns (None for an existing
     scheduler's): a LocalCluster of `workers` processes (default: the
@@ -126,7 +133,7 @@ def connect(workers=None, scheduler=None):
         except (OSError, TimeoutError, ValueError) as error:
             raise SchedulerError(f"cannot reach the Dask scheduler at "
                                  f"{scheduler!r}: {error}") from None
-    cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1,
+    cluster = LocalCluster(n_workers=workers or available_cores(),
                            threads_per_worker=1, processes=True,
                            host="127.0.0.1", dashboard_address=None,
                            silence_logs=logging.ERROR)
