@@ -421,3 +421,14 @@ def test_bench_reports_runs_per_minute():
                          "machine": {"cores": 2}, "speedup_2_vs_1": 1.9,
                          "results": [result, dict(result, workers=2)]})
     assert "2 workers / 1 worker: 1.90x" in text
+
+
+def test_readme_sweep_file_is_the_example_it_describes():
+    readme = (EXAMPLES.parents[1] / "README.md").read_text()
+    section = readme[readme.index("## Sweeps"):]
+    block = section[section.index("```yaml\n") + 8:]
+    block = block[:block.index("```")]
+    readme_sweep = parse_sweep(yaml.load(block, Loader=_Loader))
+    example = parse_sweep(yaml.load(EXAMPLE, Loader=_Loader))
+    assert [t.run_id for t in plan_runs(readme_sweep)] == \
+        [t.run_id for t in plan_runs(example)]
