@@ -201,24 +201,21 @@ def run_sweep(sweep, folder, workers=None, scheduler=None, client=None,
     store.order = [task.run_id for task in tasks]
     previous = store.load(store.order)
     done = {i for i, row in previous.items() if row["status"] == STATUS_OK}
-    bar = Progress(len(tasks), len(done), stream, progress)
-    todo = []
-    for task in tasks:
-        if task.run_id in done:
-            continue
-        if task.error is not None:
-            store.record(make_row(task, None))
-            bar.update(STATUS_REJECTED)
-        else:
-            todo.append(task)
-    bar.show()
+    pending = [task for task in tasks if task.run_id not in done]
+    todo = [task for task in pending if task.error is None]
     own = cluster = None
     run_time = 0.0
+    if todo and client is None:  # a bad --scheduler fails before any row
+        client, cluster = connect(workers, scheduler)
+        own = client
+    bar = Progress(len(tasks), len(done), stream, progress)
     try:
+        for task in pending:
+            if task.error is not None:
+                store.record(make_row(task, None))
+                bar.update(STATUS_REJECTED)
+        bar.show()
         if todo:
-            if client is None:
-                client, cluster = connect(workers, scheduler)
-                own = client
             _check_versions(client, stream)
             started = time.monotonic()
             _execute(client, todo, store, bar)

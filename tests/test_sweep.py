@@ -267,7 +267,7 @@ def test_sweep_on_an_external_scheduler(scheduler_address, tmp_path):
     assert all(r["worker"].split(":")[1] != str(os.getpid()) for r in rows)
 
 
-def test_unreachable_scheduler_is_a_usage_error(tmp_path, capsys):
+def test_scheduler_address_without_a_protocol_is_a_usage_error(tmp_path, capsys):
     data = dict(SWEEP, grid={K: [1000.0]}, seeds=[1])
     assert main(["sweep", _write(tmp_path, data), "--out",
                  str(tmp_path / "out"), "--scheduler", "127.0.0.1:1"]) == 2
