@@ -18,6 +18,12 @@ import json
 import os
 import time
 
+from bearing_formation.diagrams.sweep_worker import (
+    STATUS_REJECTED,
+    flatten_summary,
+    package_version,
+)
+
 PARAM_PREFIX = "param."
 PERTURB_PREFIX = "perturb."
 # Columns every row has, first in the table.
@@ -39,11 +45,6 @@ def write_atomically(path, text):
 def make_row(task, result):
     """The table row of a task and its result (`sweep_worker.run_task`'s,
     or None for a rejected point)."""
-    from bearing_formation.diagrams.sweep_worker import (
-        STATUS_REJECTED,
-        flatten_summary,
-        package_version,
-    )
     row = {"run_id": task.run_id, "point": task.point, "seed": task.seed}
     if result is None:
         row.update(status=STATUS_REJECTED, error=task.error)
