@@ -10,6 +10,13 @@ import numpy as np
 from pydrake.common import RandomGenerator
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
+from pydrake.geometry import (
+    MeshcatVisualizer,
+    MeshcatVisualizerParams,
+    SceneGraph,
+)
+from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.primitives import LogVectorOutput
 
 from bearing_formation.diagrams.formation import (
@@ -70,18 +77,22 @@ class BuiltScenario:
     reference: UnicycleReference  # the one the tracker or leader follows
     mpcs: dict = dataclasses.field(default_factory=dict)
     distance_estimators: dict = dataclasses.field(default_factory=dict)
+    visualizer: object = None  # a MeshcatVisualizer (build(meshcat=...))
+    meshcat: object = None
 
     def set_initial_conditions(self, context):
         """Writes every agent's initial state from the scenario into the
         root `context` (a new context has them already: they are the
         plants' default states; the MPCs set their own state at
         `Simulator.Initialize()`)."""
-        for handles in self.agents.values():
-            plant_context = handles.plant.GetMyMutableContextFromRoot(context)
-            plant_context.SetContinuousState(initial_state(handles.spec))
+        set_initial_states(self.agents, context)
 
-    def simulate(self, duration=None, seed=None, progress=None):
-        """Runs the scenario from its initial conditions; returns a `Run`."""
+    def simulate(self, duration=None, seed=None, progress=None,
+                 realtime_rate=None, record=False):
+        """Runs the scenario from its initial conditions; returns a `Run`.
+        `realtime_rate` paces the simulator (1: wall clock); with `record`
+        the MeshcatVisualizer records the run (`animation.py` publishes
+        it)."""
         duration = self.scenario.duration if duration is None else duration
         if not np.isfinite(duration) or duration <= 0:
             raise ValueError(f"duration must be positive, got {duration!r}")
@@ -97,6 +108,13 @@ class BuiltScenario:
             keep = mpc.recorder is not None and \
                 mpc.recorder.problems is not None
             mpc.recorder = StepRecorder(keep_problems=keep)
+        if realtime_rate is not None:
+            simulator.set_target_realtime_rate(realtime_rate)
+        if record:
+            if self.visualizer is None:
+                raise ValueError("record=True needs build(meshcat=...)")
+            self.visualizer.DeleteRecording()
+            self.visualizer.StartRecording()
         simulator.Initialize()
         start = time.perf_counter()
         if progress is None:
@@ -108,7 +126,21 @@ class BuiltScenario:
                 progress(context.get_time(), duration,
                          time.perf_counter() - start)
         wall = time.perf_counter() - start
+        if record:
+            self.visualizer.StopRecording()
         return Run(self, context, duration, wall, seed)
+
+
+def set_initial_states(agents, context):
+    """Writes the initial state of every agent (AgentHandles by name) into
+    the root `context`."""
+    for handles in agents.values():
+        x0 = initial_state(handles.spec)
+        if handles.spec.plant == "multibody":
+            handles.plant.SetState(context, x0)
+        else:
+            handles.plant.GetMyMutableContextFromRoot(
+                context).SetContinuousState(x0)
 
 
 def initial_state(agent):
@@ -188,25 +220,84 @@ def reference_for(scenario, agent):
                              start=spec.start, altitude=altitude)
 
 
-def _add_agent(builder, agent, name, log_period):
-    make = make_unicycle if agent.kind == "unicycle" else make_quadrotor
-    params = UnicycleParams() if agent.kind == "unicycle" \
-        else QuadrotorParams()
-    system = builder.AddNamedSystem(
-        name, make(params, name, initial_state=initial_state(agent)))
-    handles = AgentHandles(spec=agent, name=name, system=system,
-                           plant=system.GetSubsystemByName("plant"))
+def _add_agent(builder, agent, name, log_period, multibody=None,
+               colour=None):
+    """Adds an agent's plant chain; a multibody quadrotor goes into the
+    shared plant of `multibody` (MultibodyQuadrotors)."""
+    if agent.kind == "quadrotor" and agent.plant == "multibody":
+        quadrotor = multibody.AddQuadrotor(name, QuadrotorParams(),
+                                           colour=colour)
+        set_default_state(quadrotor, initial_state(agent))
+        handles = AgentHandles(spec=agent, name=name,
+                               system=quadrotor.system, plant=quadrotor)
+    else:
+        make = make_unicycle if agent.kind == "unicycle" else make_quadrotor
+        params = UnicycleParams() if agent.kind == "unicycle" \
+            else QuadrotorParams()
+        system = builder.AddNamedSystem(
+            name, make(params, name, initial_state=initial_state(agent)))
+        handles = AgentHandles(spec=agent, name=name, system=system,
+                               plant=system.GetSubsystemByName("plant"))
     if log_period is None:
         return handles
     actuator = "wheel_speeds" if agent.kind == "unicycle" \
         else "rotor_speeds_squared"
     for key, port in (("pose", "pose"), ("velocity", "velocity"),
                       ("actuator", actuator)):
-        logger = LogVectorOutput(system.GetOutputPort(port), builder,
+        logger = LogVectorOutput(handles.system.GetOutputPort(port), builder,
                                  log_period)
         logger.set_name(f"{name}_{key}_logger")
         handles.loggers[key] = logger
     return handles
+
+
+def set_default_state(quadrotor, x):
+    """A multibody quadrotor's default pose from its 12-state `x` (a new
+    context starts there). A MultibodyPlant has no default velocity: a
+    nonzero initial velocity is set in a context by `ScenarioPorts.
+    set_initial_state` (BuiltScenario.simulate does)."""
+    quadrotor.joint.SetDefaultPose(RigidTransform(
+        RollPitchYaw(x[3:6]), x[0:3]))
+
+
+def _add_multibody(builder, scenario, prefix, plant, scene_graph):
+    """The MultibodyQuadrotors of the scenario's multibody agents: in the
+    caller's `plant` (not finalized), or a new continuous plant named
+    '{prefix}multibody_plant', registered with `scene_graph` if any."""
+    if not any(a.plant == "multibody" for a in scenario.agents):
+        if plant is not None:
+            raise ValueError("add_scenario: plant= given but no agent is "
+                             "'plant: multibody'")
+        return None
+    from bearing_formation.systems.multibody_quadrotor import (
+        MultibodyQuadrotors,
+    )
+    if plant is None:
+        plant = builder.AddNamedSystem(f"{prefix}multibody_plant",
+                                       MultibodyPlant(0.0))
+        if scene_graph is not None:
+            plant.RegisterAsSourceForSceneGraph(scene_graph)
+            builder.Connect(plant.get_geometry_pose_output_port(),
+                            scene_graph.get_source_pose_port(
+                                plant.get_source_id()))
+            builder.Connect(scene_graph.get_query_output_port(),
+                            plant.get_geometry_query_input_port())
+    elif not isinstance(plant, MultibodyPlant) or plant.is_finalized():
+        raise ValueError(f"add_scenario: plant must be a MultibodyPlant "
+                         f"not yet finalized, got {plant!r}")
+    return MultibodyQuadrotors(builder, plant)
+
+
+def _scene_graph(builder, scene_graph, prefix):
+    """None, the caller's SceneGraph, or (True) a new one."""
+    if scene_graph is None or scene_graph is False:
+        return None
+    if scene_graph is True:
+        return builder.AddNamedSystem(f"{prefix}scene_graph", SceneGraph())
+    if not isinstance(scene_graph, SceneGraph):
+        raise ValueError(f"add_scenario: scene_graph must be a SceneGraph, "
+                         f"True or None, got {scene_graph!r}")
+    return scene_graph
 
 
 def _add_tracking_controller(builder, handles, scenario, references, prefix):
@@ -266,15 +357,23 @@ def _add_distance_follower(builder, handles, leader_handles):
     return controller
 
 
-def add_scenario(builder, scenario, prefix="", log_period=None):
+def add_scenario(builder, scenario, prefix="", log_period=None,
+                 scene_graph=None, plant=None):
     """Adds every agent, sensor and controller of `scenario` to `builder`
     (a `DiagramBuilder` the caller owns, which may hold other systems).
 
     Every system's name starts with `prefix`; a name the builder already
     holds raises a ValueError. With `log_period` [s], loggers record each
-    agent's pose, velocity, actuators and command. Returns `ScenarioPorts`:
-    per agent (by its scenario name) the `pose` [x, y, z, heading] and
-    `state` output ports, and the MPC followers' systems.
+    agent's pose, velocity, actuators and command. With `scene_graph` (the
+    caller's `SceneGraph`, or True for a new one named
+    '{prefix}scene_graph') every agent's geometry is registered with it and
+    posed every step: the analytic agents through `AgentGeometry`, the
+    multibody quadrotors (``plant: multibody``) through their plant. Those
+    share one `MultibodyPlant`: `plant` (the caller's, not yet finalized;
+    add_scenario finalizes it) or a new continuous one. Returns
+    `ScenarioPorts`: per agent (by its scenario name) the `pose`
+    [x, y, z, heading] and `state` output ports, the MPC followers'
+    systems and the scene graph.
     """
     if not isinstance(prefix, str):
         raise ValueError(f"add_scenario: prefix must be a string, got "
@@ -285,14 +384,27 @@ def add_scenario(builder, scenario, prefix="", log_period=None):
         raise ValueError(f"add_scenario: log_period must be positive, got "
                          f"{log_period!r}")
     if isinstance(scenario, FormationScenario):
+        if scene_graph is not None or plant is not None:
+            raise ValueError("add_scenario: the kinematic formations of "
+                             "Ch. 4 have no geometry or plant")
         return add_formation(builder, scenario, prefix, log_period)
     if not isinstance(scenario, Scenario):
         raise ValueError(f"add_scenario: not a scenario: {scenario!r}")
     check_free_names(builder, [prefix + a.name for a in scenario.agents]
                      + [prefix + "reference"])
+    scene_graph = _scene_graph(builder, scene_graph, prefix)
+    if plant is not None and scene_graph is None and \
+            plant.geometry_source_is_registered():
+        raise ValueError("add_scenario: plant= is registered with a "
+                         "SceneGraph: pass it as scene_graph= too")
+    multibody = _add_multibody(builder, scenario, prefix, plant, scene_graph)
     agents = {agent.name: _add_agent(builder, agent, prefix + agent.name,
-                                     log_period)
-              for agent in scenario.agents}
+                                     log_period, multibody, agent_colour(k))
+              for k, agent in enumerate(scenario.agents)}
+    if multibody is not None:
+        multibody.Finalize()
+    if scene_graph is not None:
+        _add_geometry(builder, scene_graph, agents)
     references = {}
     built = BuiltScenario(scenario=scenario, diagram=None, agents=agents,
                           reference=reference_for(
@@ -320,21 +432,49 @@ def add_scenario(builder, scenario, prefix="", log_period=None):
         agents={name: AgentPorts(pose=h.system.GetOutputPort("pose"),
                                  state=h.system.GetOutputPort("state"))
                 for name, h in agents.items()},
-        mpcs=dict(built.mpcs), handles=built)
+        mpcs=dict(built.mpcs), handles=built, scene_graph=scene_graph,
+        multibody_plant=None if multibody is None else multibody.plant)
 
 
-def build(scenario):
+def agent_colour(k):
+    """The colour of the k-th agent, in the geometry and the plots."""
+    from bearing_formation.diagrams.animation import COLOURS
+    return COLOURS[k % len(COLOURS)]
+
+
+def _add_geometry(builder, scene_graph, agents):
+    """Each analytic agent's AgentGeometry (the multibody ones registered
+    theirs on their bodies)."""
+    from bearing_formation.systems.geometry import AgentGeometry
+    for k, handles in enumerate(agents.values()):
+        if handles.spec.plant != "multibody":
+            AgentGeometry.AddToBuilder(
+                builder, handles.system.GetOutputPort("state"), scene_graph,
+                handles.name, handles.spec.kind, handles.plant.params,
+                agent_colour(k))
+
+
+def build(scenario, meshcat=None, publish_period=None):
     """The scenario alone in one Diagram (named after it) with loggers, via
     `add_scenario`; the diagram exports "{agent}.pose" and "{agent}.state"
-    of every agent. Returns a `BuiltScenario` (or a `BuiltFormation` for
-    the formation scenarios of Ch. 4): the diagram, its handles and
-    `simulate()`."""
+    of every agent. With `meshcat` (a `pydrake.geometry.Meshcat`) the
+    agents' geometry goes into a SceneGraph drawn by a MeshcatVisualizer
+    (every `publish_period` s, default 1/30 s; `BuiltScenario.visualizer`).
+    Returns a `BuiltScenario` (or a `BuiltFormation` for the formation
+    scenarios of Ch. 4): the diagram, its handles and `simulate()`."""
     builder = DiagramBuilder()
-    ports = add_scenario(builder, scenario, log_period=scenario.log_period)
+    ports = add_scenario(builder, scenario, log_period=scenario.log_period,
+                         scene_graph=meshcat is not None or None)
     for name, agent in ports.agents.items():
         builder.ExportOutput(agent.pose, f"{name}.pose")
         builder.ExportOutput(agent.state, f"{name}.state")
     built = ports.handles
+    if meshcat is not None:
+        params = MeshcatVisualizerParams()
+        params.publish_period = publish_period or 1.0 / 30.0
+        built.visualizer = MeshcatVisualizer.AddToBuilder(
+            builder, ports.scene_graph, meshcat, params)
+        built.meshcat = meshcat
     built.diagram = builder.Build()
     built.diagram.set_name(scenario.name)
     return built

@@ -15,12 +15,24 @@ class AgentPorts:
 class ScenarioPorts:
     """The agents of a scenario added to a builder: `agents` maps each
     agent's name (without the prefix) to its `AgentPorts`; `mpcs` maps each
-    MPC follower to its controller system (for `statistics()`)."""
+    MPC follower to its controller system (for `statistics()`);
+    `scene_graph` holds the agents' geometry (None unless asked for);
+    `multibody_plant` is the MultibodyPlant of the ``plant: multibody``
+    quadrotors (None without any)."""
 
     agents: dict
     mpcs: dict = dataclasses.field(default_factory=dict)
     # The family's handles (plants, loggers, controllers) used by `build`.
     handles: object = dataclasses.field(default=None, repr=False)
+    scene_graph: object = None
+    multibody_plant: object = None
+
+    def set_initial_state(self, root_context):
+        """Writes every agent's initial state into `root_context` (a new
+        context holds it already, except a multibody quadrotor's initial
+        velocity: a MultibodyPlant has no default velocity)."""
+        from bearing_formation.diagrams.build import set_initial_states
+        set_initial_states(self.handles.agents, root_context)
 
 
 def check_free_names(builder, roots):

@@ -17,6 +17,9 @@ import numpy as np
 from bearing_formation.systems.reference import THESIS_TURN_RATES
 
 AGENT_KINDS = ("unicycle", "quadrotor")
+# A quadrotor's plant: the analytic QuadrotorPlant (None: the default) or a
+# free body of a MultibodyPlant (systems/multibody_quadrotor.py).
+QUADROTOR_PLANTS = ("analytic", "multibody")
 ROLES = ("tracker", "leader", "follower")
 DISTANCE_MODES = ("true", "nominal", "estimated")
 
@@ -235,6 +238,7 @@ class AgentSpec:
     heading: float = 0.0
     velocity: tuple = (0.0, 0.0, 0.0)  # initial world velocity (quadrotor)
     controller: ControllerSpec = TrackingSpec()
+    plant: str = None  # quadrotors: "analytic" (None) or "multibody"
 
     def check(self, path):
         if not isinstance(self.name, str) or not self.name.isidentifier():
@@ -254,6 +258,11 @@ class AgentSpec:
         if self.kind == "unicycle" and any(self.velocity):
             _fail(f"{path}.velocity", "a unicycle starts at rest (its "
                   f"velocity comes from its wheels), got {self.velocity!r}")
+        if self.plant is not None:
+            _choice(f"{path}.plant", self.plant, QUADROTOR_PLANTS)
+            if self.kind != "quadrotor":
+                _fail(f"{path}.plant", f"only a quadrotor has a choice of "
+                      f"plant; {self.name} is a {self.kind}")
         controller = self.controller
         if isinstance(controller, DistanceFollowerSpec):
             if self.kind != "unicycle":
@@ -434,6 +443,19 @@ class Scenario:
 
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)
+
+    def with_quadrotor_plant(self, plant):
+        """The scenario with every quadrotor on `plant` ("analytic" or
+        "multibody"); ValueError naming it otherwise, or when the scenario
+        has no quadrotor."""
+        _choice("plant", plant, QUADROTOR_PLANTS)
+        if not any(a.kind == "quadrotor" for a in self.agents):
+            raise ValueError(f"{self.name} has no quadrotor: plant "
+                             f"{plant!r} would not act")
+        return self.replace(agents=[
+            dataclasses.replace(agent, plant=plant)
+            if agent.kind == "quadrotor" else agent
+            for agent in self.agents])
 
     def with_mpc_settings(self, **changes):
         """The scenario with `changes` (MpcSpec fields) made to every MPC
