@@ -69,6 +69,18 @@ def _apply_overrides(scenario, args):
         raise UsageError(str(error)) from None
 
 
+def _apply_plant(scenario, plant):
+    """--plant on every quadrotor."""
+    if plant is None:
+        return scenario
+    if not hasattr(scenario, "with_quadrotor_plant"):
+        raise UsageError(f"--plant: {scenario.name} has no quadrotor")
+    try:
+        return scenario.with_quadrotor_plant(plant)
+    except ValueError as error:
+        raise UsageError(f"--plant: {error}") from None
+
+
 def _progress_printer(enabled):
     if not enabled:
         return None
@@ -98,15 +110,37 @@ def command_run(args):
     from bearing_formation.diagrams.library import DEFAULT_SCENARIO
     scenario = _load_scenario(args.scenario or DEFAULT_SCENARIO)
     scenario = _apply_overrides(scenario, args)
+    scenario = _apply_plant(scenario, args.plant)
     out = _writable_folder(args.out)
+    if args.realtime and not args.meshcat:
+        raise UsageError("--realtime paces the live view: give --meshcat")
+    meshcat = None
+    if args.meshcat or args.animate:
+        from bearing_formation.diagrams.formation import FormationScenario
+        if isinstance(scenario, FormationScenario):
+            flag = "--animate" if args.animate else "--meshcat"
+            raise UsageError(f"{flag} works for the robot scenarios, not "
+                             "the kinematic formations of Ch. 4")
+        from pydrake.geometry import Meshcat
+        meshcat = Meshcat()  # a local server: no network needed
+        if args.meshcat:
+            print(f"meshcat: {meshcat.web_url()}", flush=True)
     try:
-        built = build(scenario)
+        built = build(scenario, meshcat=meshcat)
     except ValueError as error:
         raise UsageError(str(error)) from None
+    if meshcat is not None and args.meshcat:
+        from bearing_formation.diagrams.animation import (
+            frame_camera,
+            team_at_start,
+        )
+        frame_camera(meshcat, team_at_start(scenario))
     duration = args.duration or scenario.duration
     show_progress = not args.quiet and sys.stderr.isatty() and duration > 2
     run = built.simulate(duration, seed=args.seed,
-                         progress=_progress_printer(show_progress))
+                         progress=_progress_printer(show_progress),
+                         realtime_rate=1.0 if args.realtime else None,
+                         record=args.animate)
     summary = run.summary()
     path = os.path.join(out, "summary.json")
     with open(path, "w") as f:
@@ -117,9 +151,6 @@ def command_run(args):
         figures = run.plot(out)
     if args.animate:
         from bearing_formation.diagrams.animation import write_animation
-        if not run.animatable:
-            raise UsageError("--animate works for the robot scenarios, not "
-                             "the kinematic formations of Ch. 4")
         written.append(write_animation(run, os.path.join(out,
                                                          "animation.html")))
     from bearing_formation.diagrams.report import write_report
@@ -248,7 +279,16 @@ def make_parser():
     run.add_argument("--seed", type=int, help="random seed for the noise")
     run.add_argument("--no-plots", action="store_true")
     run.add_argument("--animate", action="store_true",
-                     help="also write animation.html (Meshcat replay)")
+                     help="also write animation.html (the Meshcat "
+                     "recording of the run)")
+    run.add_argument("--meshcat", action="store_true",
+                     help="show the run live in Meshcat (prints the URL)")
+    run.add_argument("--realtime", action="store_true",
+                     help="with --meshcat: pace the simulation to the "
+                     "wall clock")
+    run.add_argument("--plant", choices=("analytic", "multibody"),
+                     help="the plant of every quadrotor (default: the "
+                     "scenario's; analytic)")
     run.add_argument("--quiet", action="store_true",
                      help="no progress bar and no messages")
     run.add_argument("--distance", choices=("true", "nominal", "estimated"),
