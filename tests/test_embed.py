@@ -148,3 +148,38 @@ def test_uav_uav_on_the_multibody_plant_matches_the_analytic_over_50_s():
     print("bearing error at 10 s and 50 s:", errors)
     np.testing.assert_allclose(errors["multibody"], errors["analytic"],
                                atol=1e-3)
+
+
+def _load_example():
+    import importlib.util
+    import pathlib
+    path = pathlib.Path(__file__).parents[1] / "examples" / \
+        "embed_in_multibody.py"
+    spec = importlib.util.spec_from_file_location("embed_in_multibody", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("plant", ["analytic", "multibody"])
+def test_embed_example_puts_every_agent_in_the_users_scene_graph(
+        tmp_path, plant):
+    example = _load_example()
+    summary, diagram, scene_graph = example.embed_team(
+        duration=0.2, out=str(tmp_path), plant_kind=plant)
+    inspector = scene_graph.model_inspector()
+    names = {inspector.GetName(g) for g in inspector.GetAllGeometryIds()}
+    assert set(example.BOXES) | {"ground"} <= names
+    for agent in ("uav_leader", "uav_follower", "ugv_1", "ugv_2"):
+        mine = [n for n in names if n.startswith(agent + "::")]
+        assert len(mine) >= 4, (agent, sorted(names))
+    # One SceneGraph, one plant: the user's (the quadrotors joined it).
+    graphs = [s for s in diagram.GetSystems()
+              if type(s).__name__.startswith("SceneGraph")]
+    plants = [s for s in diagram.GetSystems()
+              if type(s).__name__.startswith("MultibodyPlant")]
+    assert len(graphs) == 1 and len(plants) == 1
+    if plant == "multibody":
+        assert plants[0].HasModelInstanceNamed("uav_leader")
+    assert (tmp_path / "animation.html").stat().st_size > 100000
+    assert summary["final_positions"]["uav_leader"][2] > 1.0
