@@ -50,21 +50,77 @@ from bearing_formation.systems.unicycle import UnicycleParams, make_unicycle
 
 @dataclasses.dataclass
 class AgentHandles:
-    """What a caller needs of one agent in the built diagram."""
+    """What a caller needs of one agent in the built diagram.
+
+    Each agent is one named subdiagram (its plant chain, sensor,
+    controller or MPC, message builders, geometry and loggers), built with
+    its own `builder`; while it is built, `system` is the plant chain in
+    that builder, afterwards the agent's Diagram in the caller's builder,
+    whose outputs are the plant chain's (`pose`, `state`, `velocity`, ...)
+    and whose inputs are named after what they carry
+    ("uav_leader.pose", "reference.position")."""
 
     spec: object
     name: str  # the agent's system name: the builder's prefix + its name
-    system: object  # the agent's Diagram (plant + actuator chain)
-    plant: object  # the LeafSystem plant inside it
+    system: object  # the agent's Diagram (the plant chain while building)
+    plant: object  # the LeafSystem plant (or MultibodyQuadrotor) inside it
     controller: object = None
     command_output: object = None  # the port that drives the agent
     loggers: dict = dataclasses.field(default_factory=dict)
+    builder: object = None  # the agent's own DiagramBuilder while building
+    links: dict = dataclasses.field(default_factory=dict)
+    geometry: object = None  # its AgentGeometry (analytic, with a scene)
 
     @property
     def actuator_limit(self):
         if self.spec.kind == "unicycle":
             return self.plant.params.wheel_speed_limit
         return self.plant.params.max_rotor_speed
+
+    def GetOutputPort(self, name):
+        return self.system.GetOutputPort(name)
+
+    def link(self, source, port_name, input_port):
+        """Feeds `input_port` (of a system in this agent's builder) from
+        `source`'s output `port_name` (another agent's AgentHandles, or a
+        system of the caller's builder such as the reference) through an
+        input of this agent's subdiagram named "{source}.{port_name}"."""
+        label = f"{_short_name(source)}.{port_name}"
+        if label in self.links:
+            self.builder.ConnectInput(label, input_port)
+        else:
+            self.builder.ExportInput(input_port, label)
+            self.links[label] = (source, port_name)
+
+    def finish(self, builder):
+        """Builds the agent's subdiagram into the caller's `builder`."""
+        chain = self.system
+        for k in range(chain.num_output_ports()):
+            port = chain.get_output_port(k)
+            self.builder.ExportOutput(port, port.get_name())
+        if self.geometry is not None:
+            self.builder.ExportOutput(self.geometry.get_output_port(),
+                                      "geometry_pose")
+        for name in ("body_poses", "body_state"):  # a multibody quadrotor
+            if chain.HasInputPort(name):
+                self.builder.ExportInput(chain.GetInputPort(name), name)
+        diagram = self.builder.Build()
+        diagram.set_name(self.name)
+        self.system = builder.AddSystem(diagram)
+        self.builder = None
+        if self.spec.plant == "multibody":
+            self.plant.system = self.system  # Finalize wires it to the plant
+
+    def connect_links(self, builder):
+        for label, (source, port_name) in self.links.items():
+            builder.Connect(source.GetOutputPort(port_name),
+                            self.system.GetInputPort(label))
+
+
+def _short_name(source):
+    if isinstance(source, AgentHandles):
+        return source.spec.name
+    return getattr(source, "link_name", None) or source.get_name()
 
 
 @dataclasses.dataclass
@@ -224,9 +280,10 @@ def _add_agent(builder, agent, name, log_period, multibody=None,
                colour=None):
     """Adds an agent's plant chain; a multibody quadrotor goes into the
     shared plant of `multibody` (MultibodyQuadrotors)."""
+    own = DiagramBuilder()
     if agent.kind == "quadrotor" and agent.plant == "multibody":
         quadrotor = multibody.AddQuadrotor(name, QuadrotorParams(),
-                                           colour=colour)
+                                           colour=colour, builder=own)
         set_default_state(quadrotor, initial_state(agent))
         handles = AgentHandles(spec=agent, name=name,
                                system=quadrotor.system, plant=quadrotor)
@@ -234,10 +291,13 @@ def _add_agent(builder, agent, name, log_period, multibody=None,
         make = make_unicycle if agent.kind == "unicycle" else make_quadrotor
         params = UnicycleParams() if agent.kind == "unicycle" \
             else QuadrotorParams()
-        system = builder.AddNamedSystem(
-            name, make(params, name, initial_state=initial_state(agent)))
+        system = own.AddNamedSystem(
+            "plant_chain", make(params, name,
+                                initial_state=initial_state(agent)))
         handles = AgentHandles(spec=agent, name=name, system=system,
                                plant=system.GetSubsystemByName("plant"))
+    handles.builder = own
+    builder = own
     if log_period is None:
         return handles
     actuator = "wheel_speeds" if agent.kind == "unicycle" \
@@ -308,18 +368,20 @@ def _add_tracking_controller(builder, handles, scenario, references, prefix):
         name = "reference" if not references else f"reference_z{key:g}"
         references[key] = builder.AddNamedSystem(
             prefix + name, ReferenceSource(reference))
+        references[key].link_name = name  # the agents' input names
     source = references[key]
     system = handles.system
+    builder = handles.builder
     if agent.kind == "unicycle":
         controller = builder.AddNamedSystem(
             f"{handles.name}_tracking_controller",
             UnicycleTrackingController())
         builder.Connect(system.GetOutputPort("state"),
                         controller.GetInputPort("state"))
-        builder.Connect(source.GetOutputPort("pose"),
-                        controller.GetInputPort("reference_pose"))
-        builder.Connect(source.GetOutputPort("speed_commands"),
-                        controller.GetInputPort("reference_speed_commands"))
+        handles.link(source, "pose", controller.GetInputPort(
+            "reference_pose"))
+        handles.link(source, "speed_commands", controller.GetInputPort(
+            "reference_speed_commands"))
         command = controller.get_output_port()
         builder.Connect(command, system.GetInputPort("command"))
     else:
@@ -330,16 +392,17 @@ def _add_tracking_controller(builder, handles, scenario, references, prefix):
         builder.Connect(system.GetOutputPort("state"),
                         controller.GetInputPort("state"))
         for signal in ("position", "velocity", "acceleration"):
-            builder.Connect(source.GetOutputPort(signal),
-                            controller.GetInputPort(f"reference_{signal}"))
+            handles.link(source, signal,
+                         controller.GetInputPort(f"reference_{signal}"))
         command = controller.get_output_port()
         builder.Connect(command, system.GetInputPort("wrench"))
     handles.command_output = command
     return controller
 
 
-def _add_distance_follower(builder, handles, leader_handles):
+def _add_distance_follower(handles, leader_handles):
     spec = handles.spec.controller
+    builder = handles.builder
     controller = builder.AddNamedSystem(
         f"{handles.name}_distance_controller",
         DistanceFollowerController(DistanceFollowerGains(
@@ -347,10 +410,10 @@ def _add_distance_follower(builder, handles, leader_handles):
             desired_angle=spec.desired_angle, gain=spec.gain)))
     builder.Connect(handles.system.GetOutputPort("pose"),
                     controller.GetInputPort("follower_pose"))
-    builder.Connect(leader_handles.system.GetOutputPort("pose"),
-                    controller.GetInputPort("leader_pose"))
-    builder.Connect(leader_handles.system.GetOutputPort("velocity"),
-                    controller.GetInputPort("leader_velocity"))
+    handles.link(leader_handles, "pose", controller.GetInputPort(
+        "leader_pose"))
+    handles.link(leader_handles, "velocity", controller.GetInputPort(
+        "leader_velocity"))
     handles.command_output = controller.get_output_port()
     builder.Connect(handles.command_output,
                     handles.system.GetInputPort("command"))
@@ -401,10 +464,8 @@ def add_scenario(builder, scenario, prefix="", log_period=None,
     agents = {agent.name: _add_agent(builder, agent, prefix + agent.name,
                                      log_period, multibody, agent_colour(k))
               for k, agent in enumerate(scenario.agents)}
-    if multibody is not None:
-        multibody.Finalize()
     if scene_graph is not None:
-        _add_geometry(builder, scene_graph, agents)
+        _add_geometry(scene_graph, agents)
     references = {}
     built = BuiltScenario(scenario=scenario, diagram=None, agents=agents,
                           reference=reference_for(
@@ -417,17 +478,28 @@ def add_scenario(builder, scenario, prefix="", log_period=None,
                 builder, handles, scenario, references, prefix)
         elif isinstance(controller, DistanceFollowerSpec):
             handles.controller = _add_distance_follower(
-                builder, handles, agents[controller.leader])
+                handles, agents[controller.leader])
         elif isinstance(controller, MpcSpec):
             from bearing_formation.diagrams.mpc_wiring import add_mpc_follower
             handles.controller = add_mpc_follower(
-                builder, built, handles, agents[controller.leader])
+                handles.builder, built, handles, agents[controller.leader])
         if log_period is not None:
             # What drives the plant: the command its controller sends.
-            logger = LogVectorOutput(handles.command_output, builder,
+            logger = LogVectorOutput(handles.command_output, handles.builder,
                                      log_period)
             logger.set_name(f"{handles.name}_command_logger")
             handles.loggers["command"] = logger
+    # One subdiagram per agent, then the links between them.
+    for handles in agents.values():
+        handles.finish(builder)
+    for handles in agents.values():
+        handles.connect_links(builder)
+        if handles.geometry is not None:
+            builder.Connect(handles.system.GetOutputPort("geometry_pose"),
+                            scene_graph.get_source_pose_port(
+                                handles.geometry.source_id))
+    if multibody is not None:
+        multibody.Finalize()
     return ScenarioPorts(
         agents={name: AgentPorts(pose=h.system.GetOutputPort("pose"),
                                  state=h.system.GetOutputPort("state"))
@@ -442,16 +514,18 @@ def agent_colour(k):
     return COLOURS[k % len(COLOURS)]
 
 
-def _add_geometry(builder, scene_graph, agents):
-    """Each analytic agent's AgentGeometry (the multibody ones registered
-    theirs on their bodies)."""
+def _add_geometry(scene_graph, agents):
+    """Each analytic agent's AgentGeometry, in the agent's subdiagram (the
+    multibody ones registered theirs on their bodies)."""
     from bearing_formation.systems.geometry import AgentGeometry
     for k, handles in enumerate(agents.values()):
         if handles.spec.plant != "multibody":
-            AgentGeometry.AddToBuilder(
-                builder, handles.system.GetOutputPort("state"), scene_graph,
-                handles.name, handles.spec.kind, handles.plant.params,
-                agent_colour(k))
+            geometry = handles.builder.AddSystem(AgentGeometry(
+                scene_graph, handles.name, handles.spec.kind,
+                handles.plant.params, agent_colour(k)))
+            handles.builder.Connect(handles.system.GetOutputPort("state"),
+                                    geometry.get_input_port())
+            handles.geometry = geometry
 
 
 def build(scenario, meshcat=None, publish_period=None):

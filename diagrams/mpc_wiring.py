@@ -19,7 +19,7 @@ from bearing_formation.systems.mpc.quadrotor_follower import QuadrotorFollowerMp
 from bearing_formation.systems.mpc.unicycle_follower import UnicycleFollowerMpc
 
 
-def _quadrotor_message(builder, name, leader):
+def _quadrotor_message(builder, name, follower, leader):
     """[v, w, rpy, tau, T] of a quadrotor leader."""
     select = np.zeros((9, 12))
     select[0:3, 6:9] = np.eye(3)  # v
@@ -28,26 +28,24 @@ def _quadrotor_message(builder, name, leader):
     gain = builder.AddNamedSystem(f"{name}_leader_state_message",
                                   MatrixGain(select))
     mux = builder.AddNamedSystem(f"{name}_leader_message", Multiplexer([9, 4]))
-    builder.Connect(leader.system.GetOutputPort("state"), gain.get_input_port())
+    follower.link(leader, "state", gain.get_input_port())
     builder.Connect(gain.get_output_port(), mux.get_input_port(0))
-    builder.Connect(leader.system.GetOutputPort("applied_wrench"),
-                    mux.get_input_port(1))
+    follower.link(leader, "applied_wrench", mux.get_input_port(1))
     return mux.get_output_port()
 
 
-def _velocity_and_pose(builder, name, leader):
+def _velocity_and_pose(builder, name, follower, leader):
     """The leader's [velocity (4), pose (4)], what messages select from."""
     mux = builder.AddNamedSystem(f"{name}_leader_signals", Multiplexer([4, 4]))
-    builder.Connect(leader.system.GetOutputPort("velocity"),
-                    mux.get_input_port(0))
-    builder.Connect(leader.system.GetOutputPort("pose"), mux.get_input_port(1))
+    follower.link(leader, "velocity", mux.get_input_port(0))
+    follower.link(leader, "pose", mux.get_input_port(1))
     return mux.get_output_port()
 
 
-def _level_leader_message(builder, name, leader, hover_thrust):
+def _level_leader_message(builder, name, follower, leader, hover_thrust):
     """[v, w, rpy, tau, T] for a leader without attitude or thrust (a
     unicycle): level, turning at its heading rate, hovering thrust."""
-    signals = _velocity_and_pose(builder, name, leader)
+    signals = _velocity_and_pose(builder, name, follower, leader)
     select = np.zeros((9, 8))
     select[0:3, 0:3] = np.eye(3)  # v
     select[5, 3] = 1.0  # w_z = heading rate
@@ -65,9 +63,9 @@ def _level_leader_message(builder, name, leader, hover_thrust):
     return message.get_output_port()
 
 
-def _unicycle_message(builder, name, leader):
+def _unicycle_message(builder, name, follower, leader):
     """[v (3), heading rate, heading] of any leader."""
-    signals = _velocity_and_pose(builder, name, leader)
+    signals = _velocity_and_pose(builder, name, follower, leader)
     select = np.zeros((5, 8))
     select[0:4, 0:4] = np.eye(4)
     select[4, 7] = 1.0
@@ -104,7 +102,9 @@ def _given(spec, *keys):
 
 
 def add_mpc_follower(builder, built, follower, leader):
-    """Adds the MPC of `follower` (AgentHandles) following `leader`."""
+    """Adds the MPC of `follower` (AgentHandles) following `leader` to
+    `builder`, the follower's own; what it takes from the leader comes
+    through `follower.link` (inputs of the follower's subdiagram)."""
     spec = follower.spec.controller
     name = follower.name  # with the builder's prefix
     noise = built.scenario.noise
@@ -117,16 +117,16 @@ def add_mpc_follower(builder, built, follower, leader):
         **_given(spec, "bearing_velocity_gain"))
     if follower.spec.kind == "quadrotor":
         if leader.spec.kind == "quadrotor":
-            message = _quadrotor_message(builder, name, leader)
+            message = _quadrotor_message(builder, name, follower, leader)
         else:
             # The MPC matches the leader's attitude and actuation: a ground
             # leader stands for a level, hovering one.
-            message = _level_leader_message(builder, name, leader,
+            message = _level_leader_message(builder, name, follower, leader,
                                             follower.plant.params.hover_thrust)
         size = quadrotor_follower.MESSAGE_SIZE
         mpc = QuadrotorFollowerMpc(**settings)
     else:
-        message = _unicycle_message(builder, name, leader)
+        message = _unicycle_message(builder, name, follower, leader)
         size = unicycle_follower.MESSAGE_SIZE
         mpc = UnicycleFollowerMpc(**settings, **_given(
             spec, "reverse_desired_bearing", "leader_velocity_filter",
@@ -144,8 +144,7 @@ def add_mpc_follower(builder, built, follower, leader):
                       neighbors=(leader.spec.name,)))
     builder.Connect(follower.system.GetOutputPort("pose"),
                     sensor.GetInputPort("observer_pose"))
-    builder.Connect(leader.system.GetOutputPort("pose"),
-                    sensor.GetInputPort("neighbor_pose_0"))
+    follower.link(leader, "pose", sensor.GetInputPort("neighbor_pose_0"))
     if noise.bearing > 0:
         builder.Connect(
             _white_noise(builder, f"{name}_bearing_noise",
@@ -175,8 +174,7 @@ def _add_distance_source(builder, built, follower, leader, spec, sensor,
                                         RelativeDistance())
         builder.Connect(follower.system.GetOutputPort("pose"),
                         source.get_input_port(0))
-        builder.Connect(leader.system.GetOutputPort("pose"),
-                        source.get_input_port(1))
+        follower.link(leader, "pose", source.get_input_port(1))
         return source.get_output_port()
     if spec.distance == "nominal":
         source = builder.AddNamedSystem(

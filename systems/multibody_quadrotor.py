@@ -348,10 +348,14 @@ class MultibodyQuadrotors:
         self.agents = {}
         self.multiplexer = None
 
-    def AddQuadrotor(self, name, params=None, colour=None, proximity=False):
+    def AddQuadrotor(self, name, params=None, colour=None, proximity=False,
+                     builder=None):
         """Adds a free body named 'body' in a new model instance `name`, and
-        the agent's port diagram, named `name`, to the builder; returns its
-        MultibodyQuadrotor. Call before Finalize."""
+        the agent's port diagram, named `name`, to the builder (or to
+        `builder`, e.g. the agent's own subdiagram's: then set the
+        handle's `system` to that subdiagram, exporting the port diagram's
+        ports by name, before Finalize); returns its MultibodyQuadrotor.
+        Call before Finalize."""
         plant = self.plant
         if self.multiplexer is not None or plant.is_finalized():
             raise ValueError(
@@ -382,7 +386,7 @@ class MultibodyQuadrotors:
                     plant.RegisterCollisionGeometry(
                         body, item.X_BG, item.shape, item.name,
                         CoulombFriction(1.0, 1.0))
-        system = self.builder.AddNamedSystem(
+        system = (builder or self.builder).AddNamedSystem(
             name, make_multibody_quadrotor_ports(body.index(), params, name))
         agent = MultibodyQuadrotor(name, params, plant, instance, body, joint,
                                    system)

@@ -113,8 +113,11 @@ def test_add_scenario_into_a_builder_that_already_holds_systems():
     assert set(ports.agents) == {"uav_leader", "ugv_1"}
     assert set(ports.mpcs) == {"ugv_1"}
     names = {system.get_name() for system in builder.GetSystems()}
-    assert {"team_uav_leader", "team_ugv_1", "team_ugv_1_mpc",
-            "team_reference"} <= names
+    assert {"team_uav_leader", "team_ugv_1", "team_reference"} <= names
+    # Each agent is one subdiagram holding its controller: the MPC too.
+    assert ports.mpcs["ugv_1"].get_name() == "team_ugv_1_mpc"
+    assert ports.mpcs["ugv_1"] in builder.GetSubsystemByName(
+        "team_ugv_1").GetSystems()
     builder.Connect(builder.GetSystems()[0].get_output_port(),
                     base.GetInputPort("observer_pose"))
     builder.Connect(ports.agents["uav_leader"].pose,

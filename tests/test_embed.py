@@ -183,3 +183,34 @@ def test_embed_example_puts_every_agent_in_the_users_scene_graph(
         assert plants[0].HasModelInstanceNamed("uav_leader")
     assert (tmp_path / "animation.html").stat().st_size > 100000
     assert summary["final_positions"]["uav_leader"][2] > 1.0
+
+
+def test_team_diagram_has_one_subdiagram_per_agent():
+    team = bearing_formation.build_diagram(_team())
+    assert sorted(s.get_name() for s in team.GetSystems()) == [
+        "reference", "uav_follower", "uav_leader", "ugv_1", "ugv_2"]
+    follower = team.GetSubsystemByName("uav_follower")
+    inside = {s.get_name() for s in follower.GetSystems()}
+    # Its sensor, MPC, message builders and loggers are inside it.
+    assert {"uav_follower_mpc", "uav_follower_bearing_sensor",
+            "uav_follower_leader_message",
+            "uav_follower_pose_logger"} <= inside
+    # The links between agents are inputs named after what they carry.
+    inputs = {follower.get_input_port(k).get_name()
+              for k in range(follower.num_input_ports())}
+    assert inputs == {"uav_leader.state", "uav_leader.applied_wrench",
+                      "uav_leader.pose"}
+    shallow = team.GetGraphvizString(max_depth=1)
+    deep = team.GetGraphvizString(max_depth=2)
+    assert "uav_follower_mpc" not in shallow and "uav_follower_mpc" in deep
+
+
+def test_graph_command_draws_the_agents_at_depth_1(tmp_path):
+    out = tmp_path / "team.dot"
+    assert main(["graph", "team", "--depth", "1", "--out", str(out),
+                 "--quiet"]) == 0
+    text = out.read_text()
+    assert text.count("name=") == 1 + 5  # the team and its five systems
+    for name in ("reference", "uav_leader", "uav_follower", "ugv_1",
+                 "ugv_2"):
+        assert f"name={name}<" in text or f"name={name}" in text
