@@ -137,10 +137,13 @@ def command_run(args):
         frame_camera(meshcat, team_at_start(scenario))
     duration = args.duration or scenario.duration
     show_progress = not args.quiet and sys.stderr.isatty() and duration > 2
+    live = {}  # the robot runs' options (kinematic formations have none)
+    if args.realtime:
+        live["realtime_rate"] = 1.0
+    if args.animate:
+        live["record"] = True
     run = built.simulate(duration, seed=args.seed,
-                         progress=_progress_printer(show_progress),
-                         realtime_rate=1.0 if args.realtime else None,
-                         record=args.animate)
+                         progress=_progress_printer(show_progress), **live)
     summary = run.summary()
     path = os.path.join(out, "summary.json")
     with open(path, "w") as f:

@@ -78,6 +78,10 @@ def test_graph_writes_dot_and_svg(tmp_path):
     dot = tmp_path / "team.dot"
     assert main(["graph", "team", "--out", str(dot), "--quiet"]) == 0
     text = dot.read_text()
+    assert "uav_leader" in text and "ugv_1_mpc" not in text  # depth 1
+    assert main(["graph", "team", "--out", str(dot), "--depth", "2",
+                 "--quiet"]) == 0
+    text = dot.read_text()
     for name in ("uav_leader", "ugv_1_mpc", "uav_follower_bearing_sensor"):
         assert name in text
     if shutil.which("dot") is None:

@@ -103,8 +103,11 @@ def test_mpc_scenarios_start_reducing_the_bearing_error(name, duration):
 
 def test_team_runs_in_one_diagram_and_the_seed_makes_noise_repeatable():
     built = build(get_scenario("team-noise"))
-    names = {built.diagram.GetSystems()[i].get_name()
-             for i in range(len(built.diagram.GetSystems()))}
+    names = {system.get_name() for system in built.diagram.GetSystems()}
+    # One subdiagram per agent; its MPC and noise sources inside it.
+    names |= {inner.get_name() for system in built.diagram.GetSystems()
+              if hasattr(system, "GetSystems")
+              for inner in system.GetSystems()}
     for agent in ("uav_leader", "uav_follower", "ugv_1", "ugv_2",
                   "uav_follower_mpc", "ugv_1_mpc", "ugv_2_mpc",
                   "ugv_1_velocity_noise_source"):
