@@ -342,9 +342,6 @@ def _add_multibody(builder, scenario, prefix, plant, scene_graph):
                                 plant.get_source_id()))
             builder.Connect(scene_graph.get_query_output_port(),
                             plant.get_geometry_query_input_port())
-    elif not isinstance(plant, MultibodyPlant) or plant.is_finalized():
-        raise ValueError(f"add_scenario: plant must be a MultibodyPlant "
-                         f"not yet finalized, got {plant!r}")
     return MultibodyQuadrotors(builder, plant)
 
 
@@ -455,6 +452,10 @@ def add_scenario(builder, scenario, prefix="", log_period=None,
         raise ValueError(f"add_scenario: not a scenario: {scenario!r}")
     check_free_names(builder, [prefix + a.name for a in scenario.agents]
                      + [prefix + "reference"])
+    if plant is not None and (not isinstance(plant, MultibodyPlant)
+                              or plant.is_finalized()):
+        raise ValueError(f"add_scenario: plant must be a MultibodyPlant "
+                         f"not yet finalized, got {plant!r}")
     scene_graph = _scene_graph(builder, scene_graph, prefix)
     if plant is not None and scene_graph is None and \
             plant.geometry_source_is_registered():

@@ -73,7 +73,7 @@ def _apply_plant(scenario, plant):
     """--plant on every quadrotor."""
     if plant is None:
         return scenario
-    if not hasattr(scenario, "with_quadrotor_plant"):
+    if not hasattr(scenario, "with_quadrotor_plant"):  # Ch. 4 formations
         raise UsageError(f"--plant: {scenario.name} has no quadrotor")
     try:
         return scenario.with_quadrotor_plant(plant)
@@ -175,7 +175,7 @@ def command_export(args):
 
 def command_graph(args):
     from bearing_formation.diagrams.build import build
-    scenario = _load_scenario(args.scenario)
+    scenario = _apply_plant(_load_scenario(args.scenario), args.plant)
     if not args.out.endswith((".svg", ".dot")):
         raise UsageError(f"--out must end in .svg or .dot, got {args.out!r}")
     folder = os.path.dirname(os.path.abspath(args.out))
@@ -312,7 +312,10 @@ def make_parser():
     graph.add_argument("scenario")
     graph.add_argument("--out", required=True, help="FILE.svg or FILE.dot")
     graph.add_argument("--depth", type=int, default=1,
-                       help="how deep to expand subdiagrams (default 1)")
+                       help="how deep to expand subdiagrams (default 1: "
+                       "the agents and the links between them)")
+    graph.add_argument("--plant", choices=("analytic", "multibody"),
+                       help="the plant of every quadrotor")
     graph.add_argument("--quiet", action="store_true")
     graph.set_defaults(handler=command_graph)
 

@@ -5,6 +5,7 @@ and `formation run --plant multibody`."""
 import numpy as np
 import pytest
 from pydrake.geometry import Role, SceneGraph
+from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
 
@@ -214,3 +215,50 @@ def test_graph_command_draws_the_agents_at_depth_1(tmp_path):
     for name in ("reference", "uav_leader", "uav_follower", "ugv_1",
                  "ugv_2"):
         assert f"name={name}<" in text or f"name={name}" in text
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"scene_graph": "scene"}, "scene_graph must be a SceneGraph, True or "
+     "None, got 'scene'"),
+    ({"plant": object()}, "plant must be a MultibodyPlant not yet "
+     "finalized, got <object"),
+    ({"plant": MultibodyPlant(0.0)},
+     "plant= given but no agent is 'plant: multibody'"),
+])
+def test_add_scenario_rejects_bad_scene_graph_and_plant(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        bearing_formation.add_scenario(DiagramBuilder(), _team(), **kwargs)
+
+
+def test_add_scenario_rejects_a_finalized_plant():
+    plant = MultibodyPlant(0.0)
+    plant.Finalize()
+    with pytest.raises(ValueError, match="not yet finalized"):
+        bearing_formation.add_scenario(DiagramBuilder(), _team("multibody"),
+                                       plant=plant)
+
+
+def test_animate_and_graph_with_the_multibody_plant(tmp_path):
+    assert main(["run", "uav-uav", "--plant", "multibody", "--duration",
+                 "0.2", "--out", str(tmp_path), "--no-plots", "--animate",
+                 "--quiet"]) == 0
+    assert (tmp_path / "animation.html").stat().st_size > 100000
+    dot = tmp_path / "g.dot"
+    assert main(["graph", "uav-uav", "--plant", "multibody", "--out",
+                 str(dot), "--quiet"]) == 0
+    assert "multibody_plant" in dot.read_text()
+
+
+@pytest.mark.slow
+def test_team_on_the_multibody_plant_meets_its_targets_over_50_s():
+    summary = build(_team("multibody")).simulate().summary()
+    uav = next(e for e in summary["edges"] if e["from"] == "uav_follower")
+    assert uav["bearing_error"]["final"] < 0.01
+    assert uav["bearing_error"]["max_after_20s"] < 0.05
+    assert uav["velocity_error_mps"]["max_after_20s"] < 0.02
+    for name in ("ugv_1", "ugv_2"):
+        edge = next(e for e in summary["edges"] if e["from"] == name)
+        assert edge["bearing_error"]["final"] < 0.05
+    assert all(m["failures"] == 0 for m in summary["mpc"].values())
+    print("team --plant multibody, 50 s:",
+          {e["from"]: e["bearing_error"]["final"] for e in summary["edges"]})
