@@ -534,7 +534,7 @@ def build(scenario, meshcat=None, publish_period=None):
     `add_scenario`; the diagram exports "{agent}.pose" and "{agent}.state"
     of every agent. With `meshcat` (a `pydrake.geometry.Meshcat`) the
     agents' geometry goes into a SceneGraph drawn by a MeshcatVisualizer
-    (every `publish_period` s, default 1/30 s; `BuiltScenario.visualizer`).
+    (every `publish_period` s, default 0.04 s; `BuiltScenario.visualizer`).
     Returns a `BuiltScenario` (or a `BuiltFormation` for the formation
     scenarios of Ch. 4): the diagram, its handles and `simulate()`."""
     builder = DiagramBuilder()
@@ -546,7 +546,9 @@ def build(scenario, meshcat=None, publish_period=None):
     built = ports.handles
     if meshcat is not None:
         params = MeshcatVisualizerParams()
-        params.publish_period = publish_period or 1.0 / 30.0
+        # A multiple of the scenarios' 1-ms steps: drawing does not split
+        # an integration step, so the run is the one without Meshcat.
+        params.publish_period = publish_period or 0.04
         built.visualizer = MeshcatVisualizer.AddToBuilder(
             builder, ports.scene_graph, meshcat, params)
         built.meshcat = meshcat

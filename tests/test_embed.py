@@ -261,3 +261,14 @@ def test_team_on_the_multibody_plant_meets_its_targets_over_50_s():
     assert all(m["failures"] == 0 for m in summary["mpc"].values())
     print("team --plant multibody, 50 s:",
           {e["from"]: e["bearing_error"]["final"] for e in summary["edges"]})
+
+
+def test_drawing_in_meshcat_leaves_the_run_unchanged():
+    from pydrake.geometry import Meshcat
+    plain = build(_team()).simulate(0.3).summary()
+    drawn = build(_team(), meshcat=Meshcat()).simulate(0.3, record=True)
+    drawn = drawn.summary()
+    for summary in (plain, drawn):
+        summary.pop("wall_time_s")
+        summary.pop("mpc")
+    assert drawn == plain
