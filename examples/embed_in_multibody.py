@@ -85,7 +85,7 @@ def embed_team(duration=10.0, out="out", plant_kind="analytic",
         plant.Finalize()
     meshcat = meshcat or Meshcat()
     params = MeshcatVisualizerParams()
-    params.publish_period = 1.0 / 30.0
+    params.publish_period = 0.04  # a multiple of the 1-ms steps
     visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph,
                                                 meshcat, params)
     diagram = builder.Build()

@@ -116,6 +116,11 @@ def test_cli_plant_flag(tmp_path, capsys):
     assert main(["run", "uav-tracking", "--realtime", "--duration", "0.1",
                  "--out", str(tmp_path), "--quiet"]) == 2
     assert "--meshcat" in capsys.readouterr().err
+    for flag in (["--meshcat"], ["--plant", "multibody"]):
+        assert main(["run", "bearing-leaderless", *flag, "--duration", "0.1",
+                     "--out", str(tmp_path), "--quiet"]) == 2
+        error = capsys.readouterr().err
+        assert flag[0] in error and len(error.strip().splitlines()) == 1
     assert main(["run", "team", "--plant", "multibody", "--duration", "0.2",
                  "--out", str(tmp_path), "--no-plots", "--quiet"]) == 0
 
