@@ -450,8 +450,13 @@ def add_scenario(builder, scenario, prefix="", log_period=None,
         return add_formation(builder, scenario, prefix, log_period)
     if not isinstance(scenario, Scenario):
         raise ValueError(f"add_scenario: not a scenario: {scenario!r}")
-    check_free_names(builder, [prefix + a.name for a in scenario.agents]
-                     + [prefix + "reference"])
+    roots = [a.name for a in scenario.agents] + ["reference"]
+    if scene_graph is True:
+        roots.append("scene_graph")
+    if plant is None and any(a.plant == "multibody"
+                             for a in scenario.agents):
+        roots += ["multibody_plant", "quadrotor_spatial_forces"]
+    check_free_names(builder, [prefix + root for root in roots])
     if plant is not None and (not isinstance(plant, MultibodyPlant)
                               or plant.is_finalized()):
         raise ValueError(f"add_scenario: plant must be a MultibodyPlant "
@@ -501,6 +506,7 @@ def add_scenario(builder, scenario, prefix="", log_period=None,
                                 handles.geometry.source_id))
     if multibody is not None:
         multibody.Finalize()
+        multibody.multiplexer.set_name(f"{prefix}quadrotor_spatial_forces")
     return ScenarioPorts(
         agents={name: AgentPorts(pose=h.system.GetOutputPort("pose"),
                                  state=h.system.GetOutputPort("state"))

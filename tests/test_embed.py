@@ -277,3 +277,17 @@ def test_drawing_in_meshcat_leaves_the_run_unchanged():
         summary.pop("wall_time_s")
         summary.pop("mpc")
     assert drawn == plain
+
+
+def test_two_multibody_teams_in_one_builder_with_prefixes():
+    builder = DiagramBuilder()
+    builder.AddNamedSystem("scene_graph", SceneGraph())
+    with pytest.raises(ValueError, match="'scene_graph'; pass prefix="):
+        bearing_formation.add_scenario(builder, _team(), scene_graph=True)
+    for prefix in ("a_", "b_"):
+        bearing_formation.add_scenario(builder, _team("multibody"),
+                                       prefix=prefix, scene_graph=True)
+    diagram = builder.Build()
+    names = {s.get_name() for s in diagram.GetSystems()}
+    assert {"a_multibody_plant", "b_multibody_plant", "a_scene_graph",
+            "a_quadrotor_spatial_forces", "b_uav_leader"} <= names
