@@ -219,18 +219,9 @@ RIGIDITY_OPTIONAL = ("headings", "leaders", "leader_positions")
 
 def command_rigidity(args):
     """Checks a formation file; prints one JSON object."""
-    import yaml
-
+    from bearing_formation.diagrams.yaml_files import read_yaml
     from bearing_formation.systems.rigidity import analyze_formation
-    try:
-        with open(args.file) as f:
-            data = yaml.safe_load(f)
-    except OSError as error:
-        raise UsageError(f"cannot read {args.file!r}: {error.strerror}") \
-            from None
-    except yaml.YAMLError as error:
-        raise UsageError(f"{args.file}: not valid YAML "
-                         f"({str(error).splitlines()[0]})") from None
+    data = read_yaml(args.file, UsageError)
     if not isinstance(data, dict):
         raise UsageError(f"{args.file}: expected a mapping with keys "
                          f"{', '.join(RIGIDITY_KEYS)}")

@@ -13,11 +13,15 @@ from bearing_formation.systems.bearing import normalized_desired_bearing
 from bearing_formation.systems.distance_follower import polar_coordinates
 
 
-def _save(fig, folder, name):
+def save_figure(fig, folder, name, dpi=110):
+    """Lays out and writes a `Figure` to folder/name; returns the path."""
     path = os.path.join(folder, name)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=dpi)
     return path
+
+
+_save = save_figure
 
 
 def plot_trajectories(run, folder):

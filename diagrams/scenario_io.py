@@ -14,6 +14,8 @@ import math
 
 import yaml
 
+from bearing_formation.diagrams.yaml_files import read_yaml
+
 from bearing_formation.diagrams.formation import FormationScenario
 from bearing_formation.diagrams.scenario import (
     AgentSpec,
@@ -152,17 +154,7 @@ def scenario_from_dict(data):
 def load_scenario(path):
     """Reads a scenario file; ScenarioFileError (a ValueError) on any
     problem, naming the key path."""
-    try:
-        with open(path) as f:
-            data = yaml.safe_load(f)
-    except OSError as error:
-        raise ScenarioFileError(f"cannot read {path!r}: {error.strerror}") \
-            from None
-    except yaml.YAMLError as error:
-        raise ScenarioFileError(
-            f"{path}: not valid YAML ({str(error).splitlines()[0]})") \
-            from None
-    return scenario_from_dict(data)
+    return scenario_from_dict(read_yaml(path, ScenarioFileError))
 
 
 def equal_scenarios(a, b):

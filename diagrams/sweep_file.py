@@ -23,7 +23,8 @@ import os
 import re
 
 import numpy as np
-import yaml
+
+from bearing_formation.diagrams.yaml_files import read_yaml
 
 EXAMPLE = """\
 # A sweep for `formation sweep FILE --out DIR`; every key but scenario
@@ -55,18 +56,6 @@ _SEGMENT = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[[^\[\]]+\])*)$")
 _INDEX = re.compile(r"\[([^\[\]]+)\]")
 # A run's perturbation stream: numpy's generator seeded by (this, seed).
 _PERTURB_STREAM = 0x5EED
-
-
-class _Loader(yaml.SafeLoader):
-    """YAML 1.1 reads `5.0e4` and `1e-3` as strings; sweep values are
-    numbers: floats in exponent form without a sign or dot resolve too."""
-
-
-_Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"""^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)
-                   (?:[eE][-+]?[0-9]+)$""", re.X),
-    list("-+0123456789."))
 
 
 class SweepFileError(ValueError):
@@ -392,16 +381,7 @@ def parse_sweep(data, name="sweep", folder="."):
 
 def load_sweep(path):
     """Reads and checks a sweep file; SweepFileError on any problem."""
-    try:
-        with open(path) as f:
-            data = yaml.load(f, Loader=_Loader)
-    except OSError as error:
-        raise SweepFileError(f"cannot read {path!r}: {error.strerror}") \
-            from None
-    except yaml.YAMLError as error:
-        raise SweepFileError(
-            f"{path}: not valid YAML ({str(error).splitlines()[0]})") \
-            from None
+    data = read_yaml(path, SweepFileError)
     stem = os.path.splitext(os.path.basename(path))[0]
     return parse_sweep(data, stem, os.path.dirname(os.path.abspath(path)))
 

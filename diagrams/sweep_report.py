@@ -16,6 +16,7 @@ import re
 
 import numpy as np
 
+from bearing_formation.diagrams.plots import save_figure
 from bearing_formation.diagrams.report import _fmt
 from bearing_formation.diagrams.sweep_store import (
     PARAM_PREFIX,
@@ -129,10 +130,8 @@ def _positions(values):
 
 
 def _save(figure, folder, name):
-    path = os.path.join(folder, name)
-    figure.tight_layout()
-    figure.savefig(path, dpi=100)
-    return name
+    """Writes the figure; returns its name (sweep.md links it by name)."""
+    return os.path.basename(save_figure(figure, folder, name, dpi=100))
 
 
 def plot_final_errors(rows, folder):

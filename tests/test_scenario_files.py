@@ -249,3 +249,14 @@ def test_ugv_leads_uav_runs_its_full_duration_and_both_followers_converge():
     assert summary["agents"]["uav_follower"]["actuator_peak"] <= 1100 + 1e-9
     assert all(s["failures"] == 0 for s in summary["mpc"].values())
     assert summary["min_separation_m"] > 0.3
+
+
+def test_scenario_files_read_exponent_numbers_as_numbers(tmp_path):
+    # YAML 1.1 reads 5.0e4 as a string; our files mean a number.
+    text = dump_scenario(get_scenario("uav-uav"))
+    assert "    weights: {}\n" in text
+    path = tmp_path / "s.yaml"
+    path.write_text(text.replace("    weights: {}\n",
+                                 "    weights: {G: 5.0e4, F: 1e1}\n"))
+    follower = load_scenario(path).agent("uav_follower").controller
+    assert follower.weights == {"G": 5.0e4, "F": 10.0}

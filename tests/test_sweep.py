@@ -25,9 +25,9 @@ from bearing_formation.diagrams.scenario_io import (
     scenario_to_dict,
 )
 from bearing_formation.diagrams.sweep import Progress
+from bearing_formation.diagrams.yaml_files import NumberLoader
 from bearing_formation.diagrams.sweep_file import (
     EXAMPLE,
-    _Loader,
     load_sweep,
     parse_sweep,
     plan_runs,
@@ -327,7 +327,7 @@ def test_example_and_example_files_plan_their_runs(capsys):
     assert main(["sweep", "--example"]) == 0
     text = capsys.readouterr().out
     assert text == EXAMPLE
-    sweep = parse_sweep(yaml.load(text, Loader=_Loader))
+    sweep = parse_sweep(yaml.load(text, Loader=NumberLoader))
     tasks = plan_runs(sweep)
     assert len(sweep.points) == 4 and len(tasks) == 12
     assert all(task.error is None for task in tasks)
@@ -428,7 +428,7 @@ def test_readme_sweep_file_is_the_example_it_describes():
     section = readme[readme.index("## Sweeps"):]
     block = section[section.index("```yaml\n") + 8:]
     block = block[:block.index("```")]
-    readme_sweep = parse_sweep(yaml.load(block, Loader=_Loader))
-    example = parse_sweep(yaml.load(EXAMPLE, Loader=_Loader))
+    readme_sweep = parse_sweep(yaml.load(block, Loader=NumberLoader))
+    example = parse_sweep(yaml.load(EXAMPLE, Loader=NumberLoader))
     assert [t.run_id for t in plan_runs(readme_sweep)] == \
         [t.run_id for t in plan_runs(example)]
