@@ -24,6 +24,23 @@ ROLES = ("tracker", "leader", "follower")
 DISTANCE_MODES = ("true", "nominal", "estimated")
 
 
+#: Drake's explicit integration schemes (no Newton iterations).
+EXPLICIT_SCHEMES = ("bogacki_shampine3", "explicit_euler", "runge_kutta2",
+                    "runge_kutta3", "runge_kutta5", "semi_explicit_euler")
+
+
+def check_inactive(spec, path):
+    """Every key acts or is rejected: a field that the other values make
+    inert (`spec.inactive_fields()`: name -> why) must keep its default.
+    Files leave such keys out (`formation export` omits them) and name
+    them as an error when present (`scenario_io`)."""
+    for name, why in spec.inactive_fields().items():
+        default = next(f.default for f in dataclasses.fields(spec)
+                       if f.name == name)
+        if getattr(spec, name) != default:
+            _fail(f"{path}.{name}", f"has no effect: {why}")
+
+
 def _fail(path, message):
     raise ValueError(f"{path}: {message}")
 
@@ -158,6 +175,12 @@ class MpcSpec:
     UNICYCLE_ONLY = ("reverse_desired_bearing", "leader_velocity_filter",
                      "leader_velocity_noise", "leader_position_sigma")
 
+    def inactive_fields(self):
+        if self.distance == "true":
+            return {"nominal_distance": "distance: true uses the true "
+                                        "distance, not a nominal one"}
+        return {}
+
     def check(self, path):
         if not isinstance(self.leader, str) or not self.leader:
             _fail(f"{path}.leader", "must name the leader agent")
@@ -194,6 +217,7 @@ class MpcSpec:
         _choice(f"{path}.distance", self.distance, DISTANCE_MODES)
         _number(f"{path}.nominal_distance", self.nominal_distance,
                 positive=True)
+        check_inactive(self, path)
         if not isinstance(self.weights, dict):
             _fail(f"{path}.weights",
                   f"must be a mapping of weight names, got {self.weights!r}")
@@ -325,11 +349,16 @@ class NoiseSpec:
                       f"must be non-negative, got {sigma!r}")
         _number(f"{path}.bearing", self.bearing, nonnegative=True)
         _number(f"{path}.period", self.period, positive=True)
+        check_inactive(self, path)
 
     @property
     def active(self):
         return self.bearing > 0 or any(
             max(s) > 0 for s in self.velocity.values())
+
+    def inactive_fields(self):
+        return {} if self.active else {
+            "period": "no noise is drawn (bearing 0, no velocity noise)"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -357,6 +386,16 @@ class SimulatorSpec:
         if not isinstance(self.use_error_control, bool):
             _fail(f"{path}.use_error_control",
                   f"must be true or false, got {self.use_error_control!r}")
+        check_inactive(self, path)
+
+    def inactive_fields(self):
+        # Explicit schemes at fixed steps never read the accuracy (the
+        # implicit ones use it for their Newton iterations).
+        if self.use_error_control or \
+                self.integration_scheme not in EXPLICIT_SCHEMES:
+            return {}
+        return {"accuracy": f"{self.integration_scheme} at fixed steps "
+                            "(use_error_control: false) ignores it"}
 
     def config(self):
         from pydrake.systems.analysis import SimulatorConfig
@@ -476,8 +515,13 @@ class Scenario:
         if not any(isinstance(a.controller, MpcSpec) for a in self.agents):
             raise ValueError(f"{self.name} has no MPC follower: "
                              f"{', '.join(changes)} would not act")
+        def changed(controller):
+            if changes.get("distance") == "true":
+                # The true distance makes a nominal one inert.
+                controller = dataclasses.replace(
+                    controller, nominal_distance=MpcSpec.nominal_distance)
+            return dataclasses.replace(controller, **changes)
         return self.replace(agents=[dataclasses.replace(
-            agent, controller=dataclasses.replace(agent.controller,
-                                                  **changes))
+            agent, controller=changed(agent.controller))
             if isinstance(agent.controller, MpcSpec) else agent
             for agent in self.agents])

@@ -45,12 +45,19 @@ def _plain(value):
     return value
 
 
+def _inactive(obj):
+    return obj.inactive_fields() if hasattr(obj, "inactive_fields") else {}
+
+
 def _to_dict(obj):
     data = {}
+    inactive = _inactive(obj)
     for field in dataclasses.fields(obj):
         value = getattr(obj, field.name)
         if value is None and field.default is None:
             continue  # not set: the file leaves the key out
+        if field.name in inactive:
+            continue  # has no effect here (and holds its default)
         if dataclasses.is_dataclass(value):
             value = _to_dict(value)
         elif isinstance(value, (list, tuple)) and value and \
@@ -93,7 +100,12 @@ def _build(cls, data, path, convert=None):
         if key in values:
             values[key] = function(values[key], f"{path}.{key}")
     try:
-        return cls(**values)
+        obj = cls(**values)
+        for key, why in _inactive(obj).items():
+            if key in data:
+                raise ValueError(f"{path}.{key}: has no effect: {why}"
+                                 if path else f"{key}: has no effect: {why}")
+        return obj
     except ValueError as error:
         message = str(error)
         # Dataclass checks report paths relative to their own level.

@@ -14,6 +14,7 @@ from bearing_formation.diagrams.scenario_io import (
     equal_scenarios,
     load_scenario,
     scenario_from_dict,
+    scenario_to_dict,
 )
 
 EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
@@ -260,3 +261,43 @@ def test_scenario_files_read_exponent_numbers_as_numbers(tmp_path):
                                  "    weights: {G: 5.0e4, F: 1e1}\n"))
     follower = load_scenario(path).agent("uav_follower").controller
     assert follower.weights == {"G": 5.0e4, "F": 10.0}
+
+
+@pytest.mark.parametrize("keys, default, message", [
+    (("agents", 1, "controller", "nominal_distance"), 1.0,
+     r"agents\[1\].controller.nominal_distance: has no effect: distance: "
+     "true"),
+    (("noise", "period"), 0.001, "noise.period: has no effect: no noise"),
+    (("simulator", "accuracy"), 1e-4,
+     "simulator.accuracy: has no effect: runge_kutta3 at fixed steps"),
+])
+def test_a_key_that_would_not_act_is_rejected(keys, default, message):
+    data = scenario_to_dict(get_scenario("uav-uav"))
+    node = data
+    for key in keys[:-1]:
+        node = node[key]
+    # Exports leave such keys out ...
+    assert keys[-1] not in node
+    # ... and a file that sets one, even to its default, is told so.
+    for value in (2.5 * default, default):
+        node[keys[-1]] = value
+        with pytest.raises(ScenarioFileError, match=message):
+            scenario_from_dict(data)
+
+
+def test_keys_that_act_are_kept_and_round_trip():
+    scenario = get_scenario("team-noise")  # noise on: its period acts
+    data = scenario_to_dict(scenario)
+    assert "period" in data["noise"]
+    estimated = get_scenario("team").with_mpc_settings(distance="estimated")
+    data = scenario_to_dict(estimated)
+    assert all("nominal_distance" in a["controller"] for a in data["agents"]
+               if a["controller"].get("type") == "mpc")
+    assert equal_scenarios(scenario_from_dict(data), estimated)
+    # The command line's --distance true resets a nominal distance it makes
+    # inert instead of failing.
+    nominal = estimated.with_mpc_settings(distance="nominal",
+                                          nominal_distance=0.5)
+    back = nominal.with_mpc_settings(distance="true")
+    assert all(a.controller.nominal_distance == 1.0 for a in back.agents
+               if a.role == "follower")

@@ -22,7 +22,6 @@ agents:
     period: 0.001
     solver: auto
     distance: 'true'
-    nominal_distance: 1.0
     jacobian_interval: 10
     weights: {}
     type: mpc
@@ -39,7 +38,6 @@ agents:
     period: 0.001
     solver: auto
     distance: 'true'
-    nominal_distance: 1.0
     jacobian_interval: 10
     leader_velocity_filter: 1.0
     leader_velocity_noise: [1.0, 0.0, 0.0]
@@ -59,7 +57,6 @@ agents:
     period: 0.001
     solver: auto
     distance: 'true'
-    nominal_distance: 1.0
     jacobian_interval: 10
     leader_velocity_filter: 1.0
     leader_velocity_noise: [1.0, 1.0, 0.0]
@@ -84,5 +81,4 @@ noise:
   bearing: 0.0
   period: 0.001
 log_period: 0.01
-simulator: {integration_scheme: runge_kutta3, max_step_size: 0.001, accuracy: 0.0001,
-  use_error_control: false}
+simulator: {integration_scheme: runge_kutta3, max_step_size: 0.001, use_error_control: false}

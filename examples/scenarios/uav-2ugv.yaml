@@ -22,7 +22,6 @@ agents:
     period: 0.001
     solver: auto
     distance: 'true'
-    nominal_distance: 1.0
     jacobian_interval: 10
     weights: {}
     type: mpc
@@ -39,7 +38,6 @@ agents:
     period: 0.001
     solver: auto
     distance: 'true'
-    nominal_distance: 1.0
     jacobian_interval: 10
     weights: {}
     type: mpc
@@ -57,7 +55,5 @@ duration: 50.0
 noise:
   velocity: {}
   bearing: 0.0
-  period: 0.001
 log_period: 0.01
-simulator: {integration_scheme: runge_kutta3, max_step_size: 0.001, accuracy: 0.0001,
-  use_error_control: false}
+simulator: {integration_scheme: runge_kutta3, max_step_size: 0.001, use_error_control: false}
