@@ -370,6 +370,7 @@ class Scenario:
     noise: NoiseSpec = NoiseSpec()
     log_period: float = 0.01
     simulator: SimulatorSpec = SimulatorSpec()
+    faults: tuple = ()  # FaultSpec, in scenario files `faults:`
 
     def __post_init__(self):
         object.__setattr__(self, "agents", tuple(self.agents))
@@ -404,6 +405,12 @@ class Scenario:
         self.simulator.check()
         _number("duration", self.duration, positive=True)
         _number("log_period", self.log_period, positive=True)
+        check_faults(self)
+
+    def faults_of(self, agent, *types):
+        """The faults on `agent` (by name), of `types` if given."""
+        return [f for f in self.faults if f.agent == agent
+                and (not types or f.type in types)]
 
     def _check_sensing_graph(self):
         """Every follower's leader is another agent, and following the
@@ -459,3 +466,146 @@ class Scenario:
                                                   **changes))
             if isinstance(agent.controller, MpcSpec) else agent
             for agent in self.agents])
+
+
+#: Fault types and the fields each takes (required, optional).
+FAULT_FIELDS = {
+    "bearing_dropout": (("agent", "start", "duration"), ()),
+    "bearing_outliers": (("agent", "probability", "magnitude"), ()),
+    "message_loss": (("agent",), ("probability", "bursts")),
+    "message_delay": (("agent", "seconds"), ()),
+    "solver_failure": (("agent", "probability"), ()),
+    "rotor_efficiency": (("agent", "rotor", "factor", "start"), ()),
+    "wheel_limit": (("agent", "limit", "start"), ()),
+}
+FAULT_TYPES = tuple(FAULT_FIELDS)
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultSpec:
+    """One injected fault (issue 16; README "Faults"). ``type`` says which;
+    each type takes the fields of `FAULT_FIELDS`, the others stay None.
+    ``bursts`` is a list of ``{start, duration}`` windows of certain loss.
+    Random faults draw from the run's seed."""
+
+    type: str
+    agent: str
+    start: Optional[float] = None
+    duration: Optional[float] = None
+    probability: Optional[float] = None
+    magnitude: Optional[float] = None
+    bursts: Optional[tuple] = None
+    seconds: Optional[float] = None
+    rotor: Optional[int] = None
+    factor: Optional[float] = None
+    limit: Optional[float] = None
+
+    def check(self, path):
+        _choice(f"{path}.type", self.type, FAULT_TYPES)
+        if not isinstance(self.agent, str) or not self.agent:
+            _fail(f"{path}.agent", f"must name an agent, got {self.agent!r}")
+        required, optional = FAULT_FIELDS[self.type]
+        for field in dataclasses.fields(self):
+            key = field.name
+            if key in ("type", "agent"):
+                continue
+            value = getattr(self, key)
+            if key in required and value is None:
+                _fail(f"{path}.{key}", f"missing (a {self.type} needs "
+                      f"{', '.join(required)})")
+            if key not in required + optional and value is not None:
+                _fail(f"{path}.{key}", f"a {self.type} has no {key} (it "
+                      f"takes {', '.join(required + optional)})")
+        for key in ("start", "duration", "seconds", "magnitude"):
+            if getattr(self, key) is not None:
+                object.__setattr__(self, key, _number(
+                    f"{path}.{key}", getattr(self, key),
+                    positive=key in ("duration", "seconds"),
+                    nonnegative=True))
+        for key in ("probability", "factor"):
+            value = getattr(self, key)
+            if value is not None:
+                value = _number(f"{path}.{key}", value, nonnegative=True)
+                if value > 1.0:
+                    _fail(f"{path}.{key}", f"must be in [0, 1], got {value!r}")
+                object.__setattr__(self, key, value)
+        if self.factor is not None and self.factor <= 0.0:
+            _fail(f"{path}.factor", f"must be positive, got {self.factor!r}")
+        if self.limit is not None:
+            object.__setattr__(self, "limit", _number(
+                f"{path}.limit", self.limit, positive=True))
+        if self.rotor is not None and (
+                isinstance(self.rotor, bool) or not isinstance(self.rotor, int)
+                or not 0 <= self.rotor <= 3):
+            _fail(f"{path}.rotor", f"must be 0, 1, 2 or 3, got {self.rotor!r}")
+        if self.type == "message_loss":
+            if self.probability is None:
+                object.__setattr__(self, "probability", 0.0)
+            if self.bursts is None:
+                object.__setattr__(self, "bursts", ())
+            if not isinstance(self.bursts, (list, tuple)):
+                _fail(f"{path}.bursts", "must be a list of {start, "
+                      f"duration}}, got {self.bursts!r}")
+            bursts = []
+            for k, burst in enumerate(self.bursts):
+                where = f"{path}.bursts[{k}]"
+                if not isinstance(burst, dict) or \
+                        set(burst) != {"start", "duration"}:
+                    _fail(where, f"must be {{start, duration}}, got {burst!r}")
+                bursts.append({
+                    "start": _number(f"{where}.start", burst["start"],
+                                     nonnegative=True),
+                    "duration": _number(f"{where}.duration",
+                                        burst["duration"], positive=True)})
+            object.__setattr__(self, "bursts", tuple(bursts))
+
+    def windows(self):
+        """The (start, end) windows of this fault [s]: a dropout's, the
+        bursts of a loss, (start, start) for a step change; none for the
+        faults spread over the run."""
+        if self.type == "bearing_dropout":
+            return [(self.start, self.start + self.duration)]
+        if self.type == "message_loss":
+            return [(b["start"], b["start"] + b["duration"])
+                    for b in self.bursts]
+        if self.type in ("rotor_efficiency", "wheel_limit"):
+            return [(self.start, self.start)]
+        return []
+
+
+def check_faults(scenario):
+    """Every fault of `scenario` names an agent it can act on."""
+    if not isinstance(scenario.faults, (list, tuple)):
+        _fail("faults", f"must be a list of faults, got {scenario.faults!r}")
+    object.__setattr__(scenario, "faults", tuple(scenario.faults))
+    for k, fault in enumerate(scenario.faults):
+        path = f"faults[{k}]"
+        if not isinstance(fault, FaultSpec):
+            _fail(path, f"must be a fault, got {fault!r}")
+        fault.check(path)
+        try:
+            agent = scenario.agent(fault.agent)
+        except KeyError:
+            _fail(f"{path}.agent", f"unknown agent {fault.agent!r}")
+        mpc = isinstance(agent.controller, MpcSpec)
+        if fault.type in ("bearing_dropout", "bearing_outliers",
+                          "message_loss", "message_delay",
+                          "solver_failure") and not mpc:
+            _fail(f"{path}.agent", f"a {fault.type} acts on an MPC follower; "
+                  f"{agent.name} is a {agent.role} with a "
+                  f"{agent.controller.type} controller")
+        if fault.type in ("bearing_dropout", "bearing_outliers") and \
+                agent.controller.distance == "estimated":
+            _fail(f"{path}.agent", f"a {fault.type} needs the true or "
+                  f"nominal distance; {agent.name}'s distance estimator "
+                  "reads every bearing")
+        kind = {"rotor_efficiency": "quadrotor", "wheel_limit": "unicycle"}
+        if fault.type in kind and agent.kind != kind[fault.type]:
+            _fail(f"{path}.agent", f"a {fault.type} needs a "
+                  f"{kind[fault.type]}; {agent.name} is a {agent.kind}")
+    for k, fault in enumerate(scenario.faults):
+        for j, other in enumerate(scenario.faults[:k]):
+            if (fault.type, fault.agent) == (other.type, other.agent) and \
+                    fault.type not in ("bearing_dropout", "rotor_efficiency"):
+                _fail(f"faults[{k}]", f"a second {fault.type} on "
+                      f"{fault.agent} (faults[{j}]); give one")

@@ -18,6 +18,7 @@ from bearing_formation.diagrams.formation import FormationScenario
 from bearing_formation.diagrams.scenario import (
     AgentSpec,
     DistanceFollowerSpec,
+    FaultSpec,
     MpcSpec,
     NoiseSpec,
     ReferenceSpec,
@@ -60,6 +61,8 @@ def _to_dict(obj):
 
 def scenario_to_dict(scenario):
     data = _to_dict(scenario)
+    if not data.get("faults", True):
+        del data["faults"]  # no faults: the file has no `faults:` key
     if isinstance(scenario, FormationScenario):
         data = {"type": "formation", **data}
     return data
@@ -97,7 +100,7 @@ def _build(cls, data, path, convert=None):
         # Dataclass checks report paths relative to their own level.
         if path and not message.startswith(("agents", "noise", "reference",
                                              "simulator", "duration",
-                                             "log_period")):
+                                             "log_period", "faults")):
             message = f"{path}: {message}"
         raise ScenarioFileError(message) from None
     except TypeError as error:
@@ -134,6 +137,18 @@ def _agents(data, path):
     return agents
 
 
+def _faults(data, path):
+    if not isinstance(data, list):
+        raise ScenarioFileError(f"{path}: must be a list of faults")
+    faults = []
+    for k, item in enumerate(data):
+        item_path = f"{path}[{k}]"
+        if isinstance(item, dict) and "type" not in item:
+            raise ScenarioFileError(f"{item_path}.type: missing")
+        faults.append(_build(FaultSpec, item, item_path))
+    return faults
+
+
 def scenario_from_dict(data):
     if not isinstance(data, dict):
         raise ScenarioFileError("the file must hold a mapping of scenario "
@@ -146,6 +161,7 @@ def scenario_from_dict(data):
         "reference": lambda v, p: _build(ReferenceSpec, v, p),
         "noise": lambda v, p: _build(NoiseSpec, v, p),
         "simulator": lambda v, p: _build(SimulatorSpec, v, p),
+        "faults": _faults,
     })
 
 
