@@ -12,6 +12,7 @@ from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
+from bearing_formation.diagrams.fault_wiring import plant_faults
 from bearing_formation.diagrams.formation import (
     FormationScenario,
     add_formation,
@@ -70,6 +71,8 @@ class BuiltScenario:
     reference: UnicycleReference  # the one the tracker or leader follows
     mpcs: dict = dataclasses.field(default_factory=dict)
     distance_estimators: dict = dataclasses.field(default_factory=dict)
+    # agent -> {"bearing": BearingFaults, "message": MessageLink}
+    fault_systems: dict = dataclasses.field(default_factory=dict)
 
     def set_initial_conditions(self, context):
         """Writes every agent's initial state from the scenario into the
@@ -159,6 +162,12 @@ class Run:
         self.mpc_stats = {
             name: mpc.statistics(mpc.GetMyContextFromRoot(context))
             for name, mpc in built.mpcs.items()}
+        # The fault injectors' counters at the end of the run.
+        self.fault_counts = {
+            name: {key: system.GetOutputPort("counts").Eval(
+                system.GetMyContextFromRoot(context)).copy()
+                for key, system in systems.items()}
+            for name, systems in built.fault_systems.items()}
 
     # A run of robots: `formation run --animate` can replay it.
     animatable = True
@@ -188,12 +197,13 @@ def reference_for(scenario, agent):
                              start=spec.start, altitude=altitude)
 
 
-def _add_agent(builder, agent, name, log_period):
+def _add_agent(builder, agent, name, log_period, faults=None):
     make = make_unicycle if agent.kind == "unicycle" else make_quadrotor
     params = UnicycleParams() if agent.kind == "unicycle" \
         else QuadrotorParams()
     system = builder.AddNamedSystem(
-        name, make(params, name, initial_state=initial_state(agent)))
+        name, make(params, name, initial_state=initial_state(agent),
+                   **(faults or {})))
     handles = AgentHandles(spec=agent, name=name, system=system,
                            plant=system.GetSubsystemByName("plant"))
     if log_period is None:
@@ -291,7 +301,8 @@ def add_scenario(builder, scenario, prefix="", log_period=None):
     check_free_names(builder, [prefix + a.name for a in scenario.agents]
                      + [prefix + "reference"])
     agents = {agent.name: _add_agent(builder, agent, prefix + agent.name,
-                                     log_period)
+                                     log_period,
+                                     plant_faults(scenario, agent))
               for agent in scenario.agents}
     references = {}
     built = BuiltScenario(scenario=scenario, diagram=None, agents=agents,

@@ -148,6 +148,9 @@ def summarize_agents(run):
                 g_star[:, None] - _bearings(a.pose, b.pose), axis=0)
             edge["bearing_error"], edge["bearing_angle_deg"] = \
                 bearing_error_figures(times, error)
+            if scenario.faults:
+                edge["recovery_time_s"] = recovery_times(
+                    scenario, observer, times, error)
         final, late = _final_and_max_after(times, velocity_error, 20.0)
         edge["velocity_error_mps"] = {"final": final, "max_after_20s": late}
         edge["distance_m"] = {"final": float(distance[-1]),
@@ -163,4 +166,62 @@ def summarize_agents(run):
         for i, j in itertools.combinations(run.agents, 2)]
     summary["min_separation_m"] = float(min(separations)) if separations \
         else None
+    if scenario.faults:
+        summary["faults"] = fault_summary(run)
     return summary
+
+
+def recovery_time(times, error, end, threshold=SETTLED_BELOW):
+    """Seconds from `end` until `error` is first below `threshold` again
+    (0 when it is at `end`), or None if it never is."""
+    after = np.flatnonzero((times >= end - 1e-9) & (error < threshold))
+    return None if after.size == 0 else float(max(0.0, times[after[0]] - end))
+
+
+def recovery_times(scenario, observer, times, error):
+    """`recovery_time_s` of an edge: one entry per window of a fault on
+    its observer (a dropout, a burst of loss, a rotor or wheel change)."""
+    entries = []
+    for k, fault in enumerate(scenario.faults):
+        if fault.agent != observer:
+            continue
+        for start, end in fault.windows():
+            if end > times[-1]:
+                continue
+            entries.append({"fault": k, "type": fault.type,
+                            "window_s": [start, end],
+                            "recovery_time_s": recovery_time(times, error,
+                                                             end)})
+    return entries
+
+
+def fault_summary(run):
+    """`faults`: each injected fault, its settings and what it did."""
+    from bearing_formation.diagrams.scenario_io import _to_dict
+    entries = []
+    for fault in run.scenario.faults:
+        entry = _to_dict(fault)
+        counts = run.fault_counts.get(fault.agent, {})
+        handling = run.mpc_stats.get(fault.agent, {}).get(
+            "fault_handling", {})
+        if fault.type == "bearing_dropout":
+            entry["counts"] = {
+                "steps_without_measurement": int(counts["bearing"][1]),
+                "steps_predicted": handling["predicted_steps"]}
+        elif fault.type == "bearing_outliers":
+            entry["counts"] = {"injected": int(counts["bearing"][0]),
+                               "rejected": handling["rejected_bearings"]}
+        elif fault.type in ("message_loss", "message_delay"):
+            entry["counts"] = {"lost": int(counts["message"][0]),
+                               "max_message_age_s":
+                                   float(counts["message"][1])}
+        elif fault.type == "solver_failure":
+            stats = run.mpc_stats[fault.agent]
+            entry["counts"] = {
+                "forced": handling["forced_failures"],
+                "failures": stats["failures"],
+                "max_consecutive_failures":
+                    handling["max_consecutive_failures"],
+                "cold_restarts": handling["cold_restarts"]}
+        entries.append(entry)
+    return entries

@@ -12,6 +12,11 @@ from pydrake.systems.primitives import (
     RandomSource,
 )
 
+from bearing_formation.diagrams.fault_wiring import (
+    add_bearing_faults,
+    add_message_faults,
+    add_mpc_faults,
+)
 from bearing_formation.systems.bearing import BearingSensor
 from bearing_formation.systems.mpc import quadrotor_follower, unicycle_follower
 from bearing_formation.systems.mpc.distance import DistanceEstimator, RelativeDistance
@@ -137,6 +142,8 @@ def add_mpc_follower(builder, built, follower, leader):
             builder, f"{name}_noisy_leader_message", message,
             _white_noise(builder, f"{name}_velocity_noise", list(sigmas),
                          size, noise.period))
+    message, link = add_message_faults(builder, built, follower, message,
+                                       spec.period)
     mpc = builder.AddNamedSystem(f"{name}_mpc", mpc)
     sensor = builder.AddNamedSystem(
         f"{name}_bearing_sensor",
@@ -151,7 +158,10 @@ def add_mpc_follower(builder, built, follower, leader):
             _white_noise(builder, f"{name}_bearing_noise",
                          [noise.bearing] * 3, 3, noise.period),
             sensor.GetInputPort("noise"))
-    builder.Connect(sensor.get_output_port(), mpc.GetInputPort("bearing"))
+    bearing, valid = add_bearing_faults(builder, built, follower,
+                                        sensor.get_output_port(), spec.period)
+    builder.Connect(bearing, mpc.GetInputPort("bearing"))
+    add_mpc_faults(builder, built, follower, mpc, valid, link, spec.period)
     builder.Connect(message, mpc.GetInputPort("leader_message"))
     state_port = "state" if follower.spec.kind == "quadrotor" else "pose"
     builder.Connect(follower.system.GetOutputPort(state_port),

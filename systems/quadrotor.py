@@ -273,7 +273,8 @@ def make_wrench_mapper(params=None):
     return diagram
 
 
-def make_quadrotor(params=None, name="quadrotor", initial_state=None):
+def make_quadrotor(params=None, name="quadrotor", initial_state=None,
+                   rotor_efficiency=()):
     """The quadrotor plant behind its wrench mapper, as one Diagram.
 
     .. pydrake_system::
@@ -290,13 +291,23 @@ def make_quadrotor(params=None, name="quadrotor", initial_state=None):
         - rotor_speeds_squared
 
     ``initial_state`` (12, the plant's layout) is the plant's default state.
+    ``rotor_efficiency``, a list of (rotor, factor, start), puts a
+    `RotorEfficiency` fault between the mapper and the plant (float only;
+    ``rotor_speeds_squared`` stays the mapper's command).
     """
     params = (params or QuadrotorParams()).validate()
     builder = DiagramBuilder()
     mapper = builder.AddNamedSystem("wrench_mapper", make_wrench_mapper(params))
     plant = builder.AddNamedSystem("plant",
                                    QuadrotorPlant(params, initial_state))
-    builder.Connect(mapper.get_output_port(), plant.get_input_port(0))
+    rotors = mapper.get_output_port()
+    if rotor_efficiency:
+        from bearing_formation.systems.faults import RotorEfficiency
+        worn = builder.AddNamedSystem("rotor_efficiency",
+                                      RotorEfficiency(rotor_efficiency))
+        builder.Connect(rotors, worn.get_input_port())
+        rotors = worn.get_output_port()
+    builder.Connect(rotors, plant.get_input_port(0))
     builder.ExportInput(mapper.get_input_port(), "wrench")
     builder.ExportInput(plant.GetInputPort("disturbance_force"),
                         "disturbance_force")

@@ -132,7 +132,8 @@ def UnicyclePlant_(T):
 UnicyclePlant = UnicyclePlant_[None]
 
 
-def make_unicycle(params=None, name="unicycle", initial_state=None):
+def make_unicycle(params=None, name="unicycle", initial_state=None,
+                  wheel_limit=None):
     """The unicycle with the thesis' actuator chain, as one Diagram.
 
     .. pydrake_system::
@@ -151,7 +152,9 @@ def make_unicycle(params=None, name="unicycle", initial_state=None):
     (Td) -> ``UnicyclePlant``. ``wheel_speeds`` is the filtered signal that
     reaches the plant. The filter's state starts at zero (wheels at rest).
     ``initial_state`` ``[x, y, theta]`` is the plant's default state. The
-    diagram converts to AutoDiffXd and Expression.
+    diagram converts to AutoDiffXd and Expression. ``wheel_limit``, a pair
+    (limit, start), adds a `WheelLimit` fault after the saturation (float
+    only).
     """
     params = (params or UnicycleParams()).validate()
     limit = params.wheel_speed_limit
@@ -168,7 +171,13 @@ def make_unicycle(params=None, name="unicycle", initial_state=None):
     plant = builder.AddNamedSystem("plant",
                                    UnicyclePlant(params, initial_state))
     builder.Connect(to_wheels.get_output_port(), saturation.get_input_port())
-    builder.Connect(saturation.get_output_port(), low_pass.get_input_port())
+    wheels = saturation.get_output_port()
+    if wheel_limit is not None:
+        from bearing_formation.systems.faults import WheelLimit
+        fault = builder.AddNamedSystem("wheel_limit", WheelLimit(*wheel_limit))
+        builder.Connect(wheels, fault.get_input_port())
+        wheels = fault.get_output_port()
+    builder.Connect(wheels, low_pass.get_input_port())
     builder.Connect(low_pass.get_output_port(), plant.get_input_port())
     builder.ExportInput(to_wheels.get_input_port(), "command")
     for port in ("state", "pose", "velocity"):

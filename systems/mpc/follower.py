@@ -111,6 +111,15 @@ class StepRecorder:
 STATISTICS = ("solves", "failures", "consecutive_failures",
               "last_iterations")
 
+#: Layout of the ``fault_handling`` output: steps the bearing was predicted
+#: (no measurement), outliers rejected by the gate, consecutive rejections,
+#: the largest age of the leader's message seen [s], forced solver
+#: failures, the longest run of consecutive failures, cold restarts.
+FAULT_HANDLING = ("predicted_steps", "rejected_bearings",
+                  "consecutive_rejections", "max_message_age",
+                  "forced_failures", "max_consecutive_failures",
+                  "cold_restarts")
+
 
 class FollowerMpc(LeafSystem):
     """Base of the follower MPCs (float only: it calls a solver).
@@ -175,10 +184,77 @@ class FollowerMpc(LeafSystem):
                 f"finite, got {distance!r}")
 
     def declare_command_output(self, name="command"):
+        """The ``command`` and ``solver_statistics`` outputs, and the
+        optional fault inputs (after the subclass' own inputs):
+        ``bearing_valid`` (1: the bearing input is a measurement),
+        ``fault_draw`` (uniform on [0, 1]: forced solver failures) and
+        ``message_age`` [s], with the ``fault_handling`` output."""
         port = self.DeclareStateOutputPort(name, self._command_index)
         self.DeclareStateOutputPort("solver_statistics",
                                     self._statistics_index)
+        self._valid_port = self.DeclareVectorInputPort("bearing_valid", 1)
+        self._draw_port = self.DeclareVectorInputPort("fault_draw", 1)
+        self._age_port = self.DeclareVectorInputPort("message_age", 1)
+        self._fault_index = self.DeclareDiscreteState(len(FAULT_HANDLING))
+        self.DeclareStateOutputPort("fault_handling", self._fault_index)
         return port
+
+    # ---- faults (issue 16) --------------------------------------------
+    #: Chord between a measured and the predicted bearing above which the
+    #: measurement is rejected as an outlier; one step moves the bearing by
+    #: about |v| Ts / d (3e-3 at 0.5 m/s, 0.15 m, 1 ms).
+    innovation_gate = 0.1
+    #: Consecutive rejections after which a measurement is accepted again
+    #: (the prediction itself may have drifted, e.g. after a dropout).
+    max_rejections = 20
+    #: Consecutive failed steps after which the plan and warm start are
+    #: dropped and the next step starts cold from the measured state.
+    max_consecutive_fallbacks = 5
+    #: Probability of a forced solver failure per step (fault injection;
+    #: needs the ``fault_draw`` input).
+    forced_failure_probability = 0.0
+
+    def bearing_input(self, context):
+        """The bearing the follower uses: the input, or in a step without a
+        valid measurement (or with one the gate rejects) the prediction."""
+        if self._bearing_override is not None:
+            return self._bearing_override
+        return self.GetInputPort("bearing").Eval(context)
+
+    _bearing_override = None
+
+    def _predicted_bearing(self, plan):
+        """g one step on from the last plan (its own model, the leader's
+        last message), or None without a plan."""
+        if plan[0] == 0.0:
+            return None
+        X, _ = self.qp.split(plan[1:])
+        g = X[1, 0:3]
+        norm = np.linalg.norm(g)
+        if not np.isfinite(norm) or norm < 1e-9:
+            return None
+        return g / norm
+
+    def _handled_bearing(self, context, plan, faults):
+        """The bearing of this step (None: the input as it is), updating
+        the `FAULT_HANDLING` counters in `faults`."""
+        if self._age_port.HasValue(context):
+            faults[3] = max(faults[3], float(self._age_port.Eval(context)[0]))
+        if not self._valid_port.HasValue(context):
+            return None
+        measured = self.GetInputPort("bearing").Eval(context)
+        predicted = self._predicted_bearing(plan)
+        if self._valid_port.Eval(context)[0] < 0.5:
+            faults[0] += 1
+            return self.desired_bearing.copy() if predicted is None \
+                else predicted
+        if predicted is not None and faults[2] < self.max_rejections and \
+                np.linalg.norm(measured - predicted) > self.innovation_gate:
+            faults[1] += 1
+            faults[2] += 1
+            return predicted
+        faults[2] = 0
+        return None
 
     # ---- subclasses -------------------------------------------------
     def read_problem(self, context):
@@ -204,7 +280,13 @@ class FollowerMpc(LeafSystem):
         discrete = state.get_mutable_discrete_state()
         for i, value in enumerate(self._default_discrete):
             discrete.set_value(i, value)
-        x0, params, reference = self.read_problem(context)
+        if self._valid_port.HasValue(context) and \
+                self._valid_port.Eval(context)[0] < 0.5:
+            self._bearing_override = self.desired_bearing.copy()
+        try:
+            x0, params, reference = self.read_problem(context)
+        finally:
+            self._bearing_override = None
         if not self._warmed_up:
             # One throw-away step loads the compiled kernels (and LAPACK),
             # so that the first step of the run is timed like the others.
@@ -259,10 +341,12 @@ class FollowerMpc(LeafSystem):
             raise SolverFailure("solution outside the input bounds")
         return result
 
-    def step(self, x0, params, reference, plan, warm):
+    def step(self, x0, params, reference, plan, warm, force_failure=False):
         """One real-time iteration from `plan` and the `WarmStart` `warm`
         (updated in place: its arrays replaced, never written into).
-        Returns (command, new plan, solved, QP iterations)."""
+        Returns (command, new plan, solved, QP iterations). With
+        `force_failure` the solve is skipped and the step fails (fault
+        injection)."""
         recorder = self.recorder
         if recorder is not None and recorder.problems is not None:
             recorder.problems.append((x0.copy(), dict(params),
@@ -276,6 +360,8 @@ class FollowerMpc(LeafSystem):
         X[0] = x0
         z_guess = self.qp.stack(X, U)
         try:
+            if force_failure:
+                raise SolverFailure("forced failure (fault injection)")
             result = self._solve(z_guess, warm, x0, params, reference)
         except SolverFailure:  # counted: the shifted plan is applied
             warm.duals = None
@@ -307,19 +393,37 @@ class FollowerMpc(LeafSystem):
 
     def _update(self, context, state):
         discrete = state.get_mutable_discrete_state()
-        self.update_extra_state(context, discrete)
-        x0, params, reference = self.read_problem(context)
         plan = context.get_discrete_state(self._plan_index).get_value()
+        faults = context.get_discrete_state(
+            self._fault_index).get_value().copy()
+        self._bearing_override = self._handled_bearing(context, plan, faults)
+        try:
+            self.update_extra_state(context, discrete)
+            x0, params, reference = self.read_problem(context)
+        finally:
+            self._bearing_override = None
         warm = state.get_mutable_abstract_state(
             self._warm_start_index).get_mutable_value()
+        forced = self.forced_failure_probability > 0 and \
+            self._draw_port.HasValue(context) and \
+            self._draw_port.Eval(context)[0] < self.forced_failure_probability
         command, new_plan, solved, iterations = self.step(
-            x0, params, reference, plan, warm)
+            x0, params, reference, plan, warm, forced)
         solves, failures, consecutive, _ = context.get_discrete_state(
             self._statistics_index).get_value()
         if solved:
             consecutive = 0
         else:
             failures, consecutive = failures + 1, consecutive + 1
+            faults[4] += forced
+            faults[5] = max(faults[5], consecutive)
+            if consecutive % self.max_consecutive_fallbacks == 0:
+                # No cascade on a stale plan: start the next step cold.
+                new_plan = np.zeros_like(new_plan)
+                state.get_mutable_abstract_state(
+                    self._warm_start_index).set_value(WarmStart())
+                faults[6] += 1
+        discrete.set_value(self._fault_index, faults)
         discrete.set_value(self._command_index, command)
         discrete.set_value(self._plan_index, new_plan)
         discrete.set_value(self._statistics_index,
@@ -338,5 +442,9 @@ class FollowerMpc(LeafSystem):
             step = {"median": float(np.median(times)),
                     "p95": float(np.percentile(times, 95)),
                     "max": float(np.max(times))}
+        faults = context.get_discrete_state(self._fault_index).get_value()
         return {"solves": int(solves), "failures": int(failures),
-                "solver": self.solver_name, "step_time_s": step}
+                "solver": self.solver_name, "step_time_s": step,
+                "fault_handling": {key: float(v) if key == "max_message_age"
+                                   else int(v) for key, v in
+                                   zip(FAULT_HANDLING, faults)}}

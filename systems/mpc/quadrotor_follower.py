@@ -333,8 +333,9 @@ class QuadrotorFollowerMpc(FollowerMpc):
         return x0, params, reference
 
     def read_problem(self, context):
-        return self.problem(*(self.get_input_port(i).Eval(context)
-                              for i in range(3)),
+        return self.problem(self.get_input_port(0).Eval(context),
+                            self.bearing_input(context),
+                            self.get_input_port(2).Eval(context),
                             float(self.get_input_port(3).Eval(context)[0]))
 
     def initial_input(self, reference):

@@ -443,7 +443,7 @@ class UnicycleFollowerMpc(FollowerMpc):
         message = self.get_input_port(2).Eval(context).copy()
         message[0:3] = [vx, vy, vz]  # the filtered leader velocity
         return self.problem(self.get_input_port(0).Eval(context),
-                            self.get_input_port(1).Eval(context), message,
+                            self.bearing_input(context), message,
                             float(self.get_input_port(3).Eval(context)[0]),
                             course_rate, bool(context.get_discrete_state(
                                 self._holding_index).get_value()[0]))
@@ -471,7 +471,7 @@ class UnicycleFollowerMpc(FollowerMpc):
             distance = float(self.get_input_port(3).Eval(context)[0])
             self.check_distance(distance)
             seen = pose[0:3] + distance * (
-                rotation_z(pose[3]) @ self.get_input_port(1).Eval(context))
+                rotation_z(pose[3]) @ self.bearing_input(context))
         if not initialised:
             if seen is None:
                 velocity = message[0:3].copy()
@@ -498,7 +498,7 @@ class UnicycleFollowerMpc(FollowerMpc):
         if not context.get_discrete_state(self._holding_index).get_value()[0]:
             offset = self._inversion(
                 self.get_input_port(0).Eval(context),
-                self.get_input_port(1).Eval(context), velocity,
+                self.bearing_input(context), velocity,
                 float(self.get_input_port(3).Eval(context)[0]), course,
                 False, 0)[3]
             if offset < APPROACH_RADII[0]:
