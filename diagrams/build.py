@@ -17,6 +17,7 @@ from bearing_formation.diagrams.formation import (
     FormationScenario,
     add_formation,
 )
+from bearing_formation.diagrams.monitor import advance, attitude_monitor
 from bearing_formation.diagrams.ports import (
     AgentPorts,
     ScenarioPorts,
@@ -100,14 +101,15 @@ class BuiltScenario:
             keep = mpc.recorder is not None and \
                 mpc.recorder.problems is not None
             mpc.recorder = StepRecorder(keep_problems=keep)
+        simulator.set_monitor(attitude_monitor(self))
         simulator.Initialize()
         start = time.perf_counter()
         if progress is None:
-            simulator.AdvanceTo(duration)
+            advance(simulator, duration)
         else:
             steps = max(1, int(np.ceil(duration / 0.5)))
             for k in range(1, steps + 1):
-                simulator.AdvanceTo(min(duration, k * duration / steps))
+                advance(simulator, min(duration, k * duration / steps))
                 progress(context.get_time(), duration,
                          time.perf_counter() - start)
         wall = time.perf_counter() - start

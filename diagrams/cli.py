@@ -9,6 +9,10 @@ import sys
 USAGE_ERROR = 2
 
 
+#: Exit code of a run stopped at an Euler singularity (`diagrams.monitor`).
+SINGULARITY_STOP = 3
+
+
 class UsageError(Exception):
     """A bad argument or input file: printed on one line, exit code 2."""
 
@@ -300,11 +304,15 @@ def main(argv=None):
     # matrices (BEARING_FORMATION_BLAS_THREADS chooses another count).
     from bearing_formation.systems.mpc.follower import limit_blas_threads
     limit_blas_threads()
+    from bearing_formation.diagrams.monitor import EulerSingularityError
     try:
         return args.handler(args)
     except UsageError as error:
         print(f"formation: error: {error}", file=sys.stderr)
         return USAGE_ERROR
+    except EulerSingularityError as error:
+        print(f"formation: stopped: {error}", file=sys.stderr)
+        return SINGULARITY_STOP
 
 
 if __name__ == "__main__":

@@ -146,6 +146,9 @@ class MpcSpec:
     # None takes the follower's 0.001 m.
     leader_position_sigma: Optional[float] = None
     weights: dict = dataclasses.field(default_factory=dict)
+    # Quadrotor followers: the roll/pitch limit [rad] of the plan (a soft
+    # bound); None takes the follower's 0.6 rad.
+    max_tilt: Optional[float] = None
     # Bearing of the leader to the follower, in the leader's frame, when the
     # graph is undirected (App. D); None for the directed edge only.
     reverse_desired_bearing: Optional[tuple] = None
@@ -186,6 +189,10 @@ class MpcSpec:
         if self.leader_position_sigma is not None:
             _number(f"{path}.leader_position_sigma",
                     self.leader_position_sigma, positive=True)
+        if self.max_tilt is not None and not 0 < _number(
+                f"{path}.max_tilt", self.max_tilt) < math.pi / 2:
+            _fail(f"{path}.max_tilt",
+                  f"must be in (0, pi/2) rad, got {self.max_tilt!r}")
         from bearing_formation.systems.mpc.solvers import SOLVERS
         _choice(f"{path}.solver", self.solver, SOLVERS)
         _choice(f"{path}.distance", self.distance, DISTANCE_MODES)
@@ -276,6 +283,9 @@ class AgentSpec:
                     "cannot hold the range to a leader abeam, and with the "
                     "leader behind it holds g* only by driving backwards "
                     "(see the README)", stacklevel=2)
+            if self.kind != "quadrotor" and controller.max_tilt is not None:
+                _fail(f"{path}.controller.max_tilt", "only a quadrotor "
+                      f"follower's MPC has it; {self.name} is a {self.kind}")
             for key in MpcSpec.UNICYCLE_ONLY:
                 if self.kind != "unicycle" and \
                         getattr(controller, key) is not None:

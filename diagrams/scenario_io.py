@@ -138,6 +138,7 @@ def _agents(data, path):
 
 
 def _faults(data, path):
+    path = path.lstrip(".")  # a top-level key
     if not isinstance(data, list):
         raise ScenarioFileError(f"{path}: must be a list of faults")
     faults = []

@@ -129,7 +129,8 @@ class QuadrotorAttitudeThrustController(LeafSystem):
         tau     = J (Kp (rpy_d - rpy) - Kd rpy')               (attitude PD)
 
     ``wrench = [tau_x, tau_y, tau_z, T]``. The roll/pitch set-points are
-    clipped to +-max_tilt. Stateless.
+    clipped to +-max_tilt, and the tilt compensation saturates there too
+    (cos phi cos theta no lower than cos(max_tilt); T >= 0). Stateless.
     """
 
     def __init__(self, params=None, gains=None, desired_yaw=0.0):
@@ -159,7 +160,10 @@ class QuadrotorAttitudeThrustController(LeafSystem):
         torques = np.asarray(p.inertia) * (
             np.asarray(self.gains.attitude_kp) * error
             - np.asarray(self.gains.attitude_kd) * rpy_dot)
-        thrust = p.mass * (g + a[2]) / (np.cos(rpy[0]) * np.cos(rpy[1]))
+        # Tilt compensation saturated at max_tilt: never 1/0 near the
+        # Euler singularity, never negative.
+        level = max(np.cos(rpy[0]) * np.cos(rpy[1]), np.cos(tilt))
+        thrust = max(0.0, p.mass * (g + a[2]) / level)
         output.SetFromVector(np.append(torques, thrust))
 
 

@@ -38,6 +38,12 @@ THESIS_WEIGHTS = {
 TUNED_WEIGHTS = dict(
     THESIS_WEIGHTS, D=[16500.0, 16500.0, 30500.0, 70.0, 70.0, 18250.0],
     G=[2.0e5] * 3)
+# The tilt limit's soft penalty (issue 16): weight on the roll and pitch
+# beyond +-max_tilt, zero inside (not in the thesis).
+TUNED_WEIGHTS["T"] = [1.0e6, 1.0e6]
+
+#: Default roll/pitch limit of the follower's plan [rad].
+MAX_TILT = 0.6
 
 
 @njit(cache=True)
@@ -199,11 +205,15 @@ class QuadrotorFollowerModel:
     """
 
     nx, nu = 12, 4
-    nr, nr_terminal = 16, 12
+    nr, nr_terminal = 18, 12
 
     def __init__(self, params=None, max_torque=1.0, min_thrust=6.0,
-                 max_thrust=35.0):
+                 max_thrust=35.0, max_tilt=MAX_TILT):
         self.params = (params or QuadrotorParams()).validate()
+        if not 0 < max_tilt < np.pi / 2:
+            raise ValueError(f"max_tilt must be in (0, pi/2) rad, got "
+                             f"{max_tilt!r}")
+        self.max_tilt = float(max_tilt)
         # [m, gravity, Jx, Jy, Jz] for the compiled model.
         self._constants = np.concatenate(
             [[self.params.mass, self.params.gravity],
@@ -235,10 +245,11 @@ class QuadrotorFollowerModel:
         B[V, 3] = True
         B[W, 0:3] = np.eye(3, dtype=bool)
         self.B_pattern = B
-        self.residual_x_pattern = np.zeros((16, 12), dtype=bool)
+        self.residual_x_pattern = np.zeros((18, 12), dtype=bool)
         self.residual_x_pattern[:12, :] = np.eye(12, dtype=bool)
-        self.residual_u_pattern = np.zeros((16, 4), dtype=bool)
-        self.residual_u_pattern[12:, :] = np.eye(4, dtype=bool)
+        self.residual_x_pattern[16, 9] = self.residual_x_pattern[17, 10] = True
+        self.residual_u_pattern = np.zeros((18, 4), dtype=bool)
+        self.residual_u_pattern[12:16, :] = np.eye(4, dtype=bool)
         self.terminal_x_pattern = np.eye(12, dtype=bool)
 
     def dynamics(self, x, u, p):
@@ -248,18 +259,26 @@ class QuadrotorFollowerModel:
         return _dynamics_jacobians(*stage_arrays(x, u, p), self._constants)
 
     def stage_residuals(self, x, u, ref):
-        """r = [g* - g, v_ref - v, w_l - w, rpy_l - rpy, act_l - u]."""
+        """r = [g* - g, v_ref - v, w_l - w, rpy_l - rpy, act_l - u,
+        tilt]: the last two, the attitude limit, are what roll and pitch
+        exceed +-max_tilt by (zero inside: a soft bound, Gauss-Newton on a
+        hinge; the Riccati backend takes no state bounds)."""
         M = x.shape[0]
         target = np.concatenate([ref["bearing"], ref["velocity_reference"],
                                  ref["leader_rates"], ref["leader_rpy"]],
                                 axis=1)
         r_x = target - x
         r_x[:, RPY] = wrap_angle(r_x[:, RPY])
-        r = np.concatenate([r_x, ref["leader_actuation"] - u], axis=1)
-        Jx = np.zeros((M, 16, 12))
+        tilt = x[:, 9:11]
+        excess = np.clip(tilt, -self.max_tilt, self.max_tilt) - tilt
+        r = np.concatenate([r_x, ref["leader_actuation"] - u, excess], axis=1)
+        Jx = np.zeros((M, 18, 12))
         Jx[:, :12, :] = -np.eye(12)[None]
-        Ju = np.zeros((M, 16, 4))
-        Ju[:, 12:, :] = -np.eye(4)[None]
+        outside = (np.abs(tilt) > self.max_tilt).astype(float)
+        Jx[:, 16, 9] = -outside[:, 0]
+        Jx[:, 17, 10] = -outside[:, 1]
+        Ju = np.zeros((M, 18, 4))
+        Ju[:, 12:16, :] = -np.eye(4)[None]
         return r, Jx, Ju
 
     def terminal_residuals(self, x, ref):
@@ -291,20 +310,21 @@ class QuadrotorFollowerMpc(FollowerMpc):
     ``distance`` the value of d the prediction uses (true, nominal or
     estimated). ``command = [tau_x, tau_y, tau_z, T]`` (feeds the wrench
     mapper). The cost is Eq. 5.35 with the weights C..I; leader quantities
-    and d are held over the horizon.
+    and d are held over the horizon. ``max_tilt`` bounds the planned roll
+    and pitch softly: weight T on what they exceed it by.
     """
 
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52915), horizon=80,
                  period=0.001, weights=None, solver="auto", params=None,
                  bearing_velocity_gain=0.0,
-                 stage_scale=1.0, jacobian_interval=1):
+                 stage_scale=1.0, jacobian_interval=1, max_tilt=MAX_TILT):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "quadrotor follower")
         w = self.weights
-        model = QuadrotorFollowerModel(params)
+        model = QuadrotorFollowerModel(params, max_tilt=max_tilt)
         super().__init__(
             model, horizon, period,
-            np.concatenate([w["C"], w["D"], w["E"], w["F"]]),
+            np.concatenate([w["C"], w["D"], w["E"], w["F"], w["T"]]),
             np.concatenate([w["G"], w["H"], w["I"]]), solver, stage_scale,
             jacobian_interval)
         self.desired_bearing = normalized_desired_bearing(desired_bearing)
