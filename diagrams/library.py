@@ -7,6 +7,7 @@ import os
 
 from bearing_formation.diagrams.formation import FORMATION_SCENARIOS
 from bearing_formation.diagrams.scenario import (
+    FaultSpec,
     AgentSpec,
     DistanceFollowerSpec,
     MpcSpec,
@@ -151,6 +152,32 @@ def team_noise():
         agents=agents, noise=THESIS_NOISE)
 
 
+def team_faults():
+    """The team through several faults at once (issue 16; README "Faults")."""
+    fault = FaultSpec
+    return team().replace(
+        name="team-faults",
+        description="The team with faults: bearing dropouts, outliers, "
+                    "message loss and delay, forced solver failures, a worn "
+                    "rotor and a lower wheel limit.",
+        faults=[
+            fault(type="bearing_dropout", agent="uav_follower", start=25.0,
+                  duration=1.0),
+            fault(type="solver_failure", agent="uav_follower",
+                  probability=0.02),
+            fault(type="rotor_efficiency", agent="uav_follower", rotor=0,
+                  factor=0.9, start=30.0),
+            fault(type="bearing_outliers", agent="ugv_1", probability=0.01,
+                  magnitude=0.5),
+            fault(type="message_loss", agent="ugv_1", probability=0.1,
+                  bursts=[{"start": 35.0, "duration": 0.5}]),
+            fault(type="message_delay", agent="ugv_2", seconds=0.05),
+            fault(type="wheel_limit", agent="ugv_2", limit=10.0, start=20.0),
+            fault(type="bearing_dropout", agent="ugv_2", start=40.0,
+                  duration=1.0),
+        ])
+
+
 SCENARIOS = {
     "ugv-tracking": ugv_tracking,
     "uav-tracking": uav_tracking,
@@ -161,6 +188,7 @@ SCENARIOS = {
     "uav-2ugv": uav_2ugv,
     "team": team,
     "team-noise": team_noise,
+    "team-faults": team_faults,
     **FORMATION_SCENARIOS,
 }
 

@@ -49,6 +49,19 @@ def plot_trajectories(run, folder):
     return _save(fig, folder, "trajectories.png")
 
 
+def _mark_faults(ax, scenario, agent):
+    """Shades the windows of the faults on `agent` (a dashed red line for a
+    step change), labelled by type."""
+    for fault in scenario.faults_of(agent):
+        for start, end in fault.windows():
+            if end > start:
+                ax.axvspan(start, end, color="r", alpha=0.15,
+                           label=fault.type)
+            else:
+                ax.axvline(start, color="r", ls=":", lw=1.2,
+                           label=fault.type)
+
+
 def plot_errors(run, folder):
     trackers = [a for a in run.scenario.agents
                 if isinstance(a.controller, TrackingSpec)]
@@ -89,6 +102,7 @@ def plot_errors(run, folder):
             if settled is not None:
                 axes[k].axvline(settled, color="0.5", ls="--", lw=0.8,
                                 label=f"settled ({settled:.1f} s)")
+            _mark_faults(axes[k], run.scenario, observer)
             axes[k].set_title(f"bearing error {observer} -> {target}")
         else:
             polar = np.array([polar_coordinates(a.pose[:, i], b.pose[:, i])

@@ -21,7 +21,8 @@ from bearing_formation.diagrams.scenario import (
 
 EXPECTED = {"ugv-tracking", "uav-tracking", "ugv-distance-lf", "ugv-ugv",
             "uav-uav", "uav-ugv", "uav-2ugv", "team", "team-noise",
-            "bearing-leaderless", "bearing-tracking", "bearing-quadrotors"}
+            "bearing-leaderless", "bearing-tracking", "bearing-quadrotors",
+            "team-faults"}
 
 
 def _run(name, duration=None, seed=None):
