@@ -19,6 +19,9 @@ from bearing_formation.systems.reference import THESIS_TURN_RATES
 AGENT_KINDS = ("unicycle", "quadrotor")
 ROLES = ("tracker", "leader", "follower")
 DISTANCE_MODES = ("true", "nominal", "estimated")
+#: The longest MPC horizon a scenario may ask for (the thesis' is 80): the
+#: QP's arrays grow with it, and a typo of 1e9 would exhaust the memory.
+MAX_HORIZON = 10000
 
 
 def _fail(path, message):
@@ -169,6 +172,9 @@ class MpcSpec:
                 self.horizon, int) or self.horizon < 1:
             _fail(f"{path}.horizon",
                   f"must be a positive integer, got {self.horizon!r}")
+        if self.horizon > MAX_HORIZON:
+            _fail(f"{path}.horizon", f"must be at most {MAX_HORIZON} "
+                  f"intervals, got {self.horizon!r}")
         _number(f"{path}.period", self.period, positive=True)
         if isinstance(self.jacobian_interval, bool) or not isinstance(
                 self.jacobian_interval, int) or self.jacobian_interval < 1:
