@@ -223,5 +223,11 @@ def fault_summary(run):
                 "max_consecutive_failures":
                     handling["max_consecutive_failures"],
                 "cold_restarts": handling["cold_restarts"]}
+        elif fault.type == "rotor_efficiency":
+            log = run.agents[fault.agent]
+            after = log.times >= fault.start
+            if np.any(after):
+                z = log.pose[2, after]
+                entry["counts"] = {"altitude_loss_m": float(z[0] - z.min())}
         entries.append(entry)
     return entries
