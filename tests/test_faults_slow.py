@@ -15,16 +15,20 @@ def _team_with(*faults):
         faults=tuple(FaultSpec(**f) for f in faults))
 
 
+def _on_every_follower(**fault):
+    """The 50-s team summary with `fault` on each follower (seed 0)."""
+    return build(_team_with(*[dict(fault, agent=a) for a in FOLLOWERS])
+                 ).simulate(seed=0).summary()
+
+
 def _final_errors(summary):
     return {e["from"]: e["bearing_error"]["final"] for e in summary["edges"]}
 
 
 @pytest.mark.slow
 def test_a_one_second_dropout_on_every_follower_is_recovered():
-    run = build(_team_with(*[dict(type="bearing_dropout", agent=a, start=25.0,
-                                  duration=1.0) for a in FOLLOWERS])
-                ).simulate(seed=0)
-    summary = run.summary()
+    summary = _on_every_follower(type="bearing_dropout", start=25.0,
+                                 duration=1.0)
     for edge in summary["edges"]:
         assert edge["bearing_error"]["final"] < 0.01, edge
         (window,) = edge["recovery_time_s"]
@@ -36,9 +40,7 @@ def test_a_one_second_dropout_on_every_follower_is_recovered():
 
 @pytest.mark.slow
 def test_ten_percent_message_loss_on_every_link():
-    summary = build(_team_with(*[dict(type="message_loss", agent=a,
-                                      probability=0.1) for a in FOLLOWERS])
-                    ).simulate(seed=0).summary()
+    summary = _on_every_follower(type="message_loss", probability=0.1)
     assert max(_final_errors(summary).values()) < 0.02, summary["edges"]
     for fault in summary["faults"]:
         assert 4000 < fault["counts"]["lost"] < 6000
@@ -46,9 +48,7 @@ def test_ten_percent_message_loss_on_every_link():
 
 @pytest.mark.slow
 def test_five_percent_forced_solver_failures_on_every_mpc():
-    summary = build(_team_with(*[dict(type="solver_failure", agent=a,
-                                      probability=0.05) for a in FOLLOWERS])
-                    ).simulate(seed=0).summary()
+    summary = _on_every_follower(type="solver_failure", probability=0.05)
     assert max(_final_errors(summary).values()) < 0.02, summary["edges"]
     for fault in summary["faults"]:
         assert fault["counts"]["max_consecutive_failures"] < 10
