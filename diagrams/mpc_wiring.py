@@ -129,7 +129,8 @@ def add_mpc_follower(builder, built, follower, leader):
             message = _level_leader_message(builder, name, leader,
                                             follower.plant.params.hover_thrust)
         size = quadrotor_follower.MESSAGE_SIZE
-        mpc = QuadrotorFollowerMpc(**settings, **_given(spec, "max_tilt"))
+        mpc = QuadrotorFollowerMpc(**settings, **_given(
+            spec, "max_tilt", "disturbance_observer"))
     else:
         message = _unicycle_message(builder, name, leader)
         size = unicycle_follower.MESSAGE_SIZE

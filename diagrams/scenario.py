@@ -152,6 +152,9 @@ class MpcSpec:
     # Quadrotor followers: the roll/pitch limit [rad] of the plan (a soft
     # bound); None takes the follower's 0.6 rad.
     max_tilt: Optional[float] = None
+    # Quadrotor followers: integrate the wrench the plant lacks (a worn
+    # rotor) and add it to the command; None: off.
+    disturbance_observer: Optional[bool] = None
     # Bearing of the leader to the follower, in the leader's frame, when the
     # graph is undirected (App. D); None for the directed edge only.
     reverse_desired_bearing: Optional[tuple] = None
@@ -195,6 +198,10 @@ class MpcSpec:
         if self.leader_position_sigma is not None:
             _number(f"{path}.leader_position_sigma",
                     self.leader_position_sigma, positive=True)
+        if self.disturbance_observer is not None and not isinstance(
+                self.disturbance_observer, bool):
+            _fail(f"{path}.disturbance_observer", "must be true or false, "
+                  f"got {self.disturbance_observer!r}")
         if self.max_tilt is not None and not 0 < _number(
                 f"{path}.max_tilt", self.max_tilt) < math.pi / 2:
             _fail(f"{path}.max_tilt",
@@ -289,9 +296,12 @@ class AgentSpec:
                     "cannot hold the range to a leader abeam, and with the "
                     "leader behind it holds g* only by driving backwards "
                     "(see the README)", stacklevel=2)
-            if self.kind != "quadrotor" and controller.max_tilt is not None:
-                _fail(f"{path}.controller.max_tilt", "only a quadrotor "
-                      f"follower's MPC has it; {self.name} is a {self.kind}")
+            for key in ("max_tilt", "disturbance_observer"):
+                if self.kind != "quadrotor" and \
+                        getattr(controller, key) is not None:
+                    _fail(f"{path}.controller.{key}", "only a quadrotor "
+                          f"follower's MPC has it; {self.name} is a "
+                          f"{self.kind}")
             for key in MpcSpec.UNICYCLE_ONLY:
                 if self.kind != "unicycle" and \
                         getattr(controller, key) is not None:

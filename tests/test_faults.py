@@ -352,3 +352,23 @@ def test_max_tilt_is_a_quadrotor_setting():
     data["agents"][1]["controller"]["max_tilt"] = 1.6
     with pytest.raises(ValueError, match=r"max_tilt: must be in"):
         scenario_from_dict(data)
+
+
+def test_the_disturbance_observer_holds_altitude_with_a_worn_rotor():
+    def altitude_loss(observer):
+        data = scenario_to_dict(bearing_formation.load_scenario("uav-uav"))
+        if observer:
+            data["agents"][1]["controller"]["disturbance_observer"] = True
+        data["faults"] = [{"type": "rotor_efficiency",
+                           "agent": "uav_follower", "rotor": 0,
+                           "factor": 0.8, "start": 0.5}]
+        run = build(scenario_from_dict(data)).simulate(1.5)
+        assert np.all(np.isfinite(run.agents["uav_follower"].pose))
+        return run.summary()["faults"][0]["counts"]["altitude_loss_m"]
+    without, with_observer = altitude_loss(False), altitude_loss(True)
+    assert with_observer < 0.005 < without
+    with pytest.raises(ValueError, match="disturbance_observer: only a "
+                       "quadrotor"):
+        data = scenario_to_dict(bearing_formation.load_scenario("uav-ugv"))
+        data["agents"][1]["controller"]["disturbance_observer"] = True
+        scenario_from_dict(data)

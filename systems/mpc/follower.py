@@ -267,6 +267,11 @@ class FollowerMpc(LeafSystem):
     def update_extra_state(self, context, discrete_state):
         """Subclasses' own discrete state, updated before each step."""
 
+    def applied_command(self, command, discrete_state):
+        """The command sent to the plant from the MPC's first input (a
+        subclass may add a compensation)."""
+        return command
+
     # ---- the real-time iteration ------------------------------------
     def _initialize(self, context, state):
         """Initialization event: every discrete group back to its default,
@@ -424,7 +429,8 @@ class FollowerMpc(LeafSystem):
                     self._warm_start_index).set_value(WarmStart())
                 faults[6] += 1
         discrete.set_value(self._fault_index, faults)
-        discrete.set_value(self._command_index, command)
+        discrete.set_value(self._command_index,
+                           self.applied_command(command, discrete))
         discrete.set_value(self._plan_index, new_plan)
         discrete.set_value(self._statistics_index,
                            [solves + 1, failures, consecutive, iterations])

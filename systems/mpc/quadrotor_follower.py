@@ -317,7 +317,8 @@ class QuadrotorFollowerMpc(FollowerMpc):
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52915), horizon=80,
                  period=0.001, weights=None, solver="auto", params=None,
                  bearing_velocity_gain=0.0,
-                 stage_scale=1.0, jacobian_interval=1, max_tilt=MAX_TILT):
+                 stage_scale=1.0, jacobian_interval=1, max_tilt=MAX_TILT,
+                 disturbance_observer=False):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "quadrotor follower")
         w = self.weights
@@ -334,6 +335,52 @@ class QuadrotorFollowerMpc(FollowerMpc):
         self.DeclareVectorInputPort("leader_message", MESSAGE_SIZE)
         self.DeclareVectorInputPort("distance", 1)
         self.declare_command_output()
+        #: Offset-free option (issue 16, a worn rotor): the wrench the
+        #: plant lacks, integrated from the one-step prediction error of the
+        #: body rates and the vertical velocity, added to the command.
+        self.disturbance_observer = bool(disturbance_observer)
+        self._disturbance_index = self.DeclareDiscreteState(4)
+
+    #: Gain of the disturbance integrator per step (time constant 50 ms
+    #: at 1-ms steps).
+    DISTURBANCE_GAIN = 0.02
+
+    def update_extra_state(self, context, discrete_state):
+        """The disturbance estimate, when `disturbance_observer` is on: the
+        plan predicted the body rates w and the velocity v one step on;
+        what the plant did less is the wrench deficit
+        [-J dw, -m (R e_z) . dv] / Ts, integrated."""
+        if not self.disturbance_observer:
+            return
+        plan = context.get_discrete_state(self._plan_index).get_value()
+        if plan[0] == 0.0:
+            return
+        X, _ = self.qp.split(plan[1:])
+        state = self.get_input_port(0).Eval(context)
+        dw = state[9:12] - X[1, 6:9]
+        dv = state[6:9] - X[1, 3:6]
+        roll, pitch, yaw = state[3:6]
+        z_axis = np.array([
+            np.cos(roll) * np.sin(pitch) * np.cos(yaw)
+            + np.sin(roll) * np.sin(yaw),
+            np.cos(roll) * np.sin(pitch) * np.sin(yaw)
+            - np.sin(roll) * np.cos(yaw),
+            np.cos(roll) * np.cos(pitch)])
+        params = self.model.params
+        deficit = -np.append(np.asarray(params.inertia) * dw,
+                             params.mass * z_axis @ dv) / self.period
+        if not np.all(np.isfinite(deficit)):
+            return
+        estimate = context.get_discrete_state(
+            self._disturbance_index).get_value()
+        discrete_state.set_value(self._disturbance_index,
+                                 estimate + self.DISTURBANCE_GAIN * deficit)
+
+    def applied_command(self, command, discrete_state):
+        if not self.disturbance_observer:
+            return command
+        return command + discrete_state.get_vector(
+            self._disturbance_index).get_value()
 
     def problem(self, state, bearing, message, distance):
         """(x0, params, reference) from the input values."""
