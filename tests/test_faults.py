@@ -354,19 +354,27 @@ def test_max_tilt_is_a_quadrotor_setting():
         scenario_from_dict(data)
 
 
-def test_the_disturbance_observer_holds_altitude_with_a_worn_rotor():
-    def altitude_loss(observer):
-        data = scenario_to_dict(bearing_formation.load_scenario("uav-uav"))
-        if observer:
-            data["agents"][1]["controller"]["disturbance_observer"] = True
-        data["faults"] = [{"type": "rotor_efficiency",
-                           "agent": "uav_follower", "rotor": 0,
-                           "factor": 0.8, "start": 0.5}]
-        run = build(scenario_from_dict(data)).simulate(1.5)
-        assert np.all(np.isfinite(run.agents["uav_follower"].pose))
-        return run.summary()["faults"][0]["counts"]["altitude_loss_m"]
-    without, with_observer = altitude_loss(False), altitude_loss(True)
-    assert with_observer < 0.005 < without
+def test_the_disturbance_observer_estimates_what_a_worn_rotor_lacks():
+    data = scenario_to_dict(bearing_formation.load_scenario("uav-uav"))
+    data["agents"][1]["controller"]["disturbance_observer"] = True
+    data["faults"] = [{"type": "rotor_efficiency", "agent": "uav_follower",
+                       "rotor": 0, "factor": 0.8, "start": 0.3}]
+    built = build(scenario_from_dict(data))
+    simulator = Simulator(built.diagram)
+    simulator.Initialize()
+    simulator.AdvanceTo(1.3)
+    context = simulator.get_context()
+    mpc = built.mpcs["uav_follower"]
+    estimate = mpc.GetMyContextFromRoot(context).get_discrete_state(
+        mpc._disturbance_index).get_value()
+    agent = built.agents["uav_follower"]
+    u2 = agent.system.GetOutputPort("rotor_speeds_squared").Eval(
+        agent.system.GetMyContextFromRoot(context))
+    # What rotor 0 at 80 % lacks: 0.2 of its column of [tau, T] = F u^2.
+    wrench = np.linalg.inv(agent.plant.params.wrench_mapper_matrix())
+    lacking = 0.2 * wrench[:, 0] * u2[0]
+    np.testing.assert_allclose(estimate, lacking, rtol=0.25,
+                               atol=0.02 * abs(lacking[3]))
     with pytest.raises(ValueError, match="disturbance_observer: only a "
                        "quadrotor"):
         data = scenario_to_dict(bearing_formation.load_scenario("uav-ugv"))
