@@ -171,27 +171,31 @@ def summarize_agents(run):
     return summary
 
 
-def recovery_time(times, error, end, threshold=SETTLED_BELOW):
-    """Seconds from `end` until `error` is first below `threshold` again
-    (0 when it is at `end`), or None if it never is."""
-    after = np.flatnonzero((times >= end - 1e-9) & (error < threshold))
-    return None if after.size == 0 else float(max(0.0, times[after[0]] - end))
+def recovery_time(times, error, end, until=np.inf, threshold=SETTLED_BELOW):
+    """Seconds from `end` until `error` is back below `threshold` for good,
+    up to `until` (the next fault's start, or the end of the run): 0 when
+    it stays below from `end` on, None if it is not below at `until`."""
+    after = (times >= end - 1e-9) & (times < until)
+    if not np.any(after):
+        return None
+    settled = settling_time(times[after], error[after], threshold)
+    return None if settled is None else float(max(0.0, settled - end))
 
 
 def recovery_times(scenario, observer, times, error):
     """`recovery_time_s` of an edge: one entry per window of a fault on
     its observer (a dropout, a burst of loss, a rotor or wheel change)."""
+    windows = [(k, fault, start, end)
+               for k, fault in enumerate(scenario.faults)
+               if fault.agent == observer
+               for start, end in fault.windows() if end <= times[-1]]
     entries = []
-    for k, fault in enumerate(scenario.faults):
-        if fault.agent != observer:
-            continue
-        for start, end in fault.windows():
-            if end > times[-1]:
-                continue
-            entries.append({"fault": k, "type": fault.type,
-                            "window_s": [start, end],
-                            "recovery_time_s": recovery_time(times, error,
-                                                             end)})
+    for k, fault, start, end in windows:
+        later = [s for _, _, s, _ in windows if s > end]
+        entries.append({"fault": k, "type": fault.type,
+                        "window_s": [start, end],
+                        "recovery_time_s": recovery_time(
+                            times, error, end, min(later, default=np.inf))})
     return entries
 
 

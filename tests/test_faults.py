@@ -380,3 +380,14 @@ def test_the_disturbance_observer_estimates_what_a_worn_rotor_lacks():
         data = scenario_to_dict(bearing_formation.load_scenario("uav-ugv"))
         data["agents"][1]["controller"]["disturbance_observer"] = True
         scenario_from_dict(data)
+
+
+def test_recovery_time_is_from_a_windows_end_until_the_error_stays_low():
+    from bearing_formation.diagrams.metrics import recovery_time
+    t = np.arange(0.0, 10.0, 0.01)
+    error = np.where((t > 5.0) & (t < 6.5), 0.1, 0.01)
+    assert recovery_time(t, error, 6.0) == pytest.approx(0.5)
+    # A later excursion counts, up to the next fault window only.
+    assert recovery_time(t, error, 2.0) == pytest.approx(4.5)
+    assert recovery_time(t, error, 2.0, until=5.0) == 0.0
+    assert recovery_time(t, np.where(t > 3.0, 0.2, 0.0), 2.0) is None
