@@ -19,10 +19,12 @@ from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.primitives import LogVectorOutput
 
+from bearing_formation.diagrams.fault_wiring import plant_faults
 from bearing_formation.diagrams.formation import (
     FormationScenario,
     add_formation,
 )
+from bearing_formation.diagrams.monitor import advance, attitude_monitor
 from bearing_formation.diagrams.ports import (
     AgentPorts,
     ScenarioPorts,
@@ -135,6 +137,8 @@ class BuiltScenario:
     distance_estimators: dict = dataclasses.field(default_factory=dict)
     visualizer: object = None  # a MeshcatVisualizer (build(meshcat=...))
     meshcat: object = None
+    # agent -> {"bearing": BearingFaults, "message": MessageLink}
+    fault_systems: dict = dataclasses.field(default_factory=dict)
 
     def set_initial_conditions(self, context):
         """Writes every agent's initial state from the scenario into the
@@ -171,14 +175,15 @@ class BuiltScenario:
                 raise ValueError("record=True needs build(meshcat=...)")
             self.visualizer.DeleteRecording()
             self.visualizer.StartRecording()
+        simulator.set_monitor(attitude_monitor(self))
         simulator.Initialize()
         start = time.perf_counter()
         if progress is None:
-            simulator.AdvanceTo(duration)
+            advance(simulator, duration)
         else:
             steps = max(1, int(np.ceil(duration / 0.5)))
             for k in range(1, steps + 1):
-                simulator.AdvanceTo(min(duration, k * duration / steps))
+                advance(simulator, min(duration, k * duration / steps))
                 progress(context.get_time(), duration,
                          time.perf_counter() - start)
         wall = time.perf_counter() - start
@@ -247,6 +252,12 @@ class Run:
         self.mpc_stats = {
             name: mpc.statistics(mpc.GetMyContextFromRoot(context))
             for name, mpc in built.mpcs.items()}
+        # The fault injectors' counters at the end of the run.
+        self.fault_counts = {
+            name: {key: system.GetOutputPort("counts").Eval(
+                system.GetMyContextFromRoot(context)).copy()
+                for key, system in systems.items()}
+            for name, systems in built.fault_systems.items()}
 
     # A run of robots: `formation run --animate` can replay it.
     animatable = True
@@ -277,11 +288,15 @@ def reference_for(scenario, agent):
 
 
 def _add_agent(builder, agent, name, log_period, multibody=None,
-               colour=None):
+               colour=None, faults=None):
     """Adds an agent's plant chain; a multibody quadrotor goes into the
-    shared plant of `multibody` (MultibodyQuadrotors)."""
+    shared plant of `multibody` (MultibodyQuadrotors). `faults`: keyword
+    arguments of the plant chain for the scenario's plant faults."""
     own = DiagramBuilder()
     if agent.kind == "quadrotor" and agent.plant == "multibody":
+        if faults:
+            raise ValueError(f"{agent.name}: a rotor_efficiency fault needs "
+                             "the analytic plant (plant: multibody has none)")
         quadrotor = multibody.AddQuadrotor(name, QuadrotorParams(),
                                            colour=colour, builder=own)
         set_default_state(quadrotor, initial_state(agent))
@@ -293,7 +308,8 @@ def _add_agent(builder, agent, name, log_period, multibody=None,
             else QuadrotorParams()
         system = own.AddNamedSystem(
             "plant_chain", make(params, name,
-                                initial_state=initial_state(agent)))
+                                initial_state=initial_state(agent),
+                                **(faults or {})))
         handles = AgentHandles(spec=agent, name=name, system=system,
                                plant=system.GetSubsystemByName("plant"))
     handles.builder = own
@@ -468,7 +484,8 @@ def add_scenario(builder, scenario, prefix="", log_period=None,
                          "SceneGraph: pass it as scene_graph= too")
     multibody = _add_multibody(builder, scenario, prefix, plant, scene_graph)
     agents = {agent.name: _add_agent(builder, agent, prefix + agent.name,
-                                     log_period, multibody, agent_colour(k))
+                                     log_period, multibody, agent_colour(k),
+                                     plant_faults(scenario, agent))
               for k, agent in enumerate(scenario.agents)}
     if scene_graph is not None:
         _add_geometry(scene_graph, agents)

@@ -148,6 +148,9 @@ def summarize_agents(run):
                 g_star[:, None] - _bearings(a.pose, b.pose), axis=0)
             edge["bearing_error"], edge["bearing_angle_deg"] = \
                 bearing_error_figures(times, error)
+            if scenario.faults:
+                edge["recovery_time_s"] = recovery_times(
+                    scenario, observer, times, error)
         final, late = _final_and_max_after(times, velocity_error, 20.0)
         edge["velocity_error_mps"] = {"final": final, "max_after_20s": late}
         edge["distance_m"] = {"final": float(distance[-1]),
@@ -163,4 +166,72 @@ def summarize_agents(run):
         for i, j in itertools.combinations(run.agents, 2)]
     summary["min_separation_m"] = float(min(separations)) if separations \
         else None
+    if scenario.faults:
+        summary["faults"] = fault_summary(run)
     return summary
+
+
+def recovery_time(times, error, end, until=np.inf, threshold=SETTLED_BELOW):
+    """Seconds from `end` until `error` is back below `threshold` for good,
+    up to `until` (the next fault's start, or the end of the run): 0 when
+    it stays below from `end` on, None if it is not below at `until`."""
+    after = (times >= end - 1e-9) & (times < until)
+    if not np.any(after):
+        return None
+    settled = settling_time(times[after], error[after], threshold)
+    return None if settled is None else float(max(0.0, settled - end))
+
+
+def recovery_times(scenario, observer, times, error):
+    """`recovery_time_s` of an edge: one entry per window of a fault on
+    its observer (a dropout, a burst of loss, a rotor or wheel change)."""
+    windows = [(k, fault, start, end)
+               for k, fault in enumerate(scenario.faults)
+               if fault.agent == observer
+               for start, end in fault.windows() if end <= times[-1]]
+    entries = []
+    for k, fault, start, end in windows:
+        later = [s for _, _, s, _ in windows if s > end]
+        entries.append({"fault": k, "type": fault.type,
+                        "window_s": [start, end],
+                        "recovery_time_s": recovery_time(
+                            times, error, end, min(later, default=np.inf))})
+    return entries
+
+
+def fault_summary(run):
+    """`faults`: each injected fault, its settings and what it did."""
+    from bearing_formation.diagrams.scenario_io import _to_dict
+    entries = []
+    for fault in run.scenario.faults:
+        entry = _to_dict(fault)
+        counts = run.fault_counts.get(fault.agent, {})
+        handling = run.mpc_stats.get(fault.agent, {}).get(
+            "fault_handling", {})
+        if fault.type == "bearing_dropout":
+            entry["counts"] = {
+                "steps_without_measurement": int(counts["bearing"][1]),
+                "steps_predicted": handling["predicted_steps"]}
+        elif fault.type == "bearing_outliers":
+            entry["counts"] = {"injected": int(counts["bearing"][0]),
+                               "rejected": handling["rejected_bearings"]}
+        elif fault.type in ("message_loss", "message_delay"):
+            entry["counts"] = {"lost": int(counts["message"][0]),
+                               "max_message_age_s":
+                                   float(counts["message"][1])}
+        elif fault.type == "solver_failure":
+            stats = run.mpc_stats[fault.agent]
+            entry["counts"] = {
+                "forced": handling["forced_failures"],
+                "failures": stats["failures"],
+                "max_consecutive_failures":
+                    handling["max_consecutive_failures"],
+                "cold_restarts": handling["cold_restarts"]}
+        elif fault.type == "rotor_efficiency":
+            log = run.agents[fault.agent]
+            after = log.times >= fault.start
+            if np.any(after):
+                z = log.pose[2, after]
+                entry["counts"] = {"altitude_loss_m": float(z[0] - z.min())}
+        entries.append(entry)
+    return entries
