@@ -23,14 +23,16 @@ class EulerSingularityError(RuntimeError):
 def attitude_monitor(built):
     """The monitor for `Simulator.set_monitor` over the plants of `built`
     (a `BuiltScenario`); its message starts with "euler singularity"."""
-    plants = [(name, handles.plant, handles.spec.kind == "quadrotor")
+    # The agents' `state` outputs: the same 12-state layout for the
+    # analytic and the multibody quadrotor.
+    states = [(name, handles.system.GetOutputPort("state"),
+               handles.system, handles.spec.kind == "quadrotor")
               for name, handles in built.agents.items()]
     diagram = built.diagram
 
     def monitor(root_context):
-        for name, plant, quadrotor in plants:
-            x = plant.GetMyContextFromRoot(root_context) \
-                .get_continuous_state_vector().CopyToVector()
+        for name, port, system, quadrotor in states:
+            x = port.Eval(system.GetMyContextFromRoot(root_context))
             if not np.all(np.isfinite(x)):
                 return EventStatus.Failed(diagram, (
                     f"euler singularity: {name} has a non-finite state at "
