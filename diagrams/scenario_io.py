@@ -101,7 +101,8 @@ def _build(cls, data, path, convert=None):
     values = dict(data)
     for key, function in (convert or {}).items():
         if key in values:
-            values[key] = function(values[key], f"{path}.{key}")
+            values[key] = function(values[key],
+                                   f"{path}.{key}" if path else key)
     try:
         obj = cls(**values)
         for key, why in _inactive(obj).items():
@@ -152,7 +153,6 @@ def _agents(data, path):
 
 
 def _faults(data, path):
-    path = path.lstrip(".")  # a top-level key
     if not isinstance(data, list):
         raise ScenarioFileError(f"{path}: must be a list of faults")
     faults = []

@@ -22,7 +22,6 @@ agents:
     period: 0.001
     solver: auto
     distance: 'true'
-    nominal_distance: 1.0
     jacobian_interval: 10
     weights: {}
     type: mpc
@@ -39,7 +38,6 @@ agents:
     period: 0.001
     solver: auto
     distance: 'true'
-    nominal_distance: 1.0
     jacobian_interval: 10
     weights: {}
     type: mpc
@@ -56,7 +54,6 @@ agents:
     period: 0.001
     solver: auto
     distance: 'true'
-    nominal_distance: 1.0
     jacobian_interval: 10
     weights: {}
     type: mpc
@@ -74,10 +71,8 @@ duration: 50.0
 noise:
   velocity: {}
   bearing: 0.0
-  period: 0.001
 log_period: 0.01
-simulator: {integration_scheme: runge_kutta3, max_step_size: 0.001, accuracy: 0.0001,
-  use_error_control: false}
+simulator: {integration_scheme: runge_kutta3, max_step_size: 0.001, use_error_control: false}
 faults:
 - {type: bearing_dropout, agent: uav_follower, start: 25.0, duration: 1.0}
 - {type: solver_failure, agent: uav_follower, probability: 0.02}
