@@ -52,6 +52,20 @@ def _draw_unicycle(meshcat, path, colour, params):
         [0.14, 0.0, params.wheel_radius + 0.03]))
 
 
+def _draw_obstacles(meshcat, obstacles):
+    """Each obstacle at its place, grey and half transparent."""
+    for obstacle in obstacles:
+        if obstacle.shape == "sphere":
+            shape = Sphere(obstacle.radius)
+        elif obstacle.shape == "cylinder":
+            shape = Cylinder(obstacle.radius, obstacle.height)
+        else:
+            shape = Box(*obstacle.size)
+        path = f"/obstacles/{obstacle.name}"
+        meshcat.SetObject(path, shape, Rgba(0.5, 0.5, 0.5, 0.5))
+        meshcat.SetTransform(path, RigidTransform(list(obstacle.center)))
+
+
 def _rod_pose(a, b):
     """Pose of a unit rod (along z) from a to b, and its length."""
     direction = b - a
@@ -85,6 +99,7 @@ def record_run(run, fps=20.0, meshcat=None):
         meshcat.SetObject(f"/bearings/{observer}_to_{target}",
                           Cylinder(0.006, 1.0), Rgba(0.9, 0.6, 0.0, 0.9))
     meshcat.SetObject("/origin", Sphere(0.02), Rgba(0.3, 0.3, 0.3, 1))
+    _draw_obstacles(meshcat, run.scenario.obstacles)
     # Frame the whole run: look at the centre of all paths from above and
     # behind, far enough to see every path.
     points = np.hstack([run.agents[n].pose[:3] for n in agents])

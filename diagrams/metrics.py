@@ -163,4 +163,10 @@ def summarize_agents(run):
         for i, j in itertools.combinations(run.agents, 2)]
     summary["min_separation_m"] = float(min(separations)) if separations \
         else None
+    # Bodies with a size: clearances to agents and obstacles, collisions.
+    from bearing_formation.diagrams.clearance import clearance_summary
+    safety = clearance_summary(run)
+    for name, entry in safety.pop("agents").items():
+        summary["agents"][name].update(entry)
+    summary.update(safety)
     return summary

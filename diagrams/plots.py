@@ -6,6 +6,8 @@ import os
 import numpy as np
 from matplotlib.figure import Figure
 
+from bearing_formation.diagrams.clearance import (
+    SEPARATION_TIME_S, agent_clearance)
 from bearing_formation.diagrams.metrics import (
     _bearings, chord_to_degrees, degrees_to_chord, edges_of, settling_time)
 from bearing_formation.diagrams.scenario import TrackingSpec
@@ -20,6 +22,55 @@ def _save(fig, folder, name):
     return path
 
 
+def _circle(centre, radius, z=None, count=49):
+    angle = np.linspace(0.0, 2.0 * np.pi, count)
+    points = [centre[0] + radius * np.cos(angle),
+              centre[1] + radius * np.sin(angle)]
+    return points if z is None else points + [np.full(count, z)]
+
+
+def _box_edges(centre, size):
+    """The 12 edges of an axis-aligned box as (3, 2) segments."""
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1)
+                        for sz in (-1, 1)]) * np.asarray(size) / 2 + centre
+    return [corners[[i, j]].T for i in range(8) for j in range(i + 1, 8)
+            if np.count_nonzero(corners[i] != corners[j]) == 1]
+
+
+def draw_obstacles(ax, obstacles, three_d=False):
+    """Draws each obstacle: its x-y outline, or its wireframe in 3-D."""
+    style = {"color": "0.35", "lw": 1.0}
+    for k, obstacle in enumerate(obstacles):
+        label = {"label": "obstacles"} if k == 0 else {}
+        c = np.asarray(obstacle.center)
+        if obstacle.shape == "box":
+            if three_d:
+                for j, edge in enumerate(_box_edges(c, obstacle.size)):
+                    ax.plot(*edge, **style, **(label if j == 0 else {}))
+            else:
+                (x0, x1), (y0, y1) = [(c[i] - obstacle.size[i] / 2,
+                                       c[i] + obstacle.size[i] / 2)
+                                      for i in (0, 1)]
+                ax.fill([x0, x1, x1, x0], [y0, y0, y1, y1], alpha=0.3,
+                        **style, **label)
+        elif not three_d:
+            ax.fill(*_circle(c, obstacle.radius), alpha=0.3, **style, **label)
+        elif obstacle.shape == "sphere":
+            for j, z in enumerate(np.linspace(-0.9, 0.9, 5)):
+                ax.plot(*_circle(c, obstacle.radius * np.sqrt(1 - z * z),
+                                 c[2] + z * obstacle.radius), **style,
+                        **(label if j == 0 else {}))
+        else:
+            half = obstacle.height / 2
+            for j, z in enumerate((c[2] - half, c[2] + half)):
+                ax.plot(*_circle(c, obstacle.radius, z), **style,
+                        **(label if j == 0 else {}))
+            for angle in np.linspace(0, 2 * np.pi, 4, endpoint=False):
+                x = c[0] + obstacle.radius * np.cos(angle)
+                y = c[1] + obstacle.radius * np.sin(angle)
+                ax.plot([x, x], [y, y], [c[2] - half, c[2] + half], **style)
+
+
 def plot_trajectories(run, folder):
     has_air = any(a.kind == "quadrotor" for a in run.scenario.agents)
     fig = Figure(figsize=(12 if has_air else 7, 5.5))
@@ -27,6 +78,7 @@ def plot_trajectories(run, folder):
     tracker = next(a for a in run.scenario.agents if a.role != "follower")
     reference = run.reference_positions(tracker.name)
     ax.plot(reference[0], reference[1], "k--", lw=1, label="reference")
+    draw_obstacles(ax, run.scenario.obstacles)
     for name, log in run.agents.items():
         line, = ax.plot(log.pose[0], log.pose[1], label=name)
         ax.plot(log.pose[0, 0], log.pose[1, 0], "o", color=line.get_color())
@@ -39,6 +91,7 @@ def plot_trajectories(run, folder):
     if has_air:
         ax3 = fig.add_subplot(1, 2, 2, projection="3d")
         ax3.plot(*reference, "k--", lw=1, label="reference")
+        draw_obstacles(ax3, run.scenario.obstacles, three_d=True)
         for name, log in run.agents.items():
             ax3.plot(log.pose[0], log.pose[1], log.pose[2], label=name)
         ax3.set_xlabel("x [m]")
@@ -186,11 +239,33 @@ def plot_mpc_inputs(run, folder):
     return _save(fig, folder, "mpc_inputs.png")
 
 
+def plot_clearance(run, folder):
+    """Each agent's smallest clearance to any agent or obstacle against
+    time (centre distance minus radii; below zero: a collision)."""
+    fig = Figure(figsize=(9, 4.5))
+    ax = fig.add_subplot(1, 1, 1)
+    for agent in run.scenario.agents:
+        clearance = agent_clearance(run, agent.name)
+        if clearance is not None:
+            ax.plot(run.agents[agent.name].times, clearance,
+                    label=f"{agent.name} (r = {agent.body_radius:.2f} m)")
+    ax.axhline(0.0, color="r", ls="--", lw=1, label="contact")
+    ax.axvline(SEPARATION_TIME_S, color="0.5", ls=":", lw=0.8)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("clearance [m]")
+    ax.set_title("smallest clearance of each agent (agents and obstacles)")
+    ax.grid(True)
+    ax.legend(loc="upper right", fontsize=8)
+    return _save(fig, folder, "clearance.png")
+
+
 def plot_run(run, folder):
     """Writes every figure of a robot run into `folder`; returns their
     paths (a formation run of Ch. 4 plots itself: `run.plot(folder)`)."""
     os.makedirs(folder, exist_ok=True)
     paths = [plot_trajectories(run, folder), plot_errors(run, folder),
              plot_velocities(run, folder), plot_actuators(run, folder)]
+    if len(run.scenario.agents) > 1 or run.scenario.obstacles:
+        paths.append(plot_clearance(run, folder))
     inputs = plot_mpc_inputs(run, folder)
     return paths + ([inputs] if inputs else [])

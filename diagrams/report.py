@@ -70,6 +70,25 @@ def write_report(summary, description, figures, folder):
     if summary.get("min_separation_m") is not None:
         lines += ["", f"Minimum separation between agents: "
                   f"{summary['min_separation_m']:.3f} m."]
+    if summary.get("min_clearance_m") is not None:
+        lines += ["", "## Clearance", "",
+                  "Clearance: centre distance minus the bodies' radii "
+                  "(agents and obstacles); below zero they collide.", "",
+                  f"Minimum clearance: {summary['min_clearance_m']:.3f} m; "
+                  + ", ".join(f"{name} {_fmt(agent['min_clearance_m'])} m "
+                              f"(radius {agent['radius_m']:.3f} m)"
+                              for name, agent in summary["agents"].items()
+                              if "min_clearance_m" in agent) + "."]
+        collisions = summary.get("collisions", [])
+        if collisions:
+            lines += ["", f"**{len(collisions)} collision(s):**", "",
+                      "| between | first [s] | duration [s] |",
+                      "| --- | --- | --- |"]
+            lines += [f"| {' / '.join(c['between'])} | "
+                      f"{c['first_time_s']:.2f} | {c['duration_s']:.2f} |"
+                      for c in collisions]
+        else:
+            lines += ["", "No collision."]
     if figures:
         lines += ["", "## Figures", ""]
         for path in figures:

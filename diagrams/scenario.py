@@ -17,6 +17,7 @@ import numpy as np
 from bearing_formation.systems.reference import THESIS_TURN_RATES
 
 AGENT_KINDS = ("unicycle", "quadrotor")
+OBSTACLE_SHAPES = ("sphere", "cylinder", "box")
 ROLES = ("tracker", "leader", "follower")
 DISTANCE_MODES = ("true", "nominal", "estimated")
 
@@ -237,6 +238,15 @@ class AgentSpec:
     heading: float = 0.0
     velocity: tuple = (0.0, 0.0, 0.0)  # initial world velocity (quadrotor)
     controller: ControllerSpec = TrackingSpec()
+    # Physical radius [m] of the sphere that holds the body; None takes the
+    # kind's default (`default_radius`).
+    radius: Optional[float] = None
+
+    @property
+    def body_radius(self):
+        """The radius [m] clearances are measured from."""
+        return default_radius(self.kind) if self.radius is None \
+            else self.radius
 
     def check(self, path):
         if not isinstance(self.name, str) or not self.name.isidentifier():
@@ -249,6 +259,9 @@ class AgentSpec:
             _fail(f"{path}.position",
                   f"a unicycle lives at z = 0, got z = {position[2]!r}")
         object.__setattr__(self, "position", position)
+        if self.radius is not None:
+            object.__setattr__(self, "radius", _number(
+                f"{path}.radius", self.radius, positive=True))
         object.__setattr__(self, "heading",
                            _number(f"{path}.heading", self.heading))
         object.__setattr__(self, "velocity",
@@ -291,6 +304,100 @@ class AgentSpec:
                                                       TrackingSpec):
             _fail(f"{path}.role",
                   f"only a follower can use a {controller.type} controller")
+
+
+def default_radius(kind):
+    """An agent's radius [m] from its geometry (`systems.geometry`): a
+    quadrotor's farthest rotor centre plus the rotor disc (0.2555 + 0.07), a
+    unicycle's half diagonal over body and wheels (0.18 m long, 0.215 m
+    across the wheels' outer faces)."""
+    if kind == "quadrotor":
+        from bearing_formation.systems.geometry import ROTOR_RADIUS
+        from bearing_formation.systems.quadrotor import QuadrotorParams
+        arm = max(math.hypot(x, y)
+                  for x, y in QuadrotorParams().rotor_positions)
+        return arm + ROTOR_RADIUS
+    from bearing_formation.systems.unicycle import UnicycleParams
+    params = UnicycleParams()
+    return math.hypot(0.09, params.wheel_distance / 2 + 0.0075)
+
+
+@dataclasses.dataclass(frozen=True)
+class ObstacleSpec:
+    """A fixed obstacle: a sphere (`radius`), a vertical cylinder, a pillar
+    (`radius`, `height`, its axis along z) or an axis-aligned box (`size`,
+    the full extents along x, y, z). `center` is the shape's centre: a
+    pillar standing on the ground to 3 m has z = 1.5."""
+
+    name: str
+    shape: str
+    center: tuple
+    radius: Optional[float] = None
+    height: Optional[float] = None
+    size: Optional[tuple] = None
+
+    # The fields each shape takes (besides name, shape, center).
+    FIELDS = {"sphere": ("radius",), "cylinder": ("radius", "height"),
+              "box": ("size",)}
+
+    def check(self, path):
+        if not isinstance(self.name, str) or not self.name.isidentifier():
+            _fail(f"{path}.name",
+                  f"must be an identifier like pillar_1, got {self.name!r}")
+        _choice(f"{path}.shape", self.shape, OBSTACLE_SHAPES)
+        object.__setattr__(self, "center",
+                           _vector(f"{path}.center", self.center, 3))
+        fields = self.FIELDS[self.shape]
+        for key in ("radius", "height", "size"):
+            value = getattr(self, key)
+            if key not in fields:
+                if value is not None:
+                    _fail(f"{path}.{key}", f"a {self.shape} has no {key} "
+                          f"(it takes {', '.join(fields)})")
+                continue
+            if value is None:
+                _fail(f"{path}.{key}", f"missing: a {self.shape} needs it")
+            if key == "size":
+                size = _vector(f"{path}.size", value, 3)
+                if min(size) <= 0:
+                    _fail(f"{path}.size", f"must be positive, got {value!r}")
+                object.__setattr__(self, "size", size)
+            else:
+                object.__setattr__(self, key, _number(f"{path}.{key}", value,
+                                                      positive=True))
+
+    def signed_distance(self, points):
+        """Signed distance [m] (negative inside) from points (3, n) or (3,)
+        to the obstacle's surface, exact for every shape."""
+        p = np.asarray(points, dtype=float)
+        q = p - np.reshape(self.center, (3,) + (1,) * (p.ndim - 1))
+        if self.shape == "sphere":
+            return np.linalg.norm(q, axis=0) - self.radius
+        if self.shape == "cylinder":
+            outside = np.stack([np.hypot(q[0], q[1]) - self.radius,
+                                np.abs(q[2]) - self.height / 2])
+        else:
+            half = np.reshape(self.size, (3,) + (1,) * (p.ndim - 1)) / 2
+            outside = np.abs(q) - half
+        return np.linalg.norm(np.maximum(outside, 0.0), axis=0) \
+            + np.minimum(np.max(outside, axis=0), 0.0)
+
+    def signed_distance_gradient(self, point):
+        """The signed distance at one point (3,) and its gradient (a unit
+        vector away from the obstacle; central differences of the exact
+        distance, which is smooth except on the medial surface)."""
+        point = np.asarray(point, dtype=float)
+        h = 1e-6
+        steps = np.eye(3) * h
+        gradient = (self.signed_distance((point + steps).T)
+                    - self.signed_distance((point - steps).T)) / (2 * h)
+        norm = np.linalg.norm(gradient)
+        if norm < 1e-9:  # the medial surface: any direction will do
+            gradient, norm = np.array([1.0, 0.0, 0.0]), 1.0
+        return float(self.signed_distance(point)), gradient / norm
+
+    def __post_init__(self):
+        self.check("obstacle")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -370,6 +477,7 @@ class Scenario:
     noise: NoiseSpec = NoiseSpec()
     log_period: float = 0.01
     simulator: SimulatorSpec = SimulatorSpec()
+    obstacles: tuple = ()
 
     def __post_init__(self):
         object.__setattr__(self, "agents", tuple(self.agents))
@@ -404,6 +512,31 @@ class Scenario:
         self.simulator.check()
         _number("duration", self.duration, positive=True)
         _number("log_period", self.log_period, positive=True)
+        self._check_obstacles(names)
+
+    def _check_obstacles(self, agent_names):
+        """Obstacles are obstacles, named apart from each other and from the
+        agents, and none overlaps an agent's start."""
+        object.__setattr__(self, "obstacles", tuple(self.obstacles))
+        names = set(agent_names)
+        for k, obstacle in enumerate(self.obstacles):
+            path = f"obstacles[{k}]"
+            if not isinstance(obstacle, ObstacleSpec):
+                _fail(path, f"must be an obstacle, got {obstacle!r}")
+            obstacle.check(path)
+            if obstacle.name in names:
+                _fail(f"{path}.name", f"duplicate name {obstacle.name!r} "
+                      "(agents and obstacles are named apart)")
+            names.add(obstacle.name)
+            for agent in self.agents:
+                clearance = float(obstacle.signed_distance(
+                    np.array(agent.position))) - agent.body_radius
+                if clearance <= 0.0:
+                    _fail(path, f"{obstacle.shape} {obstacle.name!r} "
+                          f"overlaps the start of agent {agent.name!r} at "
+                          f"{list(agent.position)!r} (clearance "
+                          f"{clearance:.3f} m with the agent's radius "
+                          f"{agent.body_radius:.3f} m)")
 
     def _check_sensing_graph(self):
         """Every follower's leader is another agent, and following the

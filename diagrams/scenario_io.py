@@ -20,6 +20,7 @@ from bearing_formation.diagrams.scenario import (
     DistanceFollowerSpec,
     MpcSpec,
     NoiseSpec,
+    ObstacleSpec,
     ReferenceSpec,
     Scenario,
     SimulatorSpec,
@@ -49,6 +50,8 @@ def _to_dict(obj):
         value = getattr(obj, field.name)
         if value is None and field.default is None:
             continue  # not set: the file leaves the key out
+        if value == () and field.default == ():
+            continue  # an empty list by default (obstacles)
         if dataclasses.is_dataclass(value):
             value = _to_dict(value)
         elif isinstance(value, (list, tuple)) and value and \
@@ -89,7 +92,8 @@ def _build(cls, data, path, convert=None):
     values = dict(data)
     for key, function in (convert or {}).items():
         if key in values:
-            values[key] = function(values[key], f"{path}.{key}")
+            values[key] = function(values[key],
+                                   f"{path}.{key}" if path else key)
     try:
         return cls(**values)
     except ValueError as error:
@@ -97,7 +101,7 @@ def _build(cls, data, path, convert=None):
         # Dataclass checks report paths relative to their own level.
         if path and not message.startswith(("agents", "noise", "reference",
                                              "simulator", "duration",
-                                             "log_period")):
+                                             "log_period", "obstacles")):
             message = f"{path}: {message}"
         raise ScenarioFileError(message) from None
     except TypeError as error:
@@ -134,6 +138,24 @@ def _agents(data, path):
     return agents
 
 
+def _obstacles(data, path):
+    if not isinstance(data, list):
+        raise ScenarioFileError(f"{path}: must be a list of obstacles")
+    obstacles = []
+    for k, item in enumerate(data):
+        try:
+            obstacles.append(_build(ObstacleSpec, item, f"{path}[{k}]"))
+        except ScenarioFileError as error:
+            message = str(error)
+            # ObstacleSpec checks itself as `obstacle` before the scenario
+            # knows its index.
+            prefix = f"{path}[{k}]: obstacle"
+            if message.startswith(prefix):
+                message = f"{path}[{k}]" + message[len(prefix):]
+            raise ScenarioFileError(message) from None
+    return obstacles
+
+
 def scenario_from_dict(data):
     if not isinstance(data, dict):
         raise ScenarioFileError("the file must hold a mapping of scenario "
@@ -146,6 +168,7 @@ def scenario_from_dict(data):
         "reference": lambda v, p: _build(ReferenceSpec, v, p),
         "noise": lambda v, p: _build(NoiseSpec, v, p),
         "simulator": lambda v, p: _build(SimulatorSpec, v, p),
+        "obstacles": _obstacles,
     })
 
 

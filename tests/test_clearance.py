@@ -1,0 +1,191 @@
+"""Bodies with a size and obstacles: radii, obstacle shapes and their
+checks, clearances, collisions and their plot (fast: no simulation)."""
+
+import math
+import types
+
+import numpy as np
+import pytest
+import yaml
+
+from bearing_formation.diagrams.clearance import (
+    clearance_summary, collision_intervals, collisions_after)
+from bearing_formation.diagrams.cli import main
+from bearing_formation.diagrams.library import get_scenario
+from bearing_formation.diagrams.plots import plot_clearance, plot_trajectories
+from bearing_formation.diagrams.report import write_report
+from bearing_formation.diagrams.scenario import (
+    AgentSpec, ObstacleSpec, default_radius)
+from bearing_formation.diagrams.scenario_io import (
+    ScenarioFileError, dump_scenario, equal_scenarios, scenario_from_dict,
+    scenario_to_dict)
+
+PILLAR = {"name": "pillar", "shape": "cylinder", "center": [2.0, 0.0, 1.5],
+          "radius": 0.1, "height": 3.0}
+
+
+def test_default_radii_come_from_the_geometry():
+    # Farthest rotor centre (0.13, 0.22) plus the 0.07-m rotor disc.
+    np.testing.assert_allclose(default_radius("quadrotor"),
+                               math.hypot(0.13, 0.22) + 0.07, atol=1e-12)
+    # Half diagonal of 0.18 m x 0.215 m (body length, wheels' outer faces).
+    np.testing.assert_allclose(default_radius("unicycle"),
+                               math.hypot(0.09, 0.1075), atol=1e-12)
+    agent = AgentSpec(name="a", kind="unicycle", role="tracker",
+                      position=(0, 0, 0), radius=0.5)
+    assert agent.body_radius == 0.5
+
+
+@pytest.mark.parametrize("point, expected", [
+    ((2.0, 0.5, 1.0), 0.4),        # beside the pillar
+    ((2.0, 0.0, 4.0), 1.0),        # above its top
+    ((2.0, 0.05, 1.5), -0.05),     # inside, nearer the side than the caps
+    ((2.4, 0.0, 3.3), math.hypot(0.3, 0.3)),  # off the rim
+])
+def test_pillar_signed_distance_is_exact(point, expected):
+    pillar = ObstacleSpec(**PILLAR)
+    np.testing.assert_allclose(pillar.signed_distance(np.array(point)),
+                               expected, atol=1e-12)
+
+
+def test_sphere_and_box_signed_distances_are_exact():
+    sphere = ObstacleSpec("ball", "sphere", (1, 1, 1), radius=0.5)
+    box = ObstacleSpec("crate", "box", (0, 0, 0), size=(2, 1, 4))
+    points = np.array([[1, 1, 3], [0.5, 0.2, 0], [2, 1.5, 0], [3, 0, 0]]).T
+    np.testing.assert_allclose(sphere.signed_distance(points),
+                               [1.5, np.sqrt(0.25 + 0.64 + 1) - 0.5,
+                                np.sqrt(1 + 0.25 + 1) - 0.5,
+                                np.sqrt(4 + 1 + 1) - 0.5], atol=1e-12)
+    np.testing.assert_allclose(box.signed_distance(points),
+                               [np.hypot(0.5, 1.0), -0.3, np.hypot(1, 1), 2],
+                               atol=1e-12)
+    distance, gradient = box.signed_distance_gradient([3.0, 0.1, 0.2])
+    np.testing.assert_allclose(distance, 2.0, atol=1e-9)
+    np.testing.assert_allclose(gradient, [1, 0, 0], atol=1e-6)
+
+
+def _team_with(obstacles=None, **agent0):
+    data = scenario_to_dict(get_scenario("team"))
+    if obstacles is not None:
+        data["obstacles"] = obstacles
+    data["agents"][0].update(agent0)
+    return data
+
+
+def test_an_obstacle_over_an_agents_start_is_rejected_by_name():
+    # ugv_1 starts at (-0.3, 0, 0) with radius 0.14: a ball 0.1 m from its
+    # centre overlaps it.
+    ball = {"name": "ball", "shape": "sphere", "center": [-0.3, 0.1, 0.0],
+            "radius": 0.05}
+    with pytest.raises(ScenarioFileError, match=r"^obstacles\[0\]: sphere "
+                       r"'ball' overlaps the start of agent 'ugv_1' at "
+                       r"\[-0.3, 0.0, 0.0\] \(clearance -0.090 m"):
+        scenario_from_dict(_team_with([ball]))
+
+
+def test_an_overlapping_start_from_a_file_exits_2(tmp_path, capsys):
+    data = _team_with([dict(PILLAR, center=[0.0, 0.0, 1.5])])
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["run", str(path), "--duration", "0.01", "--no-plots",
+                 "--out", str(tmp_path / "out")]) == 2
+    error = capsys.readouterr().err
+    assert "obstacles[0]: cylinder 'pillar' overlaps the start of agent " \
+        "'uav_leader'" in error
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"radius": None}, r"obstacles\[0\]\.radius: missing: a cylinder"),
+    ({"height": -1}, r"obstacles\[0\]\.height: must be positive, got -1"),
+    ({"size": [1, 1, 1]}, r"obstacles\[0\]\.size: a cylinder has no size"),
+    ({"shape": "cone"}, r"obstacles\[0\]\.shape: must be one of sphere, "
+                        r"cylinder, box; got 'cone'"),
+    ({"center": [1, 2]}, r"obstacles\[0\]\.center: must be a list of 3"),
+    ({"name": "ugv_2"}, r"obstacles\[0\]\.name: duplicate name 'ugv_2'"),
+    ({"colour": "red"}, r"obstacles\[0\]\.colour: unknown key"),
+])
+def test_bad_obstacles_name_their_key_path(change, message):
+    obstacle = {k: v for k, v in dict(PILLAR, **change).items()
+                if v is not None}
+    with pytest.raises(ScenarioFileError, match=f"^{message}"):
+        scenario_from_dict(_team_with([obstacle]))
+
+
+def test_a_bad_radius_names_its_agent():
+    with pytest.raises(ScenarioFileError,
+                       match=r"^agents\[0\]\.radius: must be positive"):
+        scenario_from_dict(_team_with(radius=0.0))
+
+
+def test_obstacles_and_radii_survive_an_export():
+    scenario = scenario_from_dict(_team_with(
+        [PILLAR, {"name": "crate", "shape": "box", "center": [3, 1, 0.2],
+                  "size": [0.4, 0.4, 0.4]}], radius=0.4))
+    again = scenario_from_dict(yaml.safe_load(dump_scenario(scenario)))
+    assert equal_scenarios(scenario, again)
+    assert again.obstacles[1].size == (0.4, 0.4, 0.4)
+    assert again.agents[0].body_radius == 0.4
+    # Without obstacles or radii the export has no such keys.
+    text = dump_scenario(get_scenario("team"))
+    assert "obstacles" not in text and "radius" not in text
+
+
+def test_collision_intervals_cover_each_stretch_below_zero():
+    times = np.arange(10) * 0.1
+    clearance = np.array([-1, -1, 1, 1, -0.1, 1, 1, 1, -1, -1])
+    intervals = collision_intervals(times, clearance)
+    np.testing.assert_allclose(intervals, [(0.0, 0.2), (0.4, 0.1),
+                                           (0.8, 0.1)], atol=1e-12)
+    assert collision_intervals(times, np.ones(10)) == []
+
+
+def _fake_run(tmp_positions):
+    """A run of two unicycles and a pillar from given positions."""
+    data = scenario_to_dict(get_scenario("ugv-ugv"))
+    data["obstacles"] = [dict(PILLAR, center=[1.0, 0.0, 1.5])]
+    scenario = scenario_from_dict(data)
+    times = np.arange(tmp_positions[0].shape[1]) * 0.5
+    agents = {}
+    for agent, positions in zip(scenario.agents, tmp_positions):
+        pose = np.vstack([positions, np.zeros(positions.shape[1])])
+        agents[agent.name] = types.SimpleNamespace(times=times, pose=pose)
+    return types.SimpleNamespace(scenario=scenario, agents=agents)
+
+
+def test_clearances_count_radii_and_obstacles(tmp_path):
+    r = default_radius("unicycle")
+    leader = np.array([[0.0, 0.0, 0.0, 0.0], [0, 0, 0, 0], [0, 0, 0, 0]])
+    # The follower drives through the leader (0.2 m apart), then through
+    # the pillar at x = 1 (radius 0.1), then clear.
+    follower = np.array([[0.2, 0.7, 1.0, 1.6], [0, 0, 0, 0], [0, 0, 0, 0]])
+    run = _fake_run([leader, follower])
+    safety = clearance_summary(run)
+    assert [c["between"] for c in safety["collisions"]] == [
+        ["ugv_leader", "ugv_follower"], ["ugv_follower", "pillar"]]
+    np.testing.assert_allclose(
+        [(c["first_time_s"], c["duration_s"]) for c in safety["collisions"]],
+        [(0.0, 0.5), (1.0, 0.5)], atol=1e-12)
+    # At x = 1 the follower's centre (z = 0) lies on the pillar's bottom
+    # face (the pillar stands on the ground): distance 0, clearance -r.
+    np.testing.assert_allclose(safety["min_clearance_m"], -r, atol=1e-12)
+    np.testing.assert_allclose(
+        safety["agents"]["ugv_leader"]["min_clearance_m"], 0.2 - 2 * r,
+        atol=1e-12)
+    assert safety["agents"]["ugv_follower"]["radius_m"] == r
+    assert collisions_after(safety["collisions"], 1.2) == \
+        safety["collisions"][1:]
+    assert plot_clearance(run, str(tmp_path)).endswith("clearance.png")
+    assert (tmp_path / "clearance.png").stat().st_size > 0
+
+
+def test_report_lists_clearance_and_collisions(tmp_path):
+    summary = {"scenario": "s", "duration_s": 1.0, "wall_time_s": 1.0,
+               "agents": {"a": {"kind": "unicycle", "role": "leader",
+                                "final_position": [0, 0, 0],
+                                "min_clearance_m": -0.1, "radius_m": 0.14}},
+               "edges": [], "min_clearance_m": -0.1,
+               "collisions": [{"between": ["a", "pillar"],
+                               "first_time_s": 0.5, "duration_s": 0.25}]}
+    text = open(write_report(summary, "d", [], str(tmp_path))).read()
+    assert "Minimum clearance: -0.100 m; a -0.1 m (radius 0.140 m)." in text
+    assert "| a / pillar | 0.50 | 0.25 |" in text
