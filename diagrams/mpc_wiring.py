@@ -103,6 +103,52 @@ def _given(spec, *keys):
             if getattr(spec, key) is not None}
 
 
+#: The clearance a follower keeps when its scenario sets none [m].
+DEFAULT_CLEARANCE = 0.1
+#: Look-ahead of a unicycle's clearance point [m] (see `clearance.py`).
+UNICYCLE_LOOK_AHEAD = 0.1
+
+
+def clearance_rows(scenario, follower, leader):
+    """The `ClearanceRows` of `follower` (an AgentSpec) following `leader`:
+    every obstacle, the leader (seen through its bearing and d, its
+    velocity from the message) and every other agent that broadcasts its
+    position."""
+    from bearing_formation.systems.mpc.clearance import (
+        ClearanceRows, KnownBody)
+    spec = follower.controller
+    neighbours = [KnownBody(a.name, a.body_radius) for a in scenario.agents
+                  if a.broadcasts_position and a.name not in (
+                      follower.name, leader.name)]
+    return ClearanceRows(
+        scenario.obstacles, follower.body_radius,
+        DEFAULT_CLEARANCE if spec.clearance is None else spec.clearance,
+        leader=KnownBody(leader.name, leader.body_radius),
+        neighbours=neighbours,
+        look_ahead=UNICYCLE_LOOK_AHEAD if follower.kind == "unicycle"
+        else 0.0)
+
+
+def _neighbour_states(builder, built, name, neighbours):
+    """[p (3), v (3)] of each broadcasting agent, stacked."""
+    mux = builder.AddNamedSystem(f"{name}_neighbour_states",
+                                 Multiplexer([4, 4] * len(neighbours)))
+    for k, body in enumerate(neighbours):
+        agent = built.agents[body.name]
+        builder.Connect(agent.system.GetOutputPort("pose"),
+                        mux.get_input_port(2 * k))
+        builder.Connect(agent.system.GetOutputPort("velocity"),
+                        mux.get_input_port(2 * k + 1))
+    select = np.zeros((6 * len(neighbours), 8 * len(neighbours)))
+    for k in range(len(neighbours)):
+        select[6 * k:6 * k + 3, 8 * k:8 * k + 3] = np.eye(3)
+        select[6 * k + 3:6 * k + 6, 8 * k + 4:8 * k + 7] = np.eye(3)
+    gain = builder.AddNamedSystem(f"{name}_neighbour_select",
+                                  MatrixGain(select))
+    builder.Connect(mux.get_output_port(), gain.get_input_port())
+    return gain.get_output_port()
+
+
 def add_mpc_follower(builder, built, follower, leader):
     """Adds the MPC of `follower` (AgentHandles) following `leader`."""
     spec = follower.spec.controller
@@ -114,6 +160,8 @@ def add_mpc_follower(builder, built, follower, leader):
         period=spec.period, weights=spec.weights, solver=spec.solver,
         params=follower.plant.params,
         jacobian_interval=spec.jacobian_interval,
+        clearance=clearance_rows(built.scenario, follower.spec, leader.spec)
+        if built.scenario.obstacles or spec.clearance is not None else None,
         **_given(spec, "bearing_velocity_gain"))
     if follower.spec.kind == "quadrotor":
         if leader.spec.kind == "quadrotor":
@@ -159,6 +207,10 @@ def add_mpc_follower(builder, built, follower, leader):
     distance = _add_distance_source(builder, built, follower, leader, spec,
                                     sensor, message)
     builder.Connect(distance, mpc.GetInputPort("distance"))
+    if mpc.clearance is not None and mpc.clearance.neighbours:
+        builder.Connect(_neighbour_states(builder, built, name,
+                                          mpc.clearance.neighbours),
+                        mpc.GetInputPort("neighbour_states"))
     command = mpc.GetOutputPort("command")
     builder.Connect(command, follower.system.GetInputPort(
         "wrench" if follower.spec.kind == "quadrotor" else "command"))

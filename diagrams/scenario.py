@@ -150,6 +150,10 @@ class MpcSpec:
     # Bearing of the leader to the follower, in the leader's frame, when the
     # graph is undirected (App. D); None for the directed edge only.
     reverse_desired_bearing: Optional[tuple] = None
+    # Clearance [m] the follower keeps from obstacles and the agents it
+    # knows of (its leader, agents that broadcast their positions); None
+    # takes 0.1 m. See `bearing_formation.systems.mpc.clearance`.
+    clearance: Optional[float] = None
     type: str = "mpc"
 
     # Settings only a unicycle follower's MPC has.
@@ -184,6 +188,8 @@ class MpcSpec:
             if min(sigma) < 0:
                 _fail(f"{path}.leader_velocity_noise",
                       f"must be non-negative, got {sigma!r}")
+        if self.clearance is not None:
+            _number(f"{path}.clearance", self.clearance, nonnegative=True)
         if self.leader_position_sigma is not None:
             _number(f"{path}.leader_position_sigma",
                     self.leader_position_sigma, positive=True)
@@ -241,6 +247,9 @@ class AgentSpec:
     # Physical radius [m] of the sphere that holds the body; None takes the
     # kind's default (`default_radius`).
     radius: Optional[float] = None
+    # True: it broadcasts its position and velocity, and every MPC follower
+    # keeps clear of it (None or false: only its followers know where it is).
+    broadcasts_position: Optional[bool] = None
 
     @property
     def body_radius(self):
@@ -262,6 +271,10 @@ class AgentSpec:
         if self.radius is not None:
             object.__setattr__(self, "radius", _number(
                 f"{path}.radius", self.radius, positive=True))
+        if self.broadcasts_position is not None and not isinstance(
+                self.broadcasts_position, bool):
+            _fail(f"{path}.broadcasts_position", "must be true or false, got "
+                  f"{self.broadcasts_position!r}")
         object.__setattr__(self, "heading",
                            _number(f"{path}.heading", self.heading))
         object.__setattr__(self, "velocity",

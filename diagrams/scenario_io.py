@@ -50,8 +50,8 @@ def _to_dict(obj):
         value = getattr(obj, field.name)
         if value is None and field.default is None:
             continue  # not set: the file leaves the key out
-        if value == () and field.default == ():
-            continue  # an empty list by default (obstacles)
+        if field.name == "obstacles" and not value:
+            continue  # none: the file leaves the key out
         if dataclasses.is_dataclass(value):
             value = _to_dict(value)
         elif isinstance(value, (list, tuple)) and value and \

@@ -150,6 +150,9 @@ class FollowerMpc(LeafSystem):
         self._command_index = self.DeclareDiscreteState(model.nu)
         self._plan_index = self.DeclareDiscreteState(self.qp.n + 1)
         self._statistics_index = self.DeclareDiscreteState(len(STATISTICS))
+        # [last, largest, steps with any] clearance slack [m/s] (see
+        # `clearance.py`; zeros without clearance rows).
+        self._slack_index = self.DeclareDiscreteState(3)
         self._warm_start_index = self.DeclareAbstractState(
             AbstractValue.Make(WarmStart()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0,
@@ -178,7 +181,26 @@ class FollowerMpc(LeafSystem):
         port = self.DeclareStateOutputPort(name, self._command_index)
         self.DeclareStateOutputPort("solver_statistics",
                                     self._statistics_index)
+        self.DeclareStateOutputPort("clearance_slack", self._slack_index)
         return port
+
+    # ---- clearance rows (`clearance.py`) -----------------------------
+    @staticmethod
+    def with_clearance(model, clearance, point_velocity, x_columns,
+                       u_columns):
+        """The model with `clearance`'s rows appended (the model itself
+        without rows) and the weights of those rows."""
+        if clearance is None or clearance.count == 0:
+            return model, np.zeros(0)
+        from bearing_formation.systems.mpc.clearance import ClearanceModel
+        return (ClearanceModel(model, clearance, point_velocity, x_columns,
+                               u_columns),
+                np.full(clearance.count, clearance.weight))
+
+    @property
+    def clearance(self):
+        """The `ClearanceRows` of the model, or None."""
+        return getattr(self.model, "rows", None)
 
     # ---- subclasses -------------------------------------------------
     def read_problem(self, context):
@@ -270,7 +292,9 @@ class FollowerMpc(LeafSystem):
         start = time.perf_counter()
         X, U = self._guess(plan, x0, reference)
         refresh = warm.jacobians is None or \
-            warm.steps_since_refresh >= self.jacobian_interval
+            warm.steps_since_refresh >= self.jacobian_interval or (
+                self.clearance is not None
+                and self.model.needs_refresh(X, U, reference))
         self.qp.linearize(x0, X, U, params, reference, refresh, warm)
         linearized = time.perf_counter()
         X[0] = x0
@@ -324,6 +348,13 @@ class FollowerMpc(LeafSystem):
         discrete.set_value(self._plan_index, new_plan)
         discrete.set_value(self._statistics_index,
                            [solves + 1, failures, consecutive, iterations])
+        if self.clearance is not None:
+            X, U = self.qp.split(new_plan[1:])
+            slack = self.model.slack(X, U, reference)
+            _, largest, steps = context.get_discrete_state(
+                self._slack_index).get_value()
+            discrete.set_value(self._slack_index, [
+                slack, max(largest, slack), steps + (slack > 1e-6)])
 
     def statistics(self, context):
         """The `summary.json` entry from this system's `context` (solves,
@@ -338,5 +369,14 @@ class FollowerMpc(LeafSystem):
             step = {"median": float(np.median(times)),
                     "p95": float(np.percentile(times, 95)),
                     "max": float(np.max(times))}
-        return {"solves": int(solves), "failures": int(failures),
-                "solver": self.solver_name, "step_time_s": step}
+        entry = {"solves": int(solves), "failures": int(failures),
+                 "solver": self.solver_name, "step_time_s": step}
+        if self.clearance is not None:
+            _, largest, steps = context.get_discrete_state(
+                self._slack_index).get_value()
+            entry["clearance"] = {
+                "bodies": list(self.clearance.bodies),
+                "min_clearance_m": self.clearance.clearance,
+                "slack_max_mps": float(largest),
+                "slack_steps": int(steps)}
+        return entry

@@ -297,14 +297,19 @@ class QuadrotorFollowerMpc(FollowerMpc):
     def __init__(self, desired_bearing=(0.6, 0.6, 0.52915), horizon=80,
                  period=0.001, weights=None, solver="auto", params=None,
                  bearing_velocity_gain=0.0,
-                 stage_scale=1.0, jacobian_interval=1):
+                 stage_scale=1.0, jacobian_interval=1, clearance=None):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "quadrotor follower")
         w = self.weights
-        model = QuadrotorFollowerModel(params)
+        from bearing_formation.systems.mpc.clearance import (
+            quadrotor_point_velocity)
+        model, clearance_weights = self.with_clearance(
+            QuadrotorFollowerModel(params), clearance,
+            quadrotor_point_velocity, V, [])
         super().__init__(
             model, horizon, period,
-            np.concatenate([w["C"], w["D"], w["E"], w["F"]]),
+            np.concatenate([w["C"], w["D"], w["E"], w["F"],
+                            clearance_weights]),
             np.concatenate([w["G"], w["H"], w["I"]]), solver, stage_scale,
             jacobian_interval)
         self.desired_bearing = normalized_desired_bearing(desired_bearing)
@@ -313,9 +318,13 @@ class QuadrotorFollowerMpc(FollowerMpc):
         self.DeclareVectorInputPort("bearing", 3)
         self.DeclareVectorInputPort("leader_message", MESSAGE_SIZE)
         self.DeclareVectorInputPort("distance", 1)
+        if self.clearance is not None and self.clearance.neighbours:
+            self.DeclareVectorInputPort(
+                "neighbour_states", 6 * len(self.clearance.neighbours))
         self.declare_command_output()
 
-    def problem(self, state, bearing, message, distance):
+    def problem(self, state, bearing, message, distance,
+                neighbour_states=None):
         """(x0, params, reference) from the input values."""
         self.check_distance(distance)
         x0 = np.concatenate([bearing, state[6:9], state[9:12], state[3:6]])
@@ -330,12 +339,24 @@ class QuadrotorFollowerMpc(FollowerMpc):
                      "leader_rates": message[None, 3:6],
                      "leader_rpy": message[None, 6:9],
                      "leader_actuation": message[None, 9:13]}
+        if self.clearance is not None:
+            # Its own position (odometry); the leader's from the bearing
+            # and d; velocities from the message and the broadcasts.
+            position = state[0:3]
+            leader = position + distance * (rotation_z(state[5]) @ bearing)
+            normals, bounds, _ = self.clearance.barrier(
+                position, leader, message[0:3], neighbour_states)
+            reference["clearance_normals"] = normals
+            reference["clearance_bounds"] = bounds
         return x0, params, reference
 
     def read_problem(self, context):
+        neighbours = None if self.num_input_ports() < 5 else \
+            self.get_input_port(4).Eval(context)
         return self.problem(*(self.get_input_port(i).Eval(context)
                               for i in range(3)),
-                            float(self.get_input_port(3).Eval(context)[0]))
+                            float(self.get_input_port(3).Eval(context)[0]),
+                            neighbours)
 
     def initial_input(self, reference):
         return reference["leader_actuation"][0]

@@ -368,15 +368,22 @@ class UnicycleFollowerMpc(FollowerMpc):
                  reverse_desired_bearing=None, stage_scale=1.0,
                  jacobian_interval=1, bearing_velocity_gain=1.0,
                  leader_velocity_filter=0.2, leader_velocity_noise=None,
-                 leader_position_sigma=1e-3):
+                 leader_position_sigma=1e-3, clearance=None):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "unicycle follower")
         w = self.weights
         undirected = 0.0 if reverse_desired_bearing is None else 1.0
-        model = UnicycleFollowerModel(params, 1.0 - 2.0 * undirected)
+        from bearing_formation.systems.mpc.clearance import (
+            unicycle_point_velocity)
+        model, clearance_weights = self.with_clearance(
+            UnicycleFollowerModel(params, 1.0 - 2.0 * undirected), clearance,
+            unicycle_point_velocity(
+                0.0 if clearance is None else clearance.look_ahead),
+            [3], [0, 1])
         super().__init__(model, horizon, period,
                          np.concatenate([w["L"], w["M"],
-                                         undirected * w["K"]]),
+                                         undirected * w["K"],
+                                         clearance_weights]),
                          np.concatenate([w["N"], undirected * w["KN"]]),
                          solver, stage_scale, jacobian_interval)
         self.desired_bearing = normalized_desired_bearing(desired_bearing)
@@ -400,10 +407,13 @@ class UnicycleFollowerMpc(FollowerMpc):
         self.DeclareVectorInputPort("bearing", 3)
         self.DeclareVectorInputPort("leader_message", MESSAGE_SIZE)
         self.DeclareVectorInputPort("distance", 1)
+        if self.clearance is not None and self.clearance.neighbours:
+            self.DeclareVectorInputPort(
+                "neighbour_states", 6 * len(self.clearance.neighbours))
         self.declare_command_output()
 
     def problem(self, pose, bearing, message, distance, course_rate=0.0,
-                holding=False):
+                holding=False, neighbour_states=None):
         """(x0, params, reference); `course_rate` is the estimated rate of
         the leader's course, `holding` the latch of the approach (see
         `update_extra_state`)."""
@@ -427,6 +437,16 @@ class UnicycleFollowerMpc(FollowerMpc):
                      "leader_heading": headings[:N, None],
                      "leader_heading_terminal": headings[N:],
                      "reverse_bearing": self.leader_frame_bearing[None]}
+        if self.clearance is not None:
+            # The point look_ahead ahead of the axle (its own odometry);
+            # the leader from the bearing and d.
+            heading = np.array([np.cos(pose[3]), np.sin(pose[3]), 0.0])
+            point = pose[0:3] + self.clearance.look_ahead * heading
+            leader = pose[0:3] + distance * (rotation_z(pose[3]) @ bearing)
+            normals, bounds, _ = self.clearance.barrier(
+                point, leader, velocity, neighbour_states)
+            reference["clearance_normals"] = normals
+            reference["clearance_bounds"] = bounds
         return x0, params, reference
 
     def _inversion(self, pose, bearing, velocity, distance, course,
@@ -446,7 +466,9 @@ class UnicycleFollowerMpc(FollowerMpc):
                             self.get_input_port(1).Eval(context), message,
                             float(self.get_input_port(3).Eval(context)[0]),
                             course_rate, bool(context.get_discrete_state(
-                                self._holding_index).get_value()[0]))
+                                self._holding_index).get_value()[0]),
+                            None if self.num_input_ports() < 5 else
+                            self.get_input_port(4).Eval(context))
 
     def update_extra_state(self, context, discrete_state):
         """Estimates the leader's velocity and the rate of its course (a

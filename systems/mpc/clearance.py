@@ -1,0 +1,208 @@
+"""Clearance rows of a follower MPC: keep away from obstacles and from the
+agents the follower knows of, as soft constraints in the least-squares
+cost (no change to the QP backends).
+
+Each body i (an obstacle, the leader, an agent that broadcasts its
+position) gives one condition on the velocity of the follower's point q,
+a first-order control barrier on its clearance c_i (distance minus radii)::
+
+    n_i . (q' - v_i) >= -alpha (c_i - c_min)
+
+with n_i the unit gradient of the distance at the current q and v_i the
+body's velocity (zero for an obstacle; the leader's communicated velocity;
+a broadcast velocity), held over the horizon like the leader's signals. It
+lets the follower approach at most at rate alpha (c - c_min), and pushes it
+away at that rate when c < c_min: the clearance obeys c' >= -alpha (c -
+c_min), so it stays above c_min or comes back to it (at alpha = 2/s a gap
+of 0.6 m below c_min shrinks to 0.1 m in 0.9 s). The condition is linear
+in q', which is linear in the MPC's state or input, at every stage.
+
+Softened with a slack: each stage adds the residual s_i = max(0, b_i - n_i
+. q') (b_i = n_i . v_i - alpha (c_i - c_min)), weighted by ``weight``: a
+squared hinge, zero while the condition holds, with the Gauss-Newton
+Jacobian -n_i dq'/d(x, u) where it binds and zero where it does not. The
+QP always has a solution; the slack left at the solution (m/s of barrier
+violation) is what `slack` returns and the follower reports. A quadratic
+penalty is not exact: against a cost pulling with weight W_v on the
+velocity, a fraction about W_v / (W_v + weight) of the demanded velocity
+change is given up (1.6 % for the quadrotor's 16500 at 1e6).
+
+q is the follower's own position (its own state estimate: odometry) for a
+quadrotor and, for a unicycle, the point ``look_ahead`` ahead of its axle
+(q' = v e_theta + l w e_theta_perp involves both commands, so the barrier
+can turn the robot around an obstacle instead of only braking in front
+of it); its radius then grows by ``look_ahead``.
+"""
+
+import dataclasses
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class KnownBody:
+    """A moving body a follower keeps clear of (the leader or a
+    broadcasting agent): its name and radius."""
+
+    name: str
+    radius: float
+
+
+class ClearanceRows:
+    """The clearance conditions of one follower (configuration only).
+
+    ``obstacles``: `ObstacleSpec`s (exact signed distances); ``radius``:
+    the follower's own; ``clearance``: c_min [m]; ``rate``: alpha [1/s];
+    ``weight``: of the squared slack; ``leader``: a `KnownBody` (positions
+    from the bearing and d, velocity from the message) or None;
+    ``neighbours``: `KnownBody`s whose position and velocity arrive on the
+    follower's ``neighbour_states`` input.
+    """
+
+    #: Rows within this margin [m/s] of binding refresh the Jacobians every
+    #: step (a row switching on between refreshes would have none).
+    REFRESH_MARGIN = 0.05
+
+    def __init__(self, obstacles=(), radius=0.3, clearance=0.1, rate=2.0,
+                 weight=1.0e6, leader=None, neighbours=(), look_ahead=0.0):
+        for name, value in (("radius", radius), ("rate", rate),
+                            ("weight", weight)):
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"clearance {name} must be positive and "
+                                 f"finite, got {value!r}")
+        if not np.isfinite(clearance) or clearance < 0:
+            raise ValueError(f"clearance must be non-negative, got "
+                             f"{clearance!r}")
+        if not np.isfinite(look_ahead) or look_ahead < 0:
+            raise ValueError(f"look_ahead must be non-negative, got "
+                             f"{look_ahead!r}")
+        self.obstacles = tuple(obstacles)
+        self.radius = float(radius) + float(look_ahead)
+        self.clearance = float(clearance)
+        self.rate = float(rate)
+        self.weight = float(weight)
+        self.leader = leader
+        self.neighbours = tuple(neighbours)
+        self.look_ahead = float(look_ahead)
+        self.bodies = tuple(o.name for o in self.obstacles) + (
+            (leader.name,) if leader is not None else ()) + tuple(
+            n.name for n in self.neighbours)
+        self.count = len(self.bodies)
+
+    def barrier(self, point, leader_position=None, leader_velocity=None,
+                neighbour_states=None):
+        """(normals (K, 3), bounds (K,), clearances (K,)) at the point q:
+        the conditions n_i . q' >= b_i."""
+        normals, bounds, gaps = [], [], []
+        for obstacle in self.obstacles:
+            distance, normal = obstacle.signed_distance_gradient(point)
+            normals.append(normal)
+            gaps.append(distance - self.radius)
+            bounds.append(0.0)
+        moving = []
+        if self.leader is not None:
+            moving.append((self.leader.radius, leader_position,
+                           leader_velocity))
+        states = np.zeros((0, 6)) if neighbour_states is None else \
+            np.reshape(neighbour_states, (-1, 6))
+        for body, state in zip(self.neighbours, states):
+            moving.append((body.radius, state[0:3], state[3:6]))
+        for radius, position, velocity in moving:
+            offset = np.asarray(point, dtype=float) - position
+            distance = np.linalg.norm(offset)
+            normal = offset / distance if distance > 1e-9 else \
+                np.array([0.0, 0.0, 1.0])
+            normals.append(normal)
+            gaps.append(distance - self.radius - radius)
+            bounds.append(float(normal @ velocity))
+        normals = np.reshape(normals, (-1, 3))
+        gaps = np.asarray(gaps, dtype=float)
+        bounds = np.asarray(bounds) - self.rate * (gaps - self.clearance)
+        return normals, bounds, gaps
+
+
+def _slack(normals, bounds, velocity):
+    """The violation max(0, b - n . q') (M, K) of each row at each stage."""
+    return np.maximum(bounds[None, :] - velocity @ normals.T, 0.0)
+
+
+class ClearanceModel:
+    """A prediction model with the clearance rows appended to its stage
+    residuals (the model's other attributes pass through).
+
+    ``point_velocity(x, u) -> (q' (M, 3), dq'/dx (M, 3, nx), dq'/du (M, 3,
+    nu))``, with the structural ``x_columns`` and ``u_columns`` it depends
+    on. The reference carries ``clearance_normals`` (K, 3) and
+    ``clearance_bounds`` (K,) from `ClearanceRows.barrier`.
+    """
+
+    def __init__(self, model, rows, point_velocity, x_columns, u_columns):
+        self._model = model
+        self.rows = rows
+        self._point_velocity = point_velocity
+        K = rows.count
+        self.nr = model.nr + K
+        rx = np.zeros((K, model.nx), dtype=bool)
+        rx[:, x_columns] = True
+        ru = np.zeros((K, model.nu), dtype=bool)
+        ru[:, u_columns] = True
+        self.residual_x_pattern = np.vstack([model.residual_x_pattern, rx])
+        self.residual_u_pattern = np.vstack([model.residual_u_pattern, ru])
+
+    def __getattr__(self, name):
+        return getattr(self._model, name)
+
+    def stage_residuals(self, x, u, ref):
+        r, Jx, Ju = self._model.stage_residuals(x, u, ref)
+        normals = ref["clearance_normals"]
+        velocity, dx, du = self._point_velocity(x, u)
+        slack = _slack(normals, ref["clearance_bounds"], velocity)
+        active = (slack > 0.0)[:, :, None]
+        Jcx = -np.einsum("kj,mjn->mkn", normals, dx) * active
+        Jcu = -np.einsum("kj,mjn->mkn", normals, du) * active
+        return (np.concatenate([r, slack], axis=1),
+                np.concatenate([Jx, Jcx], axis=1),
+                np.concatenate([Ju, Jcu], axis=1))
+
+    def slack(self, X, U, ref):
+        """The largest violation [m/s] over the plan's stages and rows."""
+        velocity = self._point_velocity(X[:U.shape[0]], U)[0]
+        slack = _slack(ref["clearance_normals"], ref["clearance_bounds"],
+                       velocity)
+        return float(slack.max()) if slack.size else 0.0
+
+    def needs_refresh(self, X, U, ref):
+        """Whether any row binds or nearly does along the plan."""
+        velocity = self._point_velocity(X[:U.shape[0]], U)[0]
+        margin = ref["clearance_bounds"][None, :] - velocity @ \
+            ref["clearance_normals"].T
+        return bool(margin.size) and bool(
+            margin.max() > -ClearanceRows.REFRESH_MARGIN)
+
+
+def quadrotor_point_velocity(x, u):
+    """q' = v, the state's entries 3:6."""
+    M, nx = x.shape
+    dx = np.zeros((M, 3, nx))
+    dx[:, :, 3:6] = np.eye(3)[None]
+    return x[:, 3:6], dx, np.zeros((M, 3, u.shape[1]))
+
+
+def unicycle_point_velocity(look_ahead):
+    """q' = v e_theta + l w e_theta_perp of the point l ahead of the axle
+    (state [g (3), theta], input [v, w])."""
+    def point_velocity(x, u):
+        M = x.shape[0]
+        c, s = np.cos(x[:, 3]), np.sin(x[:, 3])
+        v, w = u[:, 0], u[:, 1]
+        velocity = np.stack([v * c - look_ahead * w * s,
+                             v * s + look_ahead * w * c,
+                             np.zeros(M)], axis=1)
+        dx = np.zeros((M, 3, 4))
+        dx[:, 0, 3] = -v * s - look_ahead * w * c
+        dx[:, 1, 3] = v * c - look_ahead * w * s
+        du = np.zeros((M, 3, 2))
+        du[:, 0, 0], du[:, 1, 0] = c, s
+        du[:, 0, 1], du[:, 1, 1] = -look_ahead * s, look_ahead * c
+        return velocity, dx, du
+    return point_velocity
