@@ -11,6 +11,7 @@ from bearing_formation.diagrams.scenario import (
     DistanceFollowerSpec,
     MpcSpec,
     NoiseSpec,
+    ObstacleSpec,
     Scenario,
 )
 from bearing_formation.systems.bearing import normalized_desired_bearing
@@ -151,6 +152,21 @@ def team_noise():
         agents=agents, noise=THESIS_NOISE)
 
 
+def team_obstacles():
+    # Two pillars 3 m tall, 0.1 m in radius, where the unicycles would be
+    # 25-27 s into the team's run: each must go around its pillar (its
+    # range to the leader is fixed by the leader's height).
+    pillars = [ObstacleSpec(name=f"pillar_{k}", shape="cylinder",
+                            center=(x, y, 1.5), radius=0.1, height=3.0)
+               for k, (x, y) in enumerate([(-0.45, -2.6), (-1.3, 1.92)], 1)]
+    return team().replace(
+        name="team-obstacles",
+        description="The team with a pillar on each unicycle's path: the "
+                    "followers keep 0.1 m of clearance from the pillars and "
+                    "their leader while they hold their bearings.",
+        obstacles=pillars)
+
+
 SCENARIOS = {
     "ugv-tracking": ugv_tracking,
     "uav-tracking": uav_tracking,
@@ -161,6 +177,7 @@ SCENARIOS = {
     "uav-2ugv": uav_2ugv,
     "team": team,
     "team-noise": team_noise,
+    "team-obstacles": team_obstacles,
     **FORMATION_SCENARIOS,
 }
 

@@ -105,6 +105,10 @@ def _given(spec, *keys):
 
 #: The clearance a follower keeps when its scenario sets none [m].
 DEFAULT_CLEARANCE = 0.1
+#: Bearing guidance gain [1/s] of a quadrotor follower by default.
+QUADROTOR_GUIDANCE = 1.0
+#: Acceleration [m/s^2] at which a quadrotor's barrier demand ramps up.
+QUADROTOR_RAMP = 2.0
 #: Look-ahead of a unicycle's clearance point [m] (see `clearance.py`).
 UNICYCLE_LOOK_AHEAD = 0.1
 
@@ -126,7 +130,8 @@ def clearance_rows(scenario, follower, leader):
         leader=KnownBody(leader.name, leader.body_radius),
         neighbours=neighbours,
         look_ahead=UNICYCLE_LOOK_AHEAD if follower.kind == "unicycle"
-        else 0.0)
+        else 0.0,
+        ramp=QUADROTOR_RAMP if follower.kind == "quadrotor" else None)
 
 
 def _neighbour_states(builder, built, name, neighbours):
@@ -160,9 +165,14 @@ def add_mpc_follower(builder, built, follower, leader):
         period=spec.period, weights=spec.weights, solver=spec.solver,
         params=follower.plant.params,
         jacobian_interval=spec.jacobian_interval,
-        clearance=clearance_rows(built.scenario, follower.spec, leader.spec)
-        if built.scenario.obstacles or spec.clearance is not None else None,
+        clearance=clearance_rows(built.scenario, follower.spec, leader.spec),
         **_given(spec, "bearing_velocity_gain"))
+    if follower.spec.kind == "quadrotor" and \
+            spec.bearing_velocity_gain is None:
+        # Kept clear of its leader the follower flies at several times the
+        # thesis' 0.13 m, where the bearing alone converges slowly: the
+        # bearing guidance k = 1/s (README, "Safe formations").
+        settings["bearing_velocity_gain"] = QUADROTOR_GUIDANCE
     if follower.spec.kind == "quadrotor":
         if leader.spec.kind == "quadrotor":
             message = _quadrotor_message(builder, name, leader)

@@ -189,3 +189,78 @@ def test_report_lists_clearance_and_collisions(tmp_path):
     text = open(write_report(summary, "d", [], str(tmp_path))).read()
     assert "Minimum clearance: -0.100 m; a -0.1 m (radius 0.140 m)." in text
     assert "| a / pillar | 0.50 | 0.25 |" in text
+
+
+# ---- the followers' clearance rows ------------------------------------
+
+def test_clearance_rows_jacobians_match_finite_differences():
+    from bearing_formation.systems.mpc.clearance import (
+        ClearanceModel, ClearanceRows, KnownBody, unicycle_point_velocity)
+    from bearing_formation.systems.mpc.unicycle_follower import (
+        UnicycleFollowerModel)
+    rows = ClearanceRows([ObstacleSpec(**PILLAR)], radius=0.14,
+                         leader=KnownBody("leader", 0.3), look_ahead=0.1)
+    model = ClearanceModel(UnicycleFollowerModel(), rows,
+                           unicycle_point_velocity(0.1), [3], [0, 1])
+    assert model.nr == 8 + 2
+    point = np.array([1.7, 0.05, 0.0])
+    ref = rows.reference(3, 0.001, point, leader_position=np.array(
+        [1.5, 0.3, 2.0]), leader_velocity=np.array([0.1, 0.0, 0.0]))
+    # Driving at the pillar at 0.3 m/s: its row binds, the leader's not.
+    x = np.array([[0.6, 0.6, 0.52, 0.05]] * 3)
+    u = np.array([[0.3, 0.2]] * 3)
+    base = {"bearing": x[:, :3], "input_reference": np.zeros((1, 2)),
+            "leader_heading": np.zeros((1, 1)),
+            "reverse_bearing": np.zeros((1, 3)),
+            "bearing_scale": np.ones((1, 1))}
+    ref.update(base)
+    r, Jx, Ju = model.stage_residuals(x, u, ref)
+    assert r[0, 8] > 0.0 and r[0, 9] == 0.0
+    np.testing.assert_allclose(model.slack(np.vstack([x, x[:1]]), u, ref),
+                               r[:, 8:].max(), atol=1e-12)
+    step = 1e-7
+    for j in range(2):
+        du = np.zeros(2)
+        du[j] = step
+        numeric = (model.stage_residuals(x, u + du, ref)[0][:, 8:]
+                   - r[:, 8:]) / step
+        np.testing.assert_allclose(Ju[:, 8:, j], numeric, atol=1e-5)
+    dx = np.zeros(4)
+    dx[3] = step
+    numeric = (model.stage_residuals(x + dx, u, ref)[0][:, 8:]
+               - r[:, 8:]) / step
+    np.testing.assert_allclose(Jx[:, 8:, 3], numeric, atol=1e-5)
+
+
+def test_projected_reference_meets_the_condition():
+    from bearing_formation.systems.mpc.clearance import ClearanceRows
+    normals = np.array([[1.0, 0.0, 0.0]])
+    value = ClearanceRows.project(normals, np.array([0.4]),
+                                  np.array([0.1, 0.2, 0.0]), np.eye(3),
+                                  np.ones(3))
+    np.testing.assert_allclose(value, [0.4, 0.2, 0.0], atol=1e-12)
+    # Already safe: unchanged.
+    np.testing.assert_allclose(ClearanceRows.project(
+        normals, np.array([0.0]), value, np.eye(3), np.ones(3)), value)
+
+
+def test_obstacle_at_the_formation_point_uses_slack_and_runs_on():
+    from bearing_formation.diagrams.build import build
+    from bearing_formation.diagrams.metrics import summarize
+    # uav-uav: pushed off its leader (the thesis' overlapping start), the
+    # follower slides back along its bearing into a ball that sits where
+    # its formation point lies.
+    data = scenario_to_dict(get_scenario("uav-uav"))
+    data["obstacles"] = [{"name": "ball", "shape": "sphere",
+                          "center": [-0.45, -0.45, 0.6], "radius": 0.2}]
+    run = build(scenario_from_dict(data)).simulate(3.0)
+    summary = summarize(run)
+    entry = summary["mpc"]["uav_follower"]
+    assert entry["failures"] == 0
+    assert entry["clearance"]["bodies"] == ["ball", "uav_leader"]
+    assert entry["clearance"]["slack_max_mps"] > 1e-3
+    assert entry["clearance"]["slack_steps"] > 0
+    for log in run.agents.values():
+        assert np.all(np.isfinite(log.pose))
+    assert summary["duration_s"] == 3.0
+    assert np.isfinite(summary["agents"]["uav_follower"]["min_clearance_m"])

@@ -59,12 +59,9 @@ class ClearanceRows:
     follower's ``neighbour_states`` input.
     """
 
-    #: Rows within this margin [m/s] of binding refresh the Jacobians every
-    #: step (a row switching on between refreshes would have none).
-    REFRESH_MARGIN = 0.05
-
     def __init__(self, obstacles=(), radius=0.3, clearance=0.1, rate=2.0,
-                 weight=1.0e6, leader=None, neighbours=(), look_ahead=0.0):
+                 weight=1.0e4, leader=None, neighbours=(), look_ahead=0.0,
+                 ramp=None):
         for name, value in (("radius", radius), ("rate", rate),
                             ("weight", weight)):
             if not np.isfinite(value) or value <= 0:
@@ -84,10 +81,43 @@ class ClearanceRows:
         self.leader = leader
         self.neighbours = tuple(neighbours)
         self.look_ahead = float(look_ahead)
+        self.ramp = None if ramp is None else float(ramp)
         self.bodies = tuple(o.name for o in self.obstacles) + (
             (leader.name,) if leader is not None else ()) + tuple(
             n.name for n in self.neighbours)
         self.count = len(self.bodies)
+
+    def reference(self, horizon, step, point, velocity=None, **bodies):
+        """The reference entries ``clearance_normals`` (1, K, 3) and
+        ``clearance_bounds`` (horizon, K) at the point q moving at
+        `velocity`: with ``ramp`` [m/s^2] set (a quadrotor, whose velocity
+        is a state), a bound above n . q'_now is reached at that
+        acceleration along the horizon, so that no stage asks for a jump
+        the dynamics cannot make."""
+        normals, bounds, _ = self.barrier(point, **bodies)
+        bounds = np.tile(bounds, (horizon, 1))
+        if self.ramp is not None and velocity is not None:
+            now = normals @ velocity
+            reach = now[None, :] + self.ramp * step * np.arange(
+                1, horizon + 1)[:, None]
+            bounds = np.minimum(bounds, np.maximum(reach, now[None, :]))
+        return {"clearance_normals": normals[None],
+                "clearance_bounds": bounds}
+
+    @staticmethod
+    def project(normals, bounds, value, jacobian, metric):
+        """`value` (the follower's reference input or velocity) moved, in
+        the norm of `metric` (the weights of its tracking term), until the
+        point velocity ``jacobian @ value`` meets each condition n_i . q'
+        >= b_i (one pass over the rows; exact for one binding row)."""
+        value = np.array(value, dtype=float)
+        for normal, bound in zip(normals, bounds):
+            a = jacobian.T @ normal
+            scaled = a / metric
+            gap = bound - a @ value
+            if gap > 0.0 and a @ scaled > 1e-12:
+                value = value + scaled * gap / (a @ scaled)
+        return value
 
     def barrier(self, point, leader_position=None, leader_velocity=None,
                 neighbour_states=None):
@@ -122,8 +152,9 @@ class ClearanceRows:
 
 
 def _slack(normals, bounds, velocity):
-    """The violation max(0, b - n . q') (M, K) of each row at each stage."""
-    return np.maximum(bounds[None, :] - velocity @ normals.T, 0.0)
+    """The violation max(0, b - n . q') (M, K) of each row at each stage
+    (normals (1, K, 3); bounds (M, K), or (1, K) held)."""
+    return np.maximum(bounds - velocity @ normals[0].T, 0.0)
 
 
 class ClearanceModel:
@@ -133,7 +164,7 @@ class ClearanceModel:
     ``point_velocity(x, u) -> (q' (M, 3), dq'/dx (M, 3, nx), dq'/du (M, 3,
     nu))``, with the structural ``x_columns`` and ``u_columns`` it depends
     on. The reference carries ``clearance_normals`` (K, 3) and
-    ``clearance_bounds`` (K,) from `ClearanceRows.barrier`.
+    ``clearance_bounds`` (N, K) from `ClearanceRows.reference`.
     """
 
     def __init__(self, model, rows, point_velocity, x_columns, u_columns):
@@ -158,8 +189,8 @@ class ClearanceModel:
         velocity, dx, du = self._point_velocity(x, u)
         slack = _slack(normals, ref["clearance_bounds"], velocity)
         active = (slack > 0.0)[:, :, None]
-        Jcx = -np.einsum("kj,mjn->mkn", normals, dx) * active
-        Jcu = -np.einsum("kj,mjn->mkn", normals, du) * active
+        Jcx = -np.einsum("kj,mjn->mkn", normals[0], dx) * active
+        Jcu = -np.einsum("kj,mjn->mkn", normals[0], du) * active
         return (np.concatenate([r, slack], axis=1),
                 np.concatenate([Jx, Jcx], axis=1),
                 np.concatenate([Ju, Jcu], axis=1))
@@ -171,13 +202,14 @@ class ClearanceModel:
                        velocity)
         return float(slack.max()) if slack.size else 0.0
 
-    def needs_refresh(self, X, U, ref):
-        """Whether any row binds or nearly does along the plan."""
+    def active_rows(self, X, U, ref):
+        """Which rows bind at some stage of the plan (K,): the Jacobians
+        are refreshed when this set changes (a row switching on between
+        refreshes would have a zero Jacobian)."""
         velocity = self._point_velocity(X[:U.shape[0]], U)[0]
-        margin = ref["clearance_bounds"][None, :] - velocity @ \
-            ref["clearance_normals"].T
-        return bool(margin.size) and bool(
-            margin.max() > -ClearanceRows.REFRESH_MARGIN)
+        return np.any(_slack(ref["clearance_normals"],
+                             ref["clearance_bounds"], velocity) > 0.0,
+                      axis=0)
 
 
 def quadrotor_point_velocity(x, u):

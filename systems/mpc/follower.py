@@ -88,6 +88,7 @@ class WarmStart:
         self.generation = 0  # stamp of the Jacobians' refresh (cache key)
         self.steps_since_refresh = 0
         self.solver = {}  # the backend's own: multipliers, factor, rho
+        self.clearance_active = None  # rows binding at the last refresh
 
     def __deepcopy__(self, memo):
         other = WarmStart.__new__(WarmStart)
@@ -292,9 +293,14 @@ class FollowerMpc(LeafSystem):
         start = time.perf_counter()
         X, U = self._guess(plan, x0, reference)
         refresh = warm.jacobians is None or \
-            warm.steps_since_refresh >= self.jacobian_interval or (
-                self.clearance is not None
-                and self.model.needs_refresh(X, U, reference))
+            warm.steps_since_refresh >= self.jacobian_interval
+        if self.clearance is not None:
+            # A clearance row switching on or off: new Jacobians now.
+            active = self.model.active_rows(X, U, reference)
+            refresh = refresh or warm.clearance_active is None or \
+                bool(np.any(active != warm.clearance_active))
+            if refresh:
+                warm.clearance_active = active
         self.qp.linearize(x0, X, U, params, reference, refresh, warm)
         linearized = time.perf_counter()
         X[0] = x0

@@ -344,10 +344,17 @@ class QuadrotorFollowerMpc(FollowerMpc):
             # and d; velocities from the message and the broadcasts.
             position = state[0:3]
             leader = position + distance * (rotation_z(state[5]) @ bearing)
-            normals, bounds, _ = self.clearance.barrier(
-                position, leader, message[0:3], neighbour_states)
-            reference["clearance_normals"] = normals
-            reference["clearance_bounds"] = bounds
+            rows = self.clearance.reference(
+                self.qp.N, self.qp.h, position, state[6:9],
+                leader_position=leader, leader_velocity=message[0:3],
+                neighbour_states=neighbour_states)
+            reference.update(rows)
+            # The velocity to match, moved onto the safe side of every
+            # condition (its final bound, not the ramp).
+            reference["velocity_reference"] = self.clearance.project(
+                rows["clearance_normals"][0], rows["clearance_bounds"][-1],
+                reference["velocity_reference"][0], np.eye(3),
+                self.weights["D"][0:3])[None]
         return x0, params, reference
 
     def read_problem(self, context):

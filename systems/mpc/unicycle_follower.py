@@ -443,10 +443,19 @@ class UnicycleFollowerMpc(FollowerMpc):
             heading = np.array([np.cos(pose[3]), np.sin(pose[3]), 0.0])
             point = pose[0:3] + self.clearance.look_ahead * heading
             leader = pose[0:3] + distance * (rotation_z(pose[3]) @ bearing)
-            normals, bounds, _ = self.clearance.barrier(
-                point, leader, velocity, neighbour_states)
-            reference["clearance_normals"] = normals
-            reference["clearance_bounds"] = bounds
+            rows = self.clearance.reference(
+                N, h, point, leader_position=leader,
+                leader_velocity=velocity, neighbour_states=neighbour_states)
+            reference.update(rows)
+            # The guidance (v, w) moved onto the safe side of every
+            # condition, in the metric of its weights M.
+            lateral = np.array([-heading[1], heading[0], 0.0])
+            jacobian = np.stack([heading,
+                                 self.clearance.look_ahead * lateral], axis=1)
+            reference["input_reference"] = self.clearance.project(
+                rows["clearance_normals"][0], rows["clearance_bounds"][-1],
+                reference["input_reference"][0], jacobian,
+                self.weights["M"])[None]
         return x0, params, reference
 
     def _inversion(self, pose, bearing, velocity, distance, course,

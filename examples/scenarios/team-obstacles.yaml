@@ -1,0 +1,91 @@
+name: team-obstacles
+description: 'The team with a pillar on each unicycle''s path: the followers keep
+  0.1 m of clearance from the pillars and their leader while they hold their bearings.'
+agents:
+- name: uav_leader
+  kind: quadrotor
+  role: leader
+  position: [0.0, 0.0, 1.0]
+  heading: 0.0
+  velocity: [0.1, 0.0, 0.0]
+  controller: {type: tracking}
+- name: uav_follower
+  kind: quadrotor
+  role: follower
+  position: [-0.15, 0.0, 1.04]
+  heading: 0.0
+  velocity: [0.1, 0.0, -0.46]
+  controller:
+    leader: uav_leader
+    desired_bearing: [0.6, 0.6, 0.52915]
+    horizon: 80
+    period: 0.001
+    solver: auto
+    distance: 'true'
+    nominal_distance: 1.0
+    jacobian_interval: 10
+    weights: {}
+    type: mpc
+- name: ugv_1
+  kind: unicycle
+  role: follower
+  position: [-0.3, 0.0, 0.0]
+  heading: 0.0
+  velocity: [0.0, 0.0, 0.0]
+  controller:
+    leader: uav_leader
+    desired_bearing: [0.6029009032936056, 0.6029009032936056, 0.5225141161877915]
+    horizon: 80
+    period: 0.001
+    solver: auto
+    distance: 'true'
+    nominal_distance: 1.0
+    jacobian_interval: 10
+    weights: {}
+    type: mpc
+- name: ugv_2
+  kind: unicycle
+  role: follower
+  position: [0.3, 0.0, 0.0]
+  heading: 0.0
+  velocity: [0.0, 0.0, 0.0]
+  controller:
+    leader: uav_leader
+    desired_bearing: [0.6029009032936056, -0.6029009032936056, 0.5225141161877915]
+    horizon: 80
+    period: 0.001
+    solver: auto
+    distance: 'true'
+    nominal_distance: 1.0
+    jacobian_interval: 10
+    weights: {}
+    type: mpc
+reference:
+  speed: 0.05
+  turn_rates:
+  - [0.0, 0.0]
+  - [10.0, 0.02]
+  - [20.0, 0.0]
+  - [30.0, -0.02]
+  - [40.0, 0.0]
+  altitude: 2.0
+  start: [0.0, 0.0, 0.0]
+duration: 50.0
+noise:
+  velocity: {}
+  bearing: 0.0
+  period: 0.001
+log_period: 0.01
+simulator: {integration_scheme: runge_kutta3, max_step_size: 0.001, accuracy: 0.0001,
+  use_error_control: false}
+obstacles:
+- name: pillar_1
+  shape: cylinder
+  center: [-0.45, -2.6, 1.5]
+  radius: 0.1
+  height: 3.0
+- name: pillar_2
+  shape: cylinder
+  center: [-1.3, 1.92, 1.5]
+  radius: 0.1
+  height: 3.0
