@@ -264,3 +264,24 @@ def test_obstacle_at_the_formation_point_uses_slack_and_runs_on():
         assert np.all(np.isfinite(log.pose))
     assert summary["duration_s"] == 3.0
     assert np.isfinite(summary["agents"]["uav_follower"]["min_clearance_m"])
+
+
+@pytest.mark.slow
+def test_unicycle_driving_straight_at_a_pillar_goes_around_it():
+    from bearing_formation.diagrams.build import build
+    from bearing_formation.diagrams.metrics import summarize
+    # ugv_1 starts 4 m behind its formation point, heading straight at it
+    # (+x) with a pillar 1.2 m ahead on that line.
+    data = scenario_to_dict(get_scenario("uav-ugv"))
+    data["agents"][1]["position"] = [-5.0, -2.3, 0.0]
+    data["obstacles"] = [dict(PILLAR, center=[-3.8, -2.25, 1.5])]
+    run = build(scenario_from_dict(data)).simulate(10.0)
+    summary = summarize(run)
+    assert summary["collisions"] == []
+    assert summary["agents"]["ugv_1"]["min_clearance_m"] >= 0.05
+    assert summary["mpc"]["ugv_1"]["failures"] == 0
+    pose = run.agents["ugv_1"].pose
+    assert pose[0, -1] > -3.0  # past the pillar
+    passing = np.abs(pose[0] + 3.8) < 0.05
+    # It went round (beside the pillar by more than the two radii).
+    assert np.min(np.abs(pose[1, passing] + 2.25)) > 0.1 + 0.14

@@ -21,7 +21,8 @@ from bearing_formation.diagrams.scenario import (
 
 EXPECTED = {"ugv-tracking", "uav-tracking", "ugv-distance-lf", "ugv-ugv",
             "uav-uav", "uav-ugv", "uav-2ugv", "team", "team-noise",
-            "bearing-leaderless", "bearing-tracking", "bearing-quadrotors"}
+            "team-obstacles", "bearing-leaderless", "bearing-tracking",
+            "bearing-quadrotors"}
 
 
 def _run(name, duration=None, seed=None):
@@ -235,6 +236,12 @@ def _edge(summary, observer):
     return next(e for e in summary["edges"] if e["from"] == observer)
 
 
+def _assert_no_collision_after_2_s(summary):
+    """Issue 15: the thesis' overlapping start is separated within 2 s."""
+    from bearing_formation.diagrams.clearance import collisions_after
+    assert collisions_after(summary["collisions"], 2.0) == []
+
+
 @pytest.mark.slow
 def test_uav_uav_meets_its_targets_over_50_s():
     _, summary = _run("uav-uav")
@@ -247,6 +254,7 @@ def test_uav_uav_meets_its_targets_over_50_s():
     assert follower["actuator_peak"] <= 1100.0 + 1e-9
     assert summary["mpc"]["uav_follower"]["failures"] == 0
     _assert_quadrotor_holds_its_bearing(summary, "uav_follower")
+    _assert_no_collision_after_2_s(summary)
 
 
 def _assert_quadrotor_holds_its_bearing(summary, follower):
@@ -262,6 +270,7 @@ def _assert_quadrotor_holds_its_bearing(summary, follower):
 def test_ugv_ugv_meets_its_target_over_50_s():
     _, summary = _run("ugv-ugv")
     assert _edge(summary, "ugv_follower")["bearing_error"]["final"] < 0.02
+    _assert_no_collision_after_2_s(summary)
 
 
 @pytest.mark.slow
@@ -284,6 +293,18 @@ def test_team_meets_the_reachable_targets_over_50_s(distance):
     # No two robots meet (the unicycles' relative headings are free).
     assert summary["min_separation_m"] > 0.1
     _assert_quadrotor_holds_its_bearing(summary, "uav_follower")
+    _assert_no_collision_after_2_s(summary)
+
+
+@pytest.mark.slow
+def test_team_obstacles_goes_round_the_pillars_over_50_s():
+    _, summary = _run("team-obstacles")
+    assert summary["collisions"] == []
+    assert summary["min_clearance_m"] >= 0.05
+    assert all(s["failures"] == 0 for s in summary["mpc"].values())
+    assert _edge(summary, "uav_follower")["bearing_error"]["final"] < 0.01
+    for ugv in ("ugv_1", "ugv_2"):
+        assert _edge(summary, ugv)["bearing_error"]["final"] < 0.02, ugv
 
 
 def _assert_unicycles_hold_their_bearing(summary, max_after_20s, final,
@@ -311,6 +332,7 @@ def test_unicycles_hold_their_own_frame_bearing_through_the_turns(name):
     _, summary = _run(name)
     _assert_unicycles_hold_their_bearing(summary, 0.02, 1e-3, 20.0)
     assert summary["min_separation_m"] > 0.3
+    _assert_no_collision_after_2_s(summary)
 
 
 @pytest.mark.slow
@@ -320,3 +342,4 @@ def test_team_noise_keeps_every_follower_near_its_bearing(seed):
     for edge in summary["edges"]:
         assert edge["bearing_error"]["final"] < 0.1, edge["from"]
     _assert_unicycles_hold_their_bearing(summary, 0.1, 0.02)
+    _assert_no_collision_after_2_s(summary)
