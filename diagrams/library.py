@@ -154,17 +154,23 @@ def team_noise():
 
 def team_obstacles():
     # Two pillars 3 m tall, 0.1 m in radius, where the unicycles would be
-    # 25-27 s into the team's run: each must go around its pillar (its
-    # range to the leader is fixed by the leader's height).
+    # about 25 s into the team's run: each must go around its pillar (its
+    # range to the leader is fixed by the leader's height). The quadrotor
+    # follower starts clear of its leader, at its place in the formation
+    # (0.78 m, clearance 0.125 m), not at the thesis' overlapping start
+    # (that is `team`).
     pillars = [ObstacleSpec(name=f"pillar_{k}", shape="cylinder",
                             center=(x, y, 1.5), radius=0.1, height=3.0)
-               for k, (x, y) in enumerate([(-0.45, -2.6), (-1.3, 1.92)], 1)]
+               for k, (x, y) in enumerate([(-1.65, -1.41), (-1.3, 1.92)],
+                                          1)]
+    follower = dataclasses.replace(UAV_FOLLOWER, position=(-0.45, -0.48, 0.59),
+                                   velocity=(0.1, 0.0, 0.0))
     return team().replace(
         name="team-obstacles",
         description="The team with a pillar on each unicycle's path: the "
                     "followers keep 0.1 m of clearance from the pillars and "
                     "their leader while they hold their bearings.",
-        obstacles=pillars)
+        agents=[UAV_LEADER, follower, UGV_1, UGV_2], obstacles=pillars)
 
 
 SCENARIOS = {

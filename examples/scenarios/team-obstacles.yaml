@@ -12,9 +12,9 @@ agents:
 - name: uav_follower
   kind: quadrotor
   role: follower
-  position: [-0.15, 0.0, 1.04]
+  position: [-0.45, -0.48, 0.59]
   heading: 0.0
-  velocity: [0.1, 0.0, -0.46]
+  velocity: [0.1, 0.0, 0.0]
   controller:
     leader: uav_leader
     desired_bearing: [0.6, 0.6, 0.52915]
@@ -81,7 +81,7 @@ simulator: {integration_scheme: runge_kutta3, max_step_size: 0.001, accuracy: 0.
 obstacles:
 - name: pillar_1
   shape: cylinder
-  center: [-0.45, -2.6, 1.5]
+  center: [-1.65, -1.41, 1.5]
   radius: 0.1
   height: 3.0
 - name: pillar_2
