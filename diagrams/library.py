@@ -61,11 +61,15 @@ def ugv_distance_lf():
         ])
 
 
+# Kept clear of its leader (Safe formations, README) the follower flies at
+# 0.78 m instead of the thesis' 0.13 m, where the bearing terms alone
+# converge slowly (0.62 after 10 s): the bearing guidance k = 1/s.
 UAV_FOLLOWER = AgentSpec(
     name="uav_follower", kind="quadrotor", role="follower",
     position=(-0.15, 0.0, 1.04), velocity=(0.1, 0.0, -0.46),
     controller=MpcSpec(leader="uav_leader",
-                       desired_bearing=(0.6, 0.6, 0.52915)))
+                       desired_bearing=(0.6, 0.6, 0.52915),
+                       bearing_velocity_gain=1.0))
 UGV_1 = AgentSpec(
     name="ugv_1", kind="unicycle", role="follower", position=(-0.3, 0.0, 0.0),
     controller=MpcSpec(leader="uav_leader",
@@ -163,7 +167,8 @@ def team_obstacles():
                             center=(x, y, 1.5), radius=0.1, height=3.0)
                for k, (x, y) in enumerate([(-1.65, -1.41), (-1.3, 1.92)],
                                           1)]
-    follower = dataclasses.replace(UAV_FOLLOWER, position=(-0.45, -0.48, 0.59),
+    follower = dataclasses.replace(UAV_FOLLOWER,
+                                   position=(-0.45, -0.48, 0.59),
                                    velocity=(0.1, 0.0, 0.0))
     return team().replace(
         name="team-obstacles",

@@ -105,8 +105,6 @@ def _given(spec, *keys):
 
 #: The clearance a follower keeps when its scenario sets none [m].
 DEFAULT_CLEARANCE = 0.1
-#: Bearing guidance gain [1/s] of a quadrotor follower by default.
-QUADROTOR_GUIDANCE = 1.0
 #: Acceleration [m/s^2] at which a quadrotor's barrier demand ramps up.
 QUADROTOR_RAMP = 2.0
 #: Look-ahead of a unicycle's clearance point [m] (see `clearance.py`).
@@ -167,12 +165,6 @@ def add_mpc_follower(builder, built, follower, leader):
         jacobian_interval=spec.jacobian_interval,
         clearance=clearance_rows(built.scenario, follower.spec, leader.spec),
         **_given(spec, "bearing_velocity_gain"))
-    if follower.spec.kind == "quadrotor" and \
-            spec.bearing_velocity_gain is None:
-        # Kept clear of its leader the follower flies at several times the
-        # thesis' 0.13 m, where the bearing alone converges slowly: the
-        # bearing guidance k = 1/s (README, "Safe formations").
-        settings["bearing_velocity_gain"] = QUADROTOR_GUIDANCE
     if follower.spec.kind == "quadrotor":
         if leader.spec.kind == "quadrotor":
             message = _quadrotor_message(builder, name, leader)

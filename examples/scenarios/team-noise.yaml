@@ -24,6 +24,7 @@ agents:
     distance: 'true'
     nominal_distance: 1.0
     jacobian_interval: 10
+    bearing_velocity_gain: 1.0
     weights: {}
     type: mpc
 - name: ugv_1
