@@ -12,7 +12,7 @@ from bearing_formation.diagrams.clearance import (
     clearance_summary, collision_intervals, collisions_after)
 from bearing_formation.diagrams.cli import main
 from bearing_formation.diagrams.library import get_scenario
-from bearing_formation.diagrams.plots import plot_clearance, plot_trajectories
+from bearing_formation.diagrams.plots import draw_obstacles, plot_clearance
 from bearing_formation.diagrams.report import write_report
 from bearing_formation.diagrams.scenario import (
     AgentSpec, ObstacleSpec, default_radius)
@@ -176,6 +176,21 @@ def test_clearances_count_radii_and_obstacles(tmp_path):
         safety["collisions"][1:]
     assert plot_clearance(run, str(tmp_path)).endswith("clearance.png")
     assert (tmp_path / "clearance.png").stat().st_size > 0
+
+
+def test_every_obstacle_shape_is_drawn_in_2d_and_3d():
+    from matplotlib.figure import Figure
+    obstacles = [ObstacleSpec(**PILLAR),
+                 ObstacleSpec("ball", "sphere", (1, 1, 1), radius=0.5),
+                 ObstacleSpec("crate", "box", (0, 0, 0), size=(2, 1, 4))]
+    fig = Figure()
+    flat = fig.add_subplot(1, 2, 1)
+    draw_obstacles(flat, obstacles)
+    assert len(flat.patches) == 3  # two discs and a rectangle
+    solid = fig.add_subplot(1, 2, 2, projection="3d")
+    draw_obstacles(solid, obstacles, three_d=True)
+    # Pillar: 2 rims + 4 sides; ball: 5 circles; box: 12 edges.
+    assert len(solid.lines) == 6 + 5 + 12
 
 
 def test_report_lists_clearance_and_collisions(tmp_path):
