@@ -25,6 +25,20 @@ BEARING_COLOUR = Rgba(0.85, 0.1, 0.85, 0.9)  # magenta: no agent's colour
 CAMERA_DISTANCE = 2.5
 
 
+def _draw_obstacles(meshcat, obstacles):
+    """Each obstacle at its place, grey and half transparent."""
+    for obstacle in obstacles:
+        if obstacle.shape == "sphere":
+            shape = Sphere(obstacle.radius)
+        elif obstacle.shape == "cylinder":
+            shape = Cylinder(obstacle.radius, obstacle.height)
+        else:
+            shape = Box(*obstacle.size)
+        path = f"/obstacles/{obstacle.name}"
+        meshcat.SetObject(path, shape, Rgba(0.5, 0.5, 0.5, 0.5))
+        meshcat.SetTransform(path, RigidTransform(list(obstacle.center)))
+
+
 def _rod_pose(a, b):
     """Pose of a unit rod (along z) from a to b, and its length."""
     direction = b - a
@@ -52,6 +66,7 @@ def add_paths_and_bearings(run, meshcat, animation, fps):
     for observer, target, _, _ in edges:
         meshcat.SetObject(f"/bearings/{observer}_to_{target}",
                           Cylinder(0.004, 1.0), BEARING_COLOUR)
+    _draw_obstacles(meshcat, run.scenario.obstacles)
     times = run.agents[next(iter(run.agents))].times
     frames = np.arange(0.0, times[-1] + 1e-9, 1.0 / fps)
     indices = np.searchsorted(times, frames).clip(0, times.size - 1)

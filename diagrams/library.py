@@ -12,6 +12,7 @@ from bearing_formation.diagrams.scenario import (
     DistanceFollowerSpec,
     MpcSpec,
     NoiseSpec,
+    ObstacleSpec,
     Scenario,
 )
 from bearing_formation.systems.bearing import normalized_desired_bearing
@@ -178,6 +179,32 @@ def team_faults():
         ])
 
 
+def team_obstacles():
+    # Two pillars 3 m tall, 0.1 m in radius, where the unicycles would be
+    # about 25 s into the team's run: each must go around its pillar (its
+    # range to the leader is fixed by the leader's height). The quadrotor
+    # follower starts clear of its leader, at its place in the formation
+    # (0.78 m, clearance 0.125 m), not at the thesis' overlapping start
+    # (that is `team`).
+    pillars = [ObstacleSpec(name=f"pillar_{k}", shape="cylinder",
+                            center=(x, y, 1.5), radius=0.1, height=3.0)
+               for k, (x, y) in enumerate([(-1.65, -1.41), (-1.3, 1.92)],
+                                          1)]
+    # Kept clear of its leader the follower flies at 0.78 m instead of the
+    # thesis' 0.13 m, where the bearing terms alone converge slowly (0.62
+    # after 10 s): the bearing guidance k = 1/s.
+    follower = dataclasses.replace(
+        UAV_FOLLOWER, position=(-0.45, -0.48, 0.59), velocity=(0.1, 0.0, 0.0),
+        controller=dataclasses.replace(UAV_FOLLOWER.controller,
+                                       bearing_velocity_gain=1.0))
+    return team().replace(
+        name="team-obstacles",
+        description="The team with a pillar on each unicycle's path: the "
+                    "followers keep 0.1 m of clearance from the pillars and "
+                    "their leader while they hold their bearings.",
+        agents=[UAV_LEADER, follower, UGV_1, UGV_2], obstacles=pillars)
+
+
 SCENARIOS = {
     "ugv-tracking": ugv_tracking,
     "uav-tracking": uav_tracking,
@@ -189,6 +216,7 @@ SCENARIOS = {
     "team": team,
     "team-noise": team_noise,
     "team-faults": team_faults,
+    "team-obstacles": team_obstacles,
     **FORMATION_SCENARIOS,
 }
 

@@ -168,6 +168,12 @@ def summarize_agents(run):
         else None
     if scenario.faults:
         summary["faults"] = fault_summary(run)
+    # Bodies with a size: clearances to agents and obstacles, collisions.
+    from bearing_formation.diagrams.clearance import clearance_summary
+    safety = clearance_summary(run)
+    for name, entry in safety.pop("agents").items():
+        summary["agents"][name].update(entry)
+    summary.update(safety)
     return summary
 
 

@@ -23,6 +23,7 @@ from bearing_formation.diagrams.scenario import (
     FaultSpec,
     MpcSpec,
     NoiseSpec,
+    ObstacleSpec,
     ReferenceSpec,
     Scenario,
     SimulatorSpec,
@@ -59,6 +60,8 @@ def _to_dict(obj):
             continue  # not set: the file leaves the key out
         if field.name in inactive:
             continue  # has no effect here (and holds its default)
+        if field.name == "obstacles" and not value:
+            continue  # none: the file leaves the key out
         if dataclasses.is_dataclass(value):
             value = _to_dict(value)
         elif isinstance(value, (list, tuple)) and value and \
@@ -115,7 +118,8 @@ def _build(cls, data, path, convert=None):
         # Dataclass checks report paths relative to their own level.
         if path and not message.startswith(("agents", "noise", "reference",
                                              "simulator", "duration",
-                                             "log_period", "faults")):
+                                             "log_period", "faults",
+                                             "obstacles")):
             message = f"{path}: {message}"
         raise ScenarioFileError(message) from None
     except TypeError as error:
@@ -164,6 +168,24 @@ def _faults(data, path):
     return faults
 
 
+def _obstacles(data, path):
+    if not isinstance(data, list):
+        raise ScenarioFileError(f"{path}: must be a list of obstacles")
+    obstacles = []
+    for k, item in enumerate(data):
+        try:
+            obstacles.append(_build(ObstacleSpec, item, f"{path}[{k}]"))
+        except ScenarioFileError as error:
+            message = str(error)
+            # ObstacleSpec checks itself as `obstacle` before the scenario
+            # knows its index.
+            prefix = f"{path}[{k}]: obstacle"
+            if message.startswith(prefix):
+                message = f"{path}[{k}]" + message[len(prefix):]
+            raise ScenarioFileError(message) from None
+    return obstacles
+
+
 def scenario_from_dict(data):
     if not isinstance(data, dict):
         raise ScenarioFileError("the file must hold a mapping of scenario "
@@ -177,6 +199,7 @@ def scenario_from_dict(data):
         "noise": lambda v, p: _build(NoiseSpec, v, p),
         "simulator": lambda v, p: _build(SimulatorSpec, v, p),
         "faults": _faults,
+        "obstacles": _obstacles,
     })
 
 

@@ -88,6 +88,7 @@ class WarmStart:
         self.generation = 0  # stamp of the Jacobians' refresh (cache key)
         self.steps_since_refresh = 0
         self.solver = {}  # the backend's own: multipliers, factor, rho
+        self.clearance_active = None  # rows binding at the last refresh
 
     def __deepcopy__(self, memo):
         other = WarmStart.__new__(WarmStart)
@@ -159,6 +160,9 @@ class FollowerMpc(LeafSystem):
         self._command_index = self.DeclareDiscreteState(model.nu)
         self._plan_index = self.DeclareDiscreteState(self.qp.n + 1)
         self._statistics_index = self.DeclareDiscreteState(len(STATISTICS))
+        # [last, largest, steps with any] clearance slack [m/s] (see
+        # `clearance.py`; zeros without clearance rows).
+        self._slack_index = self.DeclareDiscreteState(3)
         self._warm_start_index = self.DeclareAbstractState(
             AbstractValue.Make(WarmStart()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0,
@@ -197,6 +201,7 @@ class FollowerMpc(LeafSystem):
         self._age_port = self.DeclareVectorInputPort("message_age", 1)
         self._fault_index = self.DeclareDiscreteState(len(FAULT_HANDLING))
         self.DeclareStateOutputPort("fault_handling", self._fault_index)
+        self.DeclareStateOutputPort("clearance_slack", self._slack_index)
         return port
 
     # ---- faults (issue 16) --------------------------------------------
@@ -255,6 +260,24 @@ class FollowerMpc(LeafSystem):
             return predicted
         faults[2] = 0
         return None
+
+    # ---- clearance rows (`clearance.py`) -----------------------------
+    @staticmethod
+    def with_clearance(model, clearance, point_velocity, x_columns,
+                       u_columns):
+        """The model with `clearance`'s rows appended (the model itself
+        without rows) and the weights of those rows."""
+        if clearance is None or clearance.count == 0:
+            return model, np.zeros(0)
+        from bearing_formation.systems.mpc.clearance import ClearanceModel
+        return (ClearanceModel(model, clearance, point_velocity, x_columns,
+                               u_columns),
+                np.full(clearance.count, clearance.weight))
+
+    @property
+    def clearance(self):
+        """The `ClearanceRows` of the model, or None."""
+        return getattr(self.model, "rows", None)
 
     # ---- subclasses -------------------------------------------------
     def read_problem(self, context):
@@ -360,6 +383,13 @@ class FollowerMpc(LeafSystem):
         X, U = self._guess(plan, x0, reference)
         refresh = warm.jacobians is None or \
             warm.steps_since_refresh >= self.jacobian_interval
+        if self.clearance is not None:
+            # A clearance row switching on or off: new Jacobians now.
+            active = self.model.active_rows(X, U, reference)
+            refresh = refresh or warm.clearance_active is None or \
+                bool(np.any(active != warm.clearance_active))
+            if refresh:
+                warm.clearance_active = active
         self.qp.linearize(x0, X, U, params, reference, refresh, warm)
         linearized = time.perf_counter()
         X[0] = x0
@@ -434,6 +464,13 @@ class FollowerMpc(LeafSystem):
         discrete.set_value(self._plan_index, new_plan)
         discrete.set_value(self._statistics_index,
                            [solves + 1, failures, consecutive, iterations])
+        if self.clearance is not None:
+            X, U = self.qp.split(new_plan[1:])
+            slack = self.model.slack(X, U, reference)
+            _, largest, steps = context.get_discrete_state(
+                self._slack_index).get_value()
+            discrete.set_value(self._slack_index, [
+                slack, max(largest, slack), steps + (slack > 1e-6)])
 
     def statistics(self, context):
         """The `summary.json` entry from this system's `context` (solves,
@@ -449,8 +486,17 @@ class FollowerMpc(LeafSystem):
                     "p95": float(np.percentile(times, 95)),
                     "max": float(np.max(times))}
         faults = context.get_discrete_state(self._fault_index).get_value()
-        return {"solves": int(solves), "failures": int(failures),
-                "solver": self.solver_name, "step_time_s": step,
-                "fault_handling": {key: float(v) if key == "max_message_age"
-                                   else int(v) for key, v in
-                                   zip(FAULT_HANDLING, faults)}}
+        entry = {"solves": int(solves), "failures": int(failures),
+                 "solver": self.solver_name, "step_time_s": step,
+                 "fault_handling": {key: float(v) if key == "max_message_age"
+                                    else int(v) for key, v in
+                                    zip(FAULT_HANDLING, faults)}}
+        if self.clearance is not None:
+            _, largest, steps = context.get_discrete_state(
+                self._slack_index).get_value()
+            entry["clearance"] = {
+                "bodies": list(self.clearance.bodies),
+                "min_clearance_m": self.clearance.clearance,
+                "slack_max_mps": float(largest),
+                "slack_steps": int(steps)}
+        return entry

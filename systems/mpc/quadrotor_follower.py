@@ -318,14 +318,19 @@ class QuadrotorFollowerMpc(FollowerMpc):
                  period=0.001, weights=None, solver="auto", params=None,
                  bearing_velocity_gain=0.0,
                  stage_scale=1.0, jacobian_interval=1, max_tilt=MAX_TILT,
-                 disturbance_observer=False):
+                 disturbance_observer=False, clearance=None):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "quadrotor follower")
         w = self.weights
-        model = QuadrotorFollowerModel(params, max_tilt=max_tilt)
+        from bearing_formation.systems.mpc.clearance import (
+            quadrotor_point_velocity)
+        model, clearance_weights = self.with_clearance(
+            QuadrotorFollowerModel(params, max_tilt=max_tilt), clearance,
+            quadrotor_point_velocity, V, [])
         super().__init__(
             model, horizon, period,
-            np.concatenate([w["C"], w["D"], w["E"], w["F"], w["T"]]),
+            np.concatenate([w["C"], w["D"], w["E"], w["F"], w["T"],
+                            clearance_weights]),
             np.concatenate([w["G"], w["H"], w["I"]]), solver, stage_scale,
             jacobian_interval)
         self.desired_bearing = normalized_desired_bearing(desired_bearing)
@@ -334,6 +339,9 @@ class QuadrotorFollowerMpc(FollowerMpc):
         self.DeclareVectorInputPort("bearing", 3)
         self.DeclareVectorInputPort("leader_message", MESSAGE_SIZE)
         self.DeclareVectorInputPort("distance", 1)
+        if self.clearance is not None and self.clearance.neighbours:
+            self.DeclareVectorInputPort(
+                "neighbour_states", 6 * len(self.clearance.neighbours))
         self.declare_command_output()
         #: Offset-free option (issue 16, a worn rotor): the wrench the
         #: plant lacks, integrated from the one-step prediction error of the
@@ -382,7 +390,8 @@ class QuadrotorFollowerMpc(FollowerMpc):
         return command + discrete_state.get_vector(
             self._disturbance_index).get_value()
 
-    def problem(self, state, bearing, message, distance):
+    def problem(self, state, bearing, message, distance,
+                neighbour_states=None):
         """(x0, params, reference) from the input values."""
         self.check_distance(distance)
         x0 = np.concatenate([bearing, state[6:9], state[9:12], state[3:6]])
@@ -397,13 +406,32 @@ class QuadrotorFollowerMpc(FollowerMpc):
                      "leader_rates": message[None, 3:6],
                      "leader_rpy": message[None, 6:9],
                      "leader_actuation": message[None, 9:13]}
+        if self.clearance is not None:
+            # Its own position (odometry); the leader's from the bearing
+            # and d; velocities from the message and the broadcasts.
+            position = state[0:3]
+            leader = position + distance * (rotation_z(state[5]) @ bearing)
+            rows = self.clearance.reference(
+                self.qp.N, self.qp.h, position, state[6:9],
+                leader_position=leader, leader_velocity=message[0:3],
+                neighbour_states=neighbour_states)
+            reference.update(rows)
+            # The velocity to match, moved onto the safe side of every
+            # condition (its final bound, not the ramp).
+            reference["velocity_reference"] = self.clearance.project(
+                rows["clearance_normals"][0], rows["clearance_bounds"][-1],
+                reference["velocity_reference"][0], np.eye(3),
+                self.weights["D"][0:3])[None]
         return x0, params, reference
 
     def read_problem(self, context):
+        neighbours = self.GetInputPort("neighbour_states").Eval(context) \
+            if self.HasInputPort("neighbour_states") else None
         return self.problem(self.get_input_port(0).Eval(context),
                             self.bearing_input(context),
                             self.get_input_port(2).Eval(context),
-                            float(self.get_input_port(3).Eval(context)[0]))
+                            float(self.get_input_port(3).Eval(context)[0]),
+                            neighbours)
 
     def initial_input(self, reference):
         return reference["leader_actuation"][0]
