@@ -12,7 +12,7 @@ def test_list_prints_one_line_per_scenario(capsys):
     lines = capsys.readouterr().out.strip().splitlines()
     names = [line.split()[0] for line in lines]
     assert "team" in names and "ugv-tracking" in names
-    assert len(names) == len(set(names)) == 13
+    assert len(names) == len(set(names)) == 14
 
 
 def test_run_writes_summary_and_plots(tmp_path):
