@@ -156,34 +156,31 @@ def _agents(data, path):
     return agents
 
 
-def _faults(data, path):
+def _spec_list(data, path, what, build_item):
+    """A top-level list of specs (`faults:`, `obstacles:`), each item built
+    by build_item(item, item_path)."""
     if not isinstance(data, list):
-        raise ScenarioFileError(f"{path}: must be a list of faults")
-    faults = []
-    for k, item in enumerate(data):
-        item_path = f"{path}[{k}]"
-        if isinstance(item, dict) and "type" not in item:
-            raise ScenarioFileError(f"{item_path}.type: missing")
-        faults.append(_build(FaultSpec, item, item_path))
-    return faults
+        raise ScenarioFileError(f"{path}: must be a list of {what}")
+    return [build_item(item, f"{path}[{k}]") for k, item in enumerate(data)]
 
 
-def _obstacles(data, path):
-    if not isinstance(data, list):
-        raise ScenarioFileError(f"{path}: must be a list of obstacles")
-    obstacles = []
-    for k, item in enumerate(data):
-        try:
-            obstacles.append(_build(ObstacleSpec, item, f"{path}[{k}]"))
-        except ScenarioFileError as error:
-            message = str(error)
-            # ObstacleSpec checks itself as `obstacle` before the scenario
-            # knows its index.
-            prefix = f"{path}[{k}]: obstacle"
-            if message.startswith(prefix):
-                message = f"{path}[{k}]" + message[len(prefix):]
-            raise ScenarioFileError(message) from None
-    return obstacles
+def _fault(item, path):
+    if isinstance(item, dict) and "type" not in item:
+        raise ScenarioFileError(f"{path}.type: missing")
+    return _build(FaultSpec, item, path)
+
+
+def _obstacle(item, path):
+    try:
+        return _build(ObstacleSpec, item, path)
+    except ScenarioFileError as error:
+        message = str(error)
+        # ObstacleSpec checks itself as `obstacle` before the scenario knows
+        # its index.
+        prefix = f"{path}: obstacle"
+        if message.startswith(prefix):
+            message = path + message[len(prefix):]
+        raise ScenarioFileError(message) from None
 
 
 def scenario_from_dict(data):
@@ -198,8 +195,8 @@ def scenario_from_dict(data):
         "reference": lambda v, p: _build(ReferenceSpec, v, p),
         "noise": lambda v, p: _build(NoiseSpec, v, p),
         "simulator": lambda v, p: _build(SimulatorSpec, v, p),
-        "faults": _faults,
-        "obstacles": _obstacles,
+        "faults": lambda v, p: _spec_list(v, p, "faults", _fault),
+        "obstacles": lambda v, p: _spec_list(v, p, "obstacles", _obstacle),
     })
 
 
