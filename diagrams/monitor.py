@@ -24,16 +24,27 @@ def attitude_monitor(built):
     """The monitor for `Simulator.set_monitor` over the plants of `built`
     (a `BuiltScenario`); its message starts with "euler singularity"."""
     # The agents' `state` outputs: the same 12-state layout for the
-    # analytic and the multibody quadrotor.
-    states = [(name, handles.system.GetOutputPort("state"),
-               handles.system, handles.spec.kind == "quadrotor")
-              for name, handles in built.agents.items()]
+    # analytic and the multibody quadrotor. `build` exports them from the
+    # root ("{agent}.state"): evaluated on the root context, no
+    # GetMyContextFromRoot per agent and step (that cost as much as the
+    # checks).
     diagram = built.diagram
+    states = []
+    for name, handles in built.agents.items():
+        root_port = f"{name}.state"
+        port = diagram.GetOutputPort(root_port) \
+            if diagram.HasOutputPort(root_port) else None
+        states.append((name, port, handles.system,
+                       handles.spec.kind == "quadrotor"))
 
     def monitor(root_context):
         for name, port, system, quadrotor in states:
-            x = port.Eval(system.GetMyContextFromRoot(root_context))
-            if not np.all(np.isfinite(x)):
+            if port is None:
+                x = system.GetOutputPort("state").Eval(
+                    system.GetMyContextFromRoot(root_context))
+            else:
+                x = port.Eval(root_context)
+            if not np.isfinite(x).all():
                 return EventStatus.Failed(diagram, (
                     f"euler singularity: {name} has a non-finite state at "
                     f"t = {root_context.get_time():.3f} s"))

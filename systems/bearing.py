@@ -10,6 +10,7 @@ and its rate, with P_ij = I - g_ij g_ij^T, d_ij = ||p_j - p_i||, S = [e_z]x:
     g_ij' = P_ij Rz(psi_i)^T (v_j - v_i) / d_ij - psi_i' S g_ij
 """
 
+import math
 import warnings
 
 import numpy as np
@@ -98,9 +99,11 @@ def BearingSensor_(T):
             self.observer = observer
             self.neighbors = tuple(neighbors)
             self.min_distance = float(min_distance)
-            self.DeclareVectorInputPort("observer_pose", 4)
-            for k in range(len(self.neighbors)):
+            # Ports kept: get_input_port costs 2 us.
+            self._observer = self.DeclareVectorInputPort("observer_pose", 4)
+            self._neighbor_ports = [
                 self.DeclareVectorInputPort(f"neighbor_pose_{k}", 4)
+                for k in range(len(self.neighbors))]
             self._noise = self.DeclareVectorInputPort(
                 "noise", 3 * len(self.neighbors))
             self.DeclareVectorOutputPort(
@@ -112,28 +115,51 @@ def BearingSensor_(T):
                             other.min_distance, converter=converter)
 
         def _calc_bearings(self, context, output):
-            observer = self.get_input_port(0).Eval(context)
-            R_T = rotation_z(observer[3]).T
+            observer = self._observer.Eval(context)
             noise = None
             if self._noise.HasValue(context):
                 noise = self._noise.Eval(context)
+            if T is float:
+                output.SetFromVector(self._float_bearings(
+                    context, observer.tolist(), noise))
+                return
+            R_T = rotation_z(observer[3]).T
             values = []
-            for k, name in enumerate(self.neighbors):
-                neighbor = self.get_input_port(k + 1).Eval(context)
-                e = neighbor[:3] - observer[:3]
-                distance = np.sqrt(e @ e)
-                if T is float and distance < self.min_distance:
-                    raise RuntimeError(
-                        f"{self.observer} and {name} are {distance:.3g} m "
-                        f"apart at t = {context.get_time():.4f} s (below "
-                        f"{self.min_distance:g} m): their bearing is "
-                        "undefined")
-                g = R_T @ e / distance
+            for k, port in enumerate(self._neighbor_ports):
+                e = port.Eval(context)[:3] - observer[:3]
+                g = R_T @ e / np.sqrt(e @ e)
                 if noise is not None:
                     g = g + noise[3 * k:3 * k + 3]
                     g = g / np.sqrt(g @ g)
                 values.append(g)
             output.SetFromVector(np.concatenate(values))
+
+        def _float_bearings(self, context, observer, noise):
+            """The float path in scalars (math: a fifth of numpy's cost)."""
+            x, y, z, heading = observer
+            c, s = math.cos(heading), math.sin(heading)
+            values = []
+            for k, port in enumerate(self._neighbor_ports):
+                nx, ny, nz, _ = port.Eval(context).tolist()
+                ex, ey, ez = nx - x, ny - y, nz - z
+                distance = math.sqrt(ex * ex + ey * ey + ez * ez)
+                if distance < self.min_distance:
+                    raise RuntimeError(
+                        f"{self.observer} and {self.neighbors[k]} are "
+                        f"{distance:.3g} m apart at t = "
+                        f"{context.get_time():.4f} s (below "
+                        f"{self.min_distance:g} m): their bearing is "
+                        "undefined")
+                # Rz(heading)^T e / d
+                g = [(c * ex + s * ey) / distance,
+                     (-s * ex + c * ey) / distance, ez / distance]
+                if noise is not None:
+                    g = [gi + ni for gi, ni in
+                         zip(g, noise[3 * k:3 * k + 3].tolist())]
+                    norm = math.sqrt(g[0] ** 2 + g[1] ** 2 + g[2] ** 2)
+                    g = [gi / norm for gi in g]
+                values += g
+            return values
 
     return Impl
 

@@ -2,8 +2,10 @@
 the wrench mapper of Table 2.2 (Sec. 2.1.5, Eq. 2.24-2.26)."""
 
 import dataclasses
+import math
 
 import numpy as np
+from numba import njit
 from pydrake.math import RollPitchYaw_
 from pydrake.systems.framework import (
     ContinuousStateIndex,
@@ -107,15 +109,71 @@ def euler_rates_from_body_rates(rpy, w):
     return np.stack(rates, axis=-1)
 
 
+def euler_rates_of_floats(roll, pitch, wx, wy, wz):
+    """`euler_rates_from_body_rates` for float scalars, as a tuple (math,
+    not numpy: a tenth of the cost on the hot paths)."""
+    sr, cr = math.sin(roll), math.cos(roll)
+    cp, tp = math.cos(pitch), math.tan(pitch)
+    return (wx + sr * tp * wy + cr * tp * wz, cr * wy - sr * wz,
+            (sr * wy + cr * wz) / cp)
+
+
 def pose_from_state(x):
     """The ``pose`` output ``[p, psi]`` of a 12-state (any scalar type)."""
-    return np.append(x[POSITION], x[5])
+    return np.array([x[0], x[1], x[2], x[5]])
 
 
 def velocity_from_state(x):
     """The ``velocity`` output ``[v, psi']`` of a 12-state."""
-    yaw_rate = euler_rates_from_body_rates(x[RPY], x[BODY_RATES])[2]
-    return np.append(x[VELOCITY], yaw_rate)
+    if x.dtype == float:
+        rate = euler_rates_of_floats(*x[3:5].tolist(), *x[9:12].tolist())[2]
+    else:
+        rate = euler_rates_from_body_rates(x[RPY], x[BODY_RATES])[2]
+    return np.array([x[6], x[7], x[8], rate])
+
+
+def derivative_constants(params):
+    """The constants `quadrotor_derivatives` takes: F (16, row-major),
+    mass, gravity, diag J (3)."""
+    return np.concatenate([params.force_matrix().ravel(),
+                           [params.mass, params.gravity],
+                           np.asarray(params.inertia, dtype=float)])
+
+
+@njit(cache=True)
+def quadrotor_derivatives(x, u2, force, constants):
+    """x' of `QuadrotorPlant` (Eq. 2.25-2.26) for float arrays: state x
+    (12), rotor speeds squared u2 (4), world force (3) and
+    `derivative_constants`. The compiled twin of the plant's generic path
+    (a few microseconds instead of about 60 in numpy)."""
+    c = constants
+    wrench = np.empty(4)  # [T, tau_x, tau_y, tau_z] = F u^2
+    for i in range(4):
+        wrench[i] = c[4 * i] * u2[0] + c[4 * i + 1] * u2[1] \
+            + c[4 * i + 2] * u2[2] + c[4 * i + 3] * u2[3]
+    mass, gravity, jx, jy, jz = c[16], c[17], c[18], c[19], c[20]
+    sr, cr = math.sin(x[3]), math.cos(x[3])
+    sp, cp = math.sin(x[4]), math.cos(x[4])
+    sy, cy = math.sin(x[5]), math.cos(x[5])
+    wx, wy, wz = x[9], x[10], x[11]
+    tp = sp / cp
+    xdot = np.empty(12)
+    xdot[0:3] = x[6:9]
+    xdot[3] = wx + sr * tp * wy + cr * tp * wz
+    xdot[4] = cr * wy - sr * wz
+    xdot[5] = (sr * wy + cr * wz) / cp
+    # Third column of R = Rz(psi) Ry(theta) Rx(phi), times the thrust.
+    thrust = wrench[0]
+    xdot[6] = ((cy * sp * cr + sy * sr) * thrust + force[0]) / mass
+    xdot[7] = ((sy * sp * cr - cy * sr) * thrust + force[1]) / mass
+    xdot[8] = (cp * cr * thrust + force[2]) / mass - gravity
+    xdot[9] = (wrench[1] - (jz - jy) * wy * wz) / jx
+    xdot[10] = (wrench[2] - (jx - jz) * wz * wx) / jy
+    xdot[11] = (wrench[3] - (jy - jx) * wx * wy) / jz
+    return xdot
+
+
+_NO_FORCE = np.zeros(3)
 
 
 @TemplateSystem.define("QuadrotorPlant_")
@@ -166,7 +224,10 @@ def QuadrotorPlant_(T):
                                      QUADROTOR_STATE_SIZE),
                 0, 0, QUADROTOR_STATE_SIZE)
             rotors = self.DeclareVectorInputPort("rotor_speeds_squared", 4)
-            self.DeclareVectorInputPort("disturbance_force", 3)
+            self._rotors = rotors  # ports kept: get_input_port costs 2 us
+            self._disturbance = self.DeclareVectorInputPort(
+                "disturbance_force", 3)
+            self._constants = derivative_constants(self.params)
             self.DeclareStateOutputPort("state", ContinuousStateIndex(0))
             self.DeclareVectorOutputPort(
                 "pose", 4, self._calc_pose,
@@ -187,17 +248,30 @@ def QuadrotorPlant_(T):
             return context.get_continuous_state_vector().CopyToVector()
 
         def _thrust_and_torques(self, context):
-            u2 = self.get_input_port(0).Eval(context)
+            u2 = self._rotors.Eval(context)
             return self._F @ u2  # [T, tau_x, tau_y, tau_z]
 
+        def _force(self, context):
+            disturbance = self._disturbance
+            if disturbance.HasValue(context):
+                return disturbance.Eval(context)
+            return _NO_FORCE
+
         def DoCalcTimeDerivatives(self, context, derivatives):
+            if T is float:
+                derivatives.SetFromVector(quadrotor_derivatives(
+                    self._state(context), self._rotors.Eval(context),
+                    self._force(context), self._constants))
+            else:
+                derivatives.SetFromVector(self.generic_derivatives(context))
+
+        def generic_derivatives(self, context):
+            """x' in numpy on any scalar type (the float path calls the
+            compiled `quadrotor_derivatives`)."""
             x = self._state(context)
             rpy, v, w = x[RPY], x[VELOCITY], x[BODY_RATES]
             wrench = self._thrust_and_torques(context)
-            force = np.zeros(3)
-            disturbance = self.get_input_port(1)
-            if disturbance.HasValue(context):
-                force = disturbance.Eval(context)
+            force = self._force(context)
             params = self.params
             R = RollPitchYaw_[T](rpy).ToRotationMatrix().matrix()
             acceleration = (R[:, 2] * wrench[0] + force) / params.mass \
@@ -209,8 +283,7 @@ def QuadrotorPlant_(T):
                                    (J[1] - J[0]) * w[0] * w[1]])
             w_dot = (wrench[1:] - gyroscopic) / J
             rpy_dot = euler_rates_from_body_rates(rpy, w)
-            derivatives.get_mutable_vector().SetFromVector(
-                np.concatenate([v, rpy_dot, acceleration, w_dot]))
+            return np.concatenate([v, rpy_dot, acceleration, w_dot])
 
         def _calc_pose(self, context, output):
             output.SetFromVector(pose_from_state(self._state(context)))
@@ -219,8 +292,8 @@ def QuadrotorPlant_(T):
             output.SetFromVector(velocity_from_state(self._state(context)))
 
         def _calc_wrench(self, context, output):
-            wrench = self._thrust_and_torques(context)
-            output.SetFromVector(np.append(wrench[1:], wrench[0]))
+            thrust, tau_x, tau_y, tau_z = self._thrust_and_torques(context)
+            output.SetFromVector(np.array([tau_x, tau_y, tau_z, thrust]))
 
     return Impl
 

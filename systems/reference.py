@@ -1,7 +1,9 @@
 """Leader reference trajectories: unicycle kinematics integrated exactly over
 piecewise-constant speed commands (Sec. 2.1.4, 2.1.6)."""
 
+import bisect
 import dataclasses
+import math
 
 import numpy as np
 from pydrake.systems.framework import LeafSystem
@@ -35,6 +37,8 @@ class UnicycleReference:
                                  for pair in self.turn_rates))
         object.__setattr__(self, "start", tuple(float(v) for v in self.start))
         self.validate()
+        object.__setattr__(self, "_times",
+                           tuple(pair[0] for pair in self.turn_rates))
         # Knots: the state at the start of every segment.
         knots = [np.array(self.start)]
         for (t0, w), (t1, _) in zip(self.turn_rates, self.turn_rates[1:]):
@@ -62,19 +66,21 @@ class UnicycleReference:
         return self
 
     def _advance(self, state, w, dt):
-        x, y, theta = state
+        # Floats through math (the reference is evaluated at every
+        # integrator stage; numpy scalars cost ten times more).
+        x, y, theta = (float(value) for value in state)
         v = self.speed
         theta1 = theta + w * dt
         if abs(w) < 1e-12:
-            return np.array([x + v * dt * np.cos(theta),
-                             y + v * dt * np.sin(theta), theta1])
-        return np.array([x + v / w * (np.sin(theta1) - np.sin(theta)),
-                         y - v / w * (np.cos(theta1) - np.cos(theta)), theta1])
+            return np.array([x + v * dt * math.cos(theta),
+                             y + v * dt * math.sin(theta), theta1])
+        return np.array([x + v / w * (math.sin(theta1) - math.sin(theta)),
+                         y - v / w * (math.cos(theta1) - math.cos(theta)),
+                         theta1])
 
     def _segment(self, t):
-        times = [pair[0] for pair in self.turn_rates]
-        k = int(np.searchsorted(times, t, side="right")) - 1
-        k = max(k, 0)
+        times = self._times
+        k = max(bisect.bisect_right(times, t) - 1, 0)
         return k, times[k], self.turn_rates[k][1]
 
     def speed_commands(self, t):
@@ -90,9 +96,9 @@ class UnicycleReference:
 
     def evaluate(self, t):
         """(position (3), velocity (3), acceleration (3), heading, v, w)."""
-        x, y, theta = self.pose(t)
-        v, w = self.speed_commands(t)
-        c, s = np.cos(theta), np.sin(theta)
+        x, y, theta = self.pose(t).tolist()
+        v, w = self.speed_commands(t).tolist()
+        c, s = math.cos(theta), math.sin(theta)
         position = np.array([x, y, self.altitude])
         velocity = np.array([v * c, v * s, 0.0])
         acceleration = np.array([-v * w * s, v * w * c, 0.0])
@@ -148,7 +154,7 @@ class ReferenceSource(LeafSystem):
 
     def _calc_pose(self, context, output):
         position, _, _, theta, _, _ = self._evaluate(context.get_time())
-        output.SetFromVector(np.append(position, theta))
+        output.SetFromVector([*position.tolist(), theta])
 
     def _calc_speeds(self, context, output):
         _, _, _, _, v, w = self._evaluate(context.get_time())

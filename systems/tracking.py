@@ -2,6 +2,7 @@
 and the quadrotor's cascaded PID (Eq. 2.27-2.29)."""
 
 import dataclasses
+import math
 
 import numpy as np
 from pydrake.systems.controllers import PidController
@@ -10,18 +11,18 @@ from pydrake.systems.primitives import MatrixGain, Multiplexer
 
 from bearing_formation.systems.checks import require_positive, require_nonnegative
 from bearing_formation.systems.quadrotor import (
-    BODY_RATES,
     POSITION,
     QUADROTOR_STATE_SIZE,
-    RPY,
     VELOCITY,
     QuadrotorParams,
-    euler_rates_from_body_rates,
+    euler_rates_of_floats,
 )
 
 
 def wrap_angle(angle):
     """Maps an angle (or array of angles) to (-pi, pi]."""
+    if isinstance(angle, float):  # float % is np.mod's floor modulo
+        return math.pi - (math.pi - angle) % (2.0 * math.pi)
     return np.pi - np.mod(np.pi - np.asarray(angle), 2.0 * np.pi)
 
 
@@ -63,27 +64,29 @@ class UnicycleTrackingController(LeafSystem):
     def __init__(self, gains=None):
         super().__init__()
         self.gains = (gains or UnicycleTrackingGains()).validate()
-        self.DeclareVectorInputPort("state", 3)
-        self.DeclareVectorInputPort("reference_pose", 4)
-        self.DeclareVectorInputPort("reference_speed_commands", 2)
+        # Ports kept: get_input_port costs 2 us.
+        self._inputs = (self.DeclareVectorInputPort("state", 3),
+                        self.DeclareVectorInputPort("reference_pose", 4),
+                        self.DeclareVectorInputPort(
+                            "reference_speed_commands", 2))
         self.DeclareVectorOutputPort("command", 2, self._calc_command)
 
     def body_frame_error(self, state, reference_pose):
         x, y, theta = state
         ex, ey = reference_pose[0] - x, reference_pose[1] - y
-        c, s = np.cos(theta), np.sin(theta)
-        return np.array([c * ex + s * ey, -s * ex + c * ey,
-                         wrap_angle(reference_pose[3] - theta)])
+        c, s = math.cos(theta), math.sin(theta)
+        return (c * ex + s * ey, -s * ex + c * ey,
+                wrap_angle(float(reference_pose[3] - theta)))
 
     def _calc_command(self, context, output):
-        state = self.get_input_port(0).Eval(context)
-        e1, e2, e3 = self.body_frame_error(
-            state, self.get_input_port(1).Eval(context))
-        v_d, w_d = self.get_input_port(2).Eval(context)
+        state, pose, speeds = (port.Eval(context).tolist()
+                               for port in self._inputs)
+        e1, e2, e3 = self.body_frame_error(state, pose)
+        v_d, w_d = speeds
         g = self.gains
         u1 = -g.k1 * e1
         u2 = -g.k2 * e2 - g.k3 * e3
-        output.SetFromVector([v_d * np.cos(e3) - u1, w_d - u2])
+        output.SetFromVector([v_d * math.cos(e3) - u1, w_d - u2])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,33 +141,40 @@ class QuadrotorAttitudeThrustController(LeafSystem):
         self.params = (params or QuadrotorParams()).validate()
         self.gains = (gains or QuadrotorTrackingGains()).validate()
         self.desired_yaw = float(desired_yaw)
-        self.DeclareVectorInputPort("state", QUADROTOR_STATE_SIZE)
-        self.DeclareVectorInputPort("acceleration_command", 3)
-        self.DeclareVectorInputPort("feedforward_acceleration", 3)
+        # Ports kept: get_input_port costs 2 us.
+        self._inputs = (
+            self.DeclareVectorInputPort("state", QUADROTOR_STATE_SIZE),
+            self.DeclareVectorInputPort("acceleration_command", 3),
+            self.DeclareVectorInputPort("feedforward_acceleration", 3))
         self.DeclareVectorOutputPort("wrench", 4, self._calc_wrench)
+        # Floats for the scalar arithmetic below (numpy scalars cost 10x).
+        g = self.gains
+        self._attitude_gains = tuple(zip(
+            np.asarray(self.params.inertia, dtype=float).tolist(),
+            np.asarray(g.attitude_kp, dtype=float).tolist(),
+            np.asarray(g.attitude_kd, dtype=float).tolist()))
 
     def _calc_wrench(self, context, output):
-        x = self.get_input_port(0).Eval(context)
-        a = self.get_input_port(1).Eval(context) \
-            + self.get_input_port(2).Eval(context)
+        state, command, feedforward = self._inputs
+        x = state.Eval(context).tolist()
+        ax, ay, az = (command.Eval(context)
+                      + feedforward.Eval(context)).tolist()
         p, g = self.params, self.params.gravity
         psi_d = self.desired_yaw
-        s, c = np.sin(psi_d), np.cos(psi_d)
+        s, c = math.sin(psi_d), math.cos(psi_d)
         tilt = self.gains.max_tilt
-        roll_d = np.clip((s * a[0] - c * a[1]) / g, -tilt, tilt)
-        pitch_d = np.clip((c * a[0] + s * a[1]) / g, -tilt, tilt)
-        rpy = x[RPY]
-        rpy_dot = euler_rates_from_body_rates(rpy, x[BODY_RATES])
-        error = np.array([roll_d, pitch_d, psi_d]) - rpy
-        error[2] = wrap_angle(error[2])
-        torques = np.asarray(p.inertia) * (
-            np.asarray(self.gains.attitude_kp) * error
-            - np.asarray(self.gains.attitude_kd) * rpy_dot)
+        roll_d = min(max((s * ax - c * ay) / g, -tilt), tilt)
+        pitch_d = min(max((c * ax + s * ay) / g, -tilt), tilt)
+        roll, pitch, yaw = x[3:6]
+        rpy_dot = euler_rates_of_floats(roll, pitch, *x[9:12])
+        error = (roll_d - roll, pitch_d - pitch, wrap_angle(psi_d - yaw))
+        torques = [inertia * (kp * e - kd * rate) for (inertia, kp, kd), e, rate
+                   in zip(self._attitude_gains, error, rpy_dot)]
         # Tilt compensation saturated at max_tilt: never 1/0 near the
         # Euler singularity, never negative.
-        level = max(np.cos(rpy[0]) * np.cos(rpy[1]), np.cos(tilt))
-        thrust = max(0.0, p.mass * (g + a[2]) / level)
-        output.SetFromVector(np.append(torques, thrust))
+        level = max(math.cos(roll) * math.cos(pitch), math.cos(tilt))
+        thrust = max(0.0, p.mass * (g + az) / level)
+        output.SetFromVector([*torques, thrust])
 
 
 def position_velocity_selector():

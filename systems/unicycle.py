@@ -2,6 +2,7 @@
 actuator chain of the thesis (Sec. 2.1.3, Table 2.1)."""
 
 import dataclasses
+import math
 
 import numpy as np
 from pydrake.systems.framework import (
@@ -93,6 +94,8 @@ def UnicyclePlant_(T):
                                      UNICYCLE_STATE_SIZE),
                 0, 0, UNICYCLE_STATE_SIZE)
             wheels = self.DeclareVectorInputPort("wheel_speeds", 2)
+            self._wheels = wheels  # kept: get_input_port costs 2 us
+            self._to_command_rows = self._to_command.tolist()
             self.DeclareStateOutputPort("state", ContinuousStateIndex(0))
             self.DeclareVectorOutputPort(
                 "pose", 4, self._calc_pose,
@@ -108,15 +111,21 @@ def UnicyclePlant_(T):
                             converter=converter)
 
         def _world_velocity(self, context):
-            x = context.get_continuous_state_vector().CopyToVector()
-            wheels = self.get_input_port(0).Eval(context)
+            state = context.get_continuous_state_vector()
+            wheels = self._wheels.Eval(context)
+            if T is float:  # scalars through math: a fifth of the cost
+                right, left = wheels.tolist()
+                (a, b), (c, d) = self._to_command_rows
+                v, w = a * right + b * left, c * right + d * left
+                theta = state.GetAtIndex(2)
+                return np.array([v * math.cos(theta), v * math.sin(theta),
+                                 w])
             v, w = self._to_command @ wheels
-            theta = x[2]
+            theta = state.GetAtIndex(2)
             return np.array([v * np.cos(theta), v * np.sin(theta), w])
 
         def DoCalcTimeDerivatives(self, context, derivatives):
-            derivatives.get_mutable_vector().SetFromVector(
-                self._world_velocity(context))
+            derivatives.SetFromVector(self._world_velocity(context))
 
         def _calc_pose(self, context, output):
             x = context.get_continuous_state_vector().CopyToVector()
