@@ -39,8 +39,8 @@ class UnicycleReference:
         self.validate()
         object.__setattr__(self, "_times",
                            tuple(pair[0] for pair in self.turn_rates))
-        # Knots: the state at the start of every segment.
-        knots = [np.array(self.start)]
+        # Knots: the state at the start of every segment (floats).
+        knots = [self.start]
         for (t0, w), (t1, _) in zip(self.turn_rates, self.turn_rates[1:]):
             knots.append(self._advance(knots[-1], w, t1 - t0))
         object.__setattr__(self, "_knots", knots)
@@ -68,15 +68,14 @@ class UnicycleReference:
     def _advance(self, state, w, dt):
         # Floats through math (the reference is evaluated at every
         # integrator stage; numpy scalars cost ten times more).
-        x, y, theta = (float(value) for value in state)
+        x, y, theta = state
         v = self.speed
         theta1 = theta + w * dt
         if abs(w) < 1e-12:
-            return np.array([x + v * dt * math.cos(theta),
-                             y + v * dt * math.sin(theta), theta1])
-        return np.array([x + v / w * (math.sin(theta1) - math.sin(theta)),
-                         y - v / w * (math.cos(theta1) - math.cos(theta)),
-                         theta1])
+            return (x + v * dt * math.cos(theta),
+                    y + v * dt * math.sin(theta), theta1)
+        return (x + v / w * (math.sin(theta1) - math.sin(theta)),
+                y - v / w * (math.cos(theta1) - math.cos(theta)), theta1)
 
     def _segment(self, t):
         times = self._times
@@ -88,16 +87,19 @@ class UnicycleReference:
         _, _, w = self._segment(t)
         return np.array([self.speed, w])
 
-    def pose(self, t):
-        """[x, y, heading] at time t (t < 0 is treated as 0)."""
+    def _pose(self, t):
         t = max(float(t), 0.0)
         k, t0, w = self._segment(t)
         return self._advance(self._knots[k], w, t - t0)
 
+    def pose(self, t):
+        """[x, y, heading] at time t (t < 0 is treated as 0)."""
+        return np.array(self._pose(t))
+
     def evaluate(self, t):
         """(position (3), velocity (3), acceleration (3), heading, v, w)."""
-        x, y, theta = self.pose(t).tolist()
-        v, w = self.speed_commands(t).tolist()
+        x, y, theta = self._pose(t)
+        v, w = self.speed, self._segment(t)[2]
         c, s = math.cos(theta), math.sin(theta)
         position = np.array([x, y, self.altitude])
         velocity = np.array([v * c, v * s, 0.0])
