@@ -6,7 +6,8 @@ import dataclasses
 import math
 
 import numpy as np
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import Demultiplexer
 
 from bearing_formation.systems.checks import require_finite
 
@@ -107,7 +108,40 @@ class UnicycleReference:
         return position, velocity, acceleration, theta, v, w
 
 
-class ReferenceSource(LeafSystem):
+#: The layout of `ReferenceTrajectory`'s output: (name, size), in order.
+REFERENCE_SIGNALS = (("position", 3), ("velocity", 3), ("acceleration", 3),
+                     ("pose", 4), ("speed_commands", 2))
+
+
+class ReferenceTrajectory(LeafSystem):
+    """A `UnicycleReference` as one vector of time (what `ReferenceSource`
+    splits into its ports).
+
+    .. pydrake_system::
+
+        name: ReferenceTrajectory
+        output_ports:
+        - trajectory
+
+    ``trajectory = [position (3), velocity (3), acceleration (3), pose (4),
+    speed_commands (2)]`` (`REFERENCE_SIGNALS`), exact at every time.
+    """
+
+    def __init__(self, reference=None):
+        super().__init__()
+        self.reference = reference or UnicycleReference()
+        self.DeclareVectorOutputPort(
+            "trajectory", sum(size for _, size in REFERENCE_SIGNALS),
+            self._calc, prerequisites_of_calc={self.time_ticket()})
+
+    def _calc(self, context, output):
+        position, velocity, acceleration, theta, v, w = \
+            self.reference.evaluate(context.get_time())
+        output.SetFromVector(np.concatenate(
+            [position, velocity, acceleration, position, [theta, v, w]]))
+
+
+class ReferenceSource(Diagram):
     """Publishes a `UnicycleReference` as a function of time.
 
     .. pydrake_system::
@@ -122,42 +156,20 @@ class ReferenceSource(LeafSystem):
 
     ``pose = [x, y, z, heading]`` and ``speed_commands = [v, w]`` are what a
     unicycle tracker needs; position, velocity and acceleration (world frame)
-    feed the quadrotor controller. No state; exact at every time.
+    feed the quadrotor controller. No state; exact at every time. A
+    `ReferenceTrajectory` evaluated once per time and a ``Demultiplexer``
+    (one Python evaluation per integrator stage instead of one per port).
     """
 
     def __init__(self, reference=None):
         super().__init__()
         self.reference = reference or UnicycleReference()
-        self._cache_time = None
-        self._cache = None
-        for name, size, index in (("position", 3, 0), ("velocity", 3, 1),
-                                  ("acceleration", 3, 2)):
-            self.DeclareVectorOutputPort(
-                name, size, self._make_calc(index),
-                prerequisites_of_calc={self.time_ticket()})
-        self.DeclareVectorOutputPort(
-            "pose", 4, self._calc_pose,
-            prerequisites_of_calc={self.time_ticket()})
-        self.DeclareVectorOutputPort(
-            "speed_commands", 2, self._calc_speeds,
-            prerequisites_of_calc={self.time_ticket()})
-
-    def _evaluate(self, t):
-        # The five ports are usually read at the same time: evaluate once.
-        if t != self._cache_time:
-            self._cache = self.reference.evaluate(t)
-            self._cache_time = t
-        return self._cache
-
-    def _make_calc(self, index):
-        def calc(context, output):
-            output.SetFromVector(self._evaluate(context.get_time())[index])
-        return calc
-
-    def _calc_pose(self, context, output):
-        position, _, _, theta, _, _ = self._evaluate(context.get_time())
-        output.SetFromVector([*position.tolist(), theta])
-
-    def _calc_speeds(self, context, output):
-        _, _, _, _, v, w = self._evaluate(context.get_time())
-        output.SetFromVector([v, w])
+        builder = DiagramBuilder()
+        trajectory = builder.AddNamedSystem(
+            "trajectory", ReferenceTrajectory(self.reference))
+        split = builder.AddNamedSystem(
+            "signals", Demultiplexer([size for _, size in REFERENCE_SIGNALS]))
+        builder.Connect(trajectory.get_output_port(), split.get_input_port())
+        for k, (name, _) in enumerate(REFERENCE_SIGNALS):
+            builder.ExportOutput(split.get_output_port(k), name)
+        builder.BuildInto(self)
