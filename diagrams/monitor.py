@@ -20,30 +20,46 @@ class EulerSingularityError(RuntimeError):
     command line exits with 3)."""
 
 
+def _state_offsets(diagram, agents):
+    """Where each analytic plant's state sits in the root's continuous
+    state: a probe context holding 0, 1, 2, ... shows it (its `state`
+    output is that slice). None for the others (a multibody quadrotor's
+    state is computed from its plant's)."""
+    probe = diagram.CreateDefaultContext()
+    size = probe.num_continuous_states()
+    probe.SetContinuousState(np.arange(size, dtype=float))
+    offsets = {}
+    for name, handles in agents.items():
+        x = handles.system.GetOutputPort("state").Eval(
+            handles.system.GetMyContextFromRoot(probe))
+        start = int(x[0]) if x.size and x[0] >= 0 else -1
+        offsets[name] = start if handles.spec.plant != "multibody" and \
+            start >= 0 and start + x.size <= size and np.array_equal(
+                x, np.arange(start, start + x.size)) else None
+    return offsets
+
+
 def attitude_monitor(built):
     """The monitor for `Simulator.set_monitor` over the plants of `built`
     (a `BuiltScenario`); its message starts with "euler singularity"."""
     # The agents' `state` outputs: the same 12-state layout for the
-    # analytic and the multibody quadrotor. `build` exports them from the
-    # root ("{agent}.state"): evaluated on the root context, no
-    # GetMyContextFromRoot per agent and step (that cost as much as the
-    # checks).
+    # analytic and the multibody quadrotor.
     diagram = built.diagram
-    states = []
-    for name, handles in built.agents.items():
-        root_port = f"{name}.state"
-        port = diagram.GetOutputPort(root_port) \
-            if diagram.HasOutputPort(root_port) else None
-        states.append((name, port, handles.system,
-                       handles.spec.kind == "quadrotor"))
+    offsets = _state_offsets(diagram, built.agents)
+    states = [(name, handles.system.GetOutputPort("state"), handles.system,
+               handles.spec.kind == "quadrotor")
+              for name, handles in built.agents.items()]
+    # Every step, the analytic plants at once from the root's continuous
+    # state (one copy; a port evaluation per agent cost 5x more); the
+    # agents' ports only when that finds something, and for the others.
+    pitches = np.array([offsets[name] + 4 for name, _, _, quadrotor
+                        in states if quadrotor and offsets[name] is not None],
+                       dtype=int)
+    others = [entry for entry in states if offsets[entry[0]] is None]
 
-    def monitor(root_context):
-        for name, port, system, quadrotor in states:
-            if port is None:
-                x = system.GetOutputPort("state").Eval(
-                    system.GetMyContextFromRoot(root_context))
-            else:
-                x = port.Eval(root_context)
+    def check(root_context, agents):
+        for name, port, system, quadrotor in agents:
+            x = port.Eval(system.GetMyContextFromRoot(root_context))
             if not np.isfinite(x).all():
                 return EventStatus.Failed(diagram, (
                     f"euler singularity: {name} has a non-finite state at "
@@ -53,7 +69,18 @@ def attitude_monitor(built):
                     f"euler singularity: {name} reached pitch {x[4]:.3f} rad "
                     f"(|pitch| > {PITCH_LIMIT:.3f}, near pi/2) at "
                     f"t = {root_context.get_time():.3f} s"))
-        return EventStatus.Succeeded()
+        return None
+
+    def monitor(root_context):
+        x = root_context.get_continuous_state_vector().CopyToVector()
+        # Non-finite anywhere (a filter's state too) or a steep pitch: the
+        # per-agent check says whose, if a plant's.
+        if not np.isfinite(x).all() or (
+                pitches.size and np.abs(x[pitches]).max() > PITCH_LIMIT):
+            failed = check(root_context, states)
+        else:
+            failed = check(root_context, others) if others else None
+        return failed or EventStatus.Succeeded()
     return monitor
 
 
