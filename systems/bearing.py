@@ -84,8 +84,8 @@ def BearingSensor_(T):
         optional ``noise`` (3 m) is added before each bearing is normalised
         again. When the observer comes closer than ``min_distance`` to a
         neighbour the sensor raises a RuntimeError naming both and the time,
-        instead of emitting NaN. Supports double, AutoDiffXd and Expression
-        (the distance check is skipped for Expression).
+        instead of emitting NaN. Supports double (scalar math), AutoDiffXd
+        and Expression (numpy; the distance check is for double only).
         """
 
         def _construct(self, observer="observer", neighbors=("neighbor",),

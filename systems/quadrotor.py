@@ -207,8 +207,9 @@ def QuadrotorPlant_(T):
         ``disturbance_force`` f_d is a world-frame force, zero when not
         connected. ``pose = [p, psi]``; ``velocity = [v, psi']``;
         ``applied_wrench = [tau_x, tau_y, tau_z, T]`` is what the rotors
-        produce (direct feedthrough). Supports double, AutoDiffXd and
-        Expression. ``initial_state`` (default zeros) is the state of a new
+        produce (direct feedthrough). Supports double (the compiled
+        `quadrotor_derivatives`), AutoDiffXd and Expression (numpy,
+        `generic_derivatives`). ``initial_state`` (default zeros) is the state of a new
         context.
         """
 
