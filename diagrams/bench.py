@@ -10,11 +10,22 @@ import time
 from importlib import metadata
 
 import numpy as np
-from pydrake.solvers import MathematicalProgram, OsqpSolver
+from pydrake.solvers import (
+    ClarabelSolver,
+    IpoptSolver,
+    MathematicalProgram,
+    OsqpSolver,
+    SnoptSolver,
+)
 
 from bearing_formation.diagrams.build import build
+from bearing_formation.diagrams.generated_team import (
+    follower_kinds,
+    generated_team,
+)
 from bearing_formation.diagrams.library import get_scenario
-from bearing_formation.systems.mpc.follower import StepRecorder
+from bearing_formation.systems.mpc.follower import StepRecorder, WarmStart
+from bearing_formation.systems.mpc.solvers import NLP_SOLVERS, QP_SOLVERS
 
 KINDS = {"quadrotor": "uav_follower", "unicycle": "ugv_1"}
 
@@ -62,14 +73,42 @@ def machine():
             "platform": platform.platform(), "versions": versions}
 
 
+def replay(mpc, problems, jacobian_interval):
+    """Steps `mpc` through recorded `problems` in order, one `WarmStart`
+    carried along as in the closed loop, with its Jacobians refreshed every
+    `jacobian_interval` steps; returns the `StepRecorder` of the replay."""
+    saved = mpc.jacobian_interval, mpc.recorder
+    mpc.jacobian_interval, mpc.recorder = jacobian_interval, StepRecorder()
+    warm = WarmStart()
+    try:
+        for x0, params, reference, plan in problems:
+            mpc.step(x0, params, reference, plan, warm)
+        return mpc.recorder
+    finally:
+        mpc.jacobian_interval, mpc.recorder = saved
+
+
+def _medians(record, n=None):
+    """{median, p95, linearize_median, solve_median} [ms] of a recorder."""
+    return dict(
+        {k: v for k, v in _percentiles(record.step_times[:n]).items()
+         if k != "max"},
+        linearize_median=float(1e3 * np.median(record.linearize_times[:n])),
+        solve_median=float(1e3 * np.median(record.solve_times[:n])))
+
+
 def bench_mpc(steps, baseline_steps):
     """Closed-loop MPC steps of the team at thesis settings (N = 80,
-    Ts = 1 ms), and the naive baseline on the same problems."""
+    Ts = 1 ms); the naive baseline and the full real-time iteration
+    (Jacobians every step) on the same problems. Returns the report's
+    `mpc_step_ms`, `baseline_step_ms`, `speedup_vs_baseline` and
+    `full_rti`, and by kind the MPC and its recorded problems."""
     built = build(get_scenario("team"))
     for mpc in built.mpcs.values():
         mpc.recorder = StepRecorder(keep_problems=True)
     run = built.simulate(steps * 0.001 + 1e-9)
-    report, baseline, speedup = {}, {}, {}
+    report, baseline, speedup, full = {}, {}, {}, {}
+    recorded = {}
     for kind, name in KINDS.items():
         mpc = built.mpcs[name]
         record = mpc.recorder
@@ -85,6 +124,7 @@ def bench_mpc(steps, baseline_steps):
             jacobian_interval=mpc.jacobian_interval,
             failures=run.mpc_stats[name]["failures"])
         problems = record.problems[:n]
+        recorded[kind] = (mpc, problems)
         # The same states, spread over the run.
         picks = np.linspace(0, len(problems) - 1,
                             min(baseline_steps, len(problems))).astype(int)
@@ -96,37 +136,233 @@ def bench_mpc(steps, baseline_steps):
         baseline[kind] = {"median": float(1e3 * np.median(times)),
                           "steps": len(times)}
         speedup[kind] = baseline[kind]["median"] / report[kind]["median"]
-    return report, baseline, speedup
+        rti = replay(mpc, problems, 1)
+        # The default interval replayed the same way: how far a replay (a
+        # tight loop, warm caches) is from the closed-loop median above.
+        default = replay(mpc, problems, mpc.jacobian_interval)
+        full[kind] = dict(
+            _medians(rti), steps=len(rti.step_times),
+            qp_iterations_median=float(np.median(rti.iterations))
+            if rti.iterations else None,
+            replayed_default_median=_medians(default)["median"])
+    return {"mpc_step_ms": report, "baseline_step_ms": baseline,
+            "speedup_vs_baseline": speedup, "full_rti": full}, recorded
 
 
-def bench_team(duration):
-    built = build(get_scenario("team"))
-    start = time.perf_counter()
+def timed_run(scenario, duration):
+    """{sim_s, wall_s, realtime_factor, cpu_s} of one run of `scenario`
+    (built first, untimed; wall and CPU time of the simulation alone, CPU
+    time to see through a busy machine), and the `Run`."""
+    built = build(scenario)
+    cpu = time.process_time()
     run = built.simulate(duration)
-    wall = time.perf_counter() - start
+    cpu = time.process_time() - cpu
+    return {"sim_s": float(duration), "wall_s": float(run.wall_time),
+            "realtime_factor": float(duration / run.wall_time),
+            "cpu_s": float(cpu)}, run
+
+
+def bench_team(duration, scenario=None):
+    """The default team (or `scenario`) for `duration` s: its speed, the
+    process's peak memory so far and every MPC step of the run."""
+    row, run = timed_run(scenario or get_scenario("team"), duration)
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     # Every step of every follower MPC over the whole run.
     steps = {name: {key: 1e3 * value
                     for key, value in stats["step_time_s"].items()}
              for name, stats in run.mpc_stats.items()}
-    return {"sim_s": float(duration), "wall_s": float(wall),
-            "realtime_factor": float(duration / wall),
-            "peak_rss_mb": float(peak_kb / 1024.0),
-            "mpc_step_ms": steps,
-            "mpc_failures": {n: s["failures"]
-                             for n, s in run.mpc_stats.items()}}
+    return dict(row, peak_rss_mb=float(peak_kb / 1024.0), mpc_step_ms=steps,
+                mpc_failures={n: s["failures"]
+                              for n, s in run.mpc_stats.items()})
 
 
-def run_bench(steps=1000, duration=50.0, quick=False):
+SCALING_FOLLOWERS = (1, 3, 6, 12)
+
+
+def bench_scaling(duration, followers=SCALING_FOLLOWERS):
+    """Generated teams (`generated_team`) of each count of `followers`,
+    `duration` s each: speed and wall / CPU seconds per follower and
+    simulated second."""
+    rows = []
+    for n in followers:
+        row, run = timed_run(generated_team(n), duration)
+        kinds = follower_kinds(n)
+        rows.append(dict(
+            row, followers=n, quadrotors=kinds.count("quadrotor"),
+            unicycles=kinds.count("unicycle"),
+            wall_per_follower_s=row["wall_s"] / n / duration,
+            cpu_per_follower_s=row["cpu_s"] / n / duration,
+            mpc_failures=sum(s["failures"] for s in run.mpc_stats.values())))
+    return rows
+
+
+def scaling_spread(rows, smallest=3):
+    """max / min - 1 of the wall and CPU seconds per follower and
+    simulated second over the teams of at least `smallest` followers (the
+    target: within 20 % from 3 to 12), or None with fewer than two."""
+    rows = [r for r in rows if r["followers"] >= smallest]
+    if len(rows) < 2:
+        return None
+    return {key: float(max(r[key] for r in rows)
+                       / min(r[key] for r in rows) - 1.0)
+            for key in ("wall_per_follower_s", "cpu_per_follower_s")}
+
+
+#: The backends timed by `bench_solvers`, the NLPs last.
+SOLVER_BACKENDS = QP_SOLVERS + NLP_SOLVERS
+
+
+def _solver_unavailable(name):
+    """Why Drake's solver behind backend `name` cannot run here, or None."""
+    solver = {"drake-osqp": OsqpSolver, "clarabel": ClarabelSolver,
+              "ipopt": IpoptSolver, "snopt": SnoptSolver}.get(name)
+    if solver is None:
+        return None
+    solver = solver()
+    if not solver.available():
+        return f"{solver.solver_id().name()} is not built into this Drake"
+    if not solver.enabled():
+        return f"{solver.solver_id().name()} is not enabled (license?)"
+    return None
+
+
+def bench_solvers(problems, steps, nlp_steps, budget_s,
+                  backends=SOLVER_BACKENDS):
+    """Every backend on the quadrotor follower (`uav-uav`'s, the team's
+    settings) replayed through the first recorded `problems` of the team:
+    `steps` each (`nlp_steps` for the NLPs), fewer when `budget_s` seconds
+    run out (at least one). The QP backends take one untimed step first
+(imports, caches)."""
+    report = {}
+    for name in backends:
+        reason = _solver_unavailable(name)
+        if reason is not None:
+            report[name] = {"skipped": reason}
+            continue
+        scenario = get_scenario("uav-uav").with_mpc_settings(solver=name)
+        try:
+            mpc = build(scenario).mpcs["uav_follower"]
+        except Exception as error:  # noqa: BLE001 (reported, not fatal)
+            report[name] = {"skipped": f"{type(error).__name__}: {error}"}
+            continue
+        count = min(nlp_steps if name in NLP_SOLVERS else steps,
+                    len(problems))
+        if name not in NLP_SOLVERS:  # (an NLP step is seconds today)
+            mpc.step(*problems[0], WarmStart())
+        mpc.recorder, warm = StepRecorder(), WarmStart()
+        solved, deadline = 0, time.perf_counter() + budget_s
+        for x0, params, reference, plan in problems[:count]:
+            solved += mpc.step(x0, params, reference, plan, warm)[2]
+            if time.perf_counter() > deadline:
+                break
+        times = mpc.recorder.step_times
+        report[name] = dict(
+            {k: v for k, v in _percentiles(times).items() if k != "max"},
+            steps=len(times), solved=int(solved))
+    return report
+
+
+def step_flops(nx, nu, horizon):
+    """MFLOP of one full real-time iteration of an MPC with `nx` states,
+    `nu` inputs and `horizon` intervals, by parts (this module's count):
+
+    * ``factorisation``: the classical Riccati recursion per stage,
+      P A, A^T (P A), P B, B^T (P B), B^T (P A) and K^T (B^T P A)
+      (4 nx^3 + 6 nx^2 nu + 2 nx nu^2 multiply-adds counted as 2 flops),
+      the Cholesky factor of R + B^T P B (nu^3 / 3) and K from it
+      (2 nu^2 nx);
+    * ``solve``: the backward vector sweep and the forward rollout
+      (4 nx^2 + 6 nx nu + 2 nu^2 per stage);
+    * ``sensitivities``: RK4's chain rule through its 4 stages,
+      3 products of an nx x nx Jacobian with an nx x (nx + nu) matrix
+      plus the sums (6 nx^2 (nx + nu) + 8 nx (nx + nu) per stage); the
+      model's own Jacobian evaluations are not counted.
+
+    One QP iteration of the active-set method is one factorisation and one
+    solve; `mflop_per_step` in the report multiplies them by the median
+    iterations."""
+    n, m = nx, nu
+    factorisation = (4 * n**3 + 6 * n**2 * m + 2 * n * m**2 + m**3 / 3.0
+                     + 2 * m**2 * n)
+    solve = 4 * n**2 + 6 * n * m + 2 * m**2
+    sensitivities = 6 * n**2 * (n + m) + 8 * n * (n + m)
+    return {key: horizon * value / 1e6 for key, value in (
+        ("factorisation", factorisation), ("solve", solve),
+        ("sensitivities", sensitivities))}
+
+
+#: The FLOP count `bench_flops` uses: (nx, nu, horizon) -> {factorisation,
+#: solve, sensitivities} in MFLOP. Swap it for a count kept with the
+#: solver (systems/mpc) when there is one.
+FLOP_COUNT = step_flops
+
+
+def bench_flops(full_rti, mpcs):
+    """kind -> {mflop_per_step, achieved_gflops}: the work of a full
+    real-time iteration (`FLOP_COUNT`, one factorisation and solve per
+    median QP iteration) and what the measured `full_rti` median makes of
+    it (MFLOP / ms = GFLOP/s)."""
+    report = {}
+    for kind, row in full_rti.items():
+        mpc = mpcs[kind]
+        parts = FLOP_COUNT(mpc.model.nx, mpc.model.nu, mpc.qp.N)
+        iterations = max(1.0, row["qp_iterations_median"] or 1.0)
+        mflop = parts["sensitivities"] + iterations * (
+            parts["factorisation"] + parts["solve"])
+        report[kind] = dict(
+            mflop_per_step=float(mflop),
+            achieved_gflops=float(mflop / row["median"]),
+            qp_iterations=float(iterations), nx=mpc.model.nx,
+            nu=mpc.model.nu, horizon=mpc.qp.N,
+            **{f"{key}_mflop": float(value) for key, value in parts.items()})
+    return report
+
+
+def run_bench(steps=1000, duration=50.0, quick=False, scaling_duration=2.0,
+              solver_steps=300, baseline_steps=None,
+              scaling_followers=SCALING_FOLLOWERS, backends=SOLVER_BACKENDS):
+    """The whole report (see the README's `formation bench`). `quick`
+    caps it to fit in a minute: 500 MPC steps (30 of them for the naive
+    baseline), 2-s and 1-s team runs, 0.3-s generated teams and 100 solver
+    steps (one for an NLP)."""
+    nlp_steps, budget = max(1, solver_steps // 10), 30.0
     if quick:
         steps, duration = min(steps, 500), min(duration, 2.0)
-    baseline_steps = 100 if quick else 300
-    mpc, baseline, speedup = bench_mpc(steps, baseline_steps)
-    return {"mpc_step_ms": mpc, "baseline_step_ms": baseline,
-            "speedup_vs_baseline": speedup, "team": bench_team(duration),
-            "machine": machine(),
-            "settings": {"horizon": 80, "period_s": 0.001, "steps": steps,
-                         "quick": quick}}
+        scaling_duration = min(scaling_duration, 0.3)
+        solver_steps, nlp_steps, budget = min(solver_steps, 100), 1, 1.5
+    if baseline_steps is None:
+        baseline_steps = 30 if quick else 300
+    sections = {}  # wall time of each part [s], to keep --quick in budget
+
+    def timed(key, function, *args):
+        start = time.perf_counter()
+        value = function(*args)
+        sections[key] = time.perf_counter() - start
+        return value
+
+    mpc, problems = timed("mpc", bench_mpc, steps, baseline_steps)
+    team = timed("team", bench_team, duration)
+    full = timed("team_full_rti", bench_team,
+                 min(duration, 1.0) if quick else duration,
+                 get_scenario("team").with_mpc_settings(jacobian_interval=1))
+    scaling = timed("scaling", bench_scaling, scaling_duration,
+                    scaling_followers)
+    solvers = timed("solvers", bench_solvers, problems["quadrotor"][1],
+                    solver_steps, nlp_steps, budget, backends)
+    report = dict(
+        mpc, team=team,
+        team_full_rti={key: full[key] for key in (
+            "sim_s", "wall_s", "realtime_factor", "cpu_s", "mpc_step_ms",
+            "mpc_failures")},
+        scaling=scaling, scaling_spread=scaling_spread(scaling),
+        solvers=solvers, machine=machine(),
+        settings={"horizon": 80, "period_s": 0.001, "steps": steps,
+                  "quick": quick, "scaling_duration_s": scaling_duration,
+                  "solver_steps": solver_steps, "nlp_steps": nlp_steps,
+                  "section_wall_s": sections})
+    report["flops"] = bench_flops(report["full_rti"], {
+        kind: mpc for kind, (mpc, _) in problems.items()})
+    return report
 
 
 def format_table(report):
@@ -143,14 +379,54 @@ def format_table(report):
             f"{'-' if iterations is None else f'{iterations:.0f}':>9s} "
             f"{report['baseline_step_ms'][kind]['median']:9.3f} "
             f"{report['speedup_vs_baseline'][kind]:8.1f}x")
-    team = report["team"]
-    lines.append(f"team: {team['sim_s']:g} s simulated in "
-                 f"{team['wall_s']:.1f} s (real-time factor "
-                 f"{team['realtime_factor']:.2f}), peak memory "
-                 f"{team['peak_rss_mb']:.0f} MB")
-    lines.append("  every MPC step of that run [ms]: " + "; ".join(
-        f"{name} median {row['median']:.3f}, p95 {row['p95']:.3f}, "
-        f"max {row['max']:.1f}" for name, row in team["mpc_step_ms"].items()))
+    lines.append("full real-time iteration (Jacobians every step, the "
+                 "same problems replayed) [ms]")
+    lines.append(f"{'kind':10s} {'median':>8s} {'p95':>8s} "
+                 f"{'linearize':>10s} {'solve':>8s} {'replayed default':>17s}"
+                 f" {'MFLOP':>7s} {'GFLOP/s':>8s}")
+    for kind, row in report["full_rti"].items():
+        flops = report["flops"][kind]
+        lines.append(
+            f"{kind:10s} {row['median']:8.3f} {row['p95']:8.3f} "
+            f"{row['linearize_median']:10.3f} {row['solve_median']:8.3f} "
+            f"{row['replayed_default_median']:17.3f} "
+            f"{flops['mflop_per_step']:7.2f} {flops['achieved_gflops']:8.2f}")
+    for key, label in (("team", "team"),
+                       ("team_full_rti", "team, Jacobians every step")):
+        team = report[key]
+        line = (f"{label}: {team['sim_s']:g} s simulated in "
+                f"{team['wall_s']:.1f} s (real-time factor "
+                f"{team['realtime_factor']:.2f}; CPU {team['cpu_s']:.1f} s)")
+        if "peak_rss_mb" in team:
+            line += f", peak memory {team['peak_rss_mb']:.0f} MB"
+        lines.append(line)
+        lines.append("  every MPC step of that run [ms]: " + "; ".join(
+            f"{name} median {row['median']:.3f}, p95 {row['p95']:.3f}, "
+            f"max {row['max']:.1f}"
+            for name, row in team["mpc_step_ms"].items()))
+    lines.append("scaling (generated teams): followers, simulated [s], wall "
+                 "[s], real-time factor, wall and CPU [s] per follower and "
+                 "simulated second")
+    for row in report["scaling"]:
+        lines.append(
+            f"  {row['followers']:3d} ({row['quadrotors']} quadrotors) "
+            f"{row['sim_s']:5.2f} {row['wall_s']:7.2f} "
+            f"{row['realtime_factor']:6.2f} {row['wall_per_follower_s']:7.3f}"
+            f" {row['cpu_per_follower_s']:7.3f}")
+    spread = report["scaling_spread"]
+    if spread is not None:
+        lines.append(f"  spread from 3 followers on: wall "
+                     f"{100 * spread['wall_per_follower_s']:.0f} %, CPU "
+                     f"{100 * spread['cpu_per_follower_s']:.0f} % (target "
+                     "20 %)")
+    lines.append("backends on the quadrotor follower [ms]: " + "; ".join(
+        f"{name} skipped ({row['skipped']})" if "skipped" in row else
+        f"{name} median {row['median']:.3f}, p95 {row['p95']:.3f} "
+        f"({row['solved']}/{row['steps']} solved)"
+        for name, row in report["solvers"].items()))
+    lines.append("bench parts [wall s]: " + ", ".join(
+        f"{key} {value:.1f}"
+        for key, value in report["settings"]["section_wall_s"].items()))
     m = report["machine"]
     lines.append(f"machine: {m['cpu']}, {m['cores']} cores; "
                  + ", ".join(f"{k} {v}" for k, v in m["versions"].items()))

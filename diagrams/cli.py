@@ -206,7 +206,9 @@ def command_graph(args):
 def command_bench(args):
     from bearing_formation.diagrams.bench import format_table, run_bench
     report = run_bench(steps=args.steps, duration=args.duration,
-                       quick=args.quick)
+                       quick=args.quick,
+                       scaling_duration=args.scaling_duration,
+                       solver_steps=args.solver_steps)
     print(format_table(report))
     if args.json:
         folder = os.path.dirname(os.path.abspath(args.json))
@@ -400,8 +402,15 @@ def make_parser():
                        help="closed-loop MPC steps to time (default 1000)")
     bench.add_argument("--duration", type=_positive_float, default=50.0,
                        help="simulated seconds of the team run (default 50)")
+    bench.add_argument("--scaling-duration", type=_positive_float,
+                       default=2.0, help="simulated seconds of each "
+                       "generated team of 1, 3, 6, 12 followers (default 2)")
+    bench.add_argument("--solver-steps", type=_positive_int, default=300,
+                       help="steps per QP backend, a tenth of it for the "
+                       "NLPs (default 300)")
     bench.add_argument("--quick", action="store_true",
-                       help="500 steps and a 2-s team run (under a minute)")
+                       help="500 steps, 2-s and 1-s team runs, 0.3-s "
+                       "generated teams, 100 solver steps (under a minute)")
     bench.set_defaults(handler=command_bench)
 
     rigidity = commands.add_parser(

@@ -1,7 +1,8 @@
 """Generated teams of any size for the scaling benchmark (issue 13): `n`
-bearing-MPC followers, quadrotors and unicycles alternating (a quadrotor
-first), around one quadrotor leader, every desired bearing chosen so that
-nobody collides.
+bearing-MPC followers around one quadrotor leader, one quadrotor to every
+two unicycles (quadrotor, unicycle, unicycle, quadrotor, ...: the default
+team's mix, the same in teams of 3, 6 and 12), every desired bearing
+chosen so that nobody collides.
 
 Each follower starts where its desired bearing to the leader holds at the
 leader's start. The quadrotor followers fly level with the leader on
@@ -41,8 +42,8 @@ RING_CAPACITY, ARC_CAPACITY = 6, 6
 
 def follower_kinds(followers):
     """The kinds of `followers` generated followers: quadrotor, unicycle,
-    quadrotor, ..."""
-    return ["quadrotor" if k % 2 == 0 else "unicycle"
+    unicycle, quadrotor, ..."""
+    return ["quadrotor" if k % 3 == 0 else "unicycle"
             for k in range(followers)]
 
 
