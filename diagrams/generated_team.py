@@ -4,17 +4,23 @@ two unicycles (quadrotor, unicycle, unicycle, quadrotor, ...: the default
 team's mix, the same in teams of 3, 6 and 12), every desired bearing
 chosen so that nobody collides.
 
-Each follower starts where its desired bearing to the leader holds at the
-leader's start. The quadrotor followers fly level with the leader on
-horizontal rings about it (their range is set by where they start: a
-bearing fixes the direction only), spread evenly in azimuth; the unicycles
-drive on the ground on arcs behind the leader (a unicycle follower needs
-its leader ahead, g*_x > 0), their horizontal range set by the leader's
-altitude. Rings and arcs are filled up to `RING_CAPACITY` / `ARC_CAPACITY`
-followers and then the next, wider one is started, so that neighbours
-stay more than `MIN_GAP` apart between their bodies (`default_radius`).
+The leader starts on its reference (at its altitude, at its speed) and
+each follower where its desired bearing to the leader holds, at rest in
+the leader's frame: the run is the formation's steady motion, not the
+team's climb and approach (a unicycle that starts at its formation point
+holds it at once, and while the leader climbs it would back away, where
+its free relative heading drifts: two unicycles met that way). The
+quadrotor followers fly level with the leader on horizontal rings about
+it (their range is set by where they start: a bearing fixes the direction
+only), spread evenly in azimuth; the unicycles drive on the ground on arcs
+behind the leader (a unicycle follower needs its leader ahead, g*_x > 0),
+their horizontal range set by the leader's height. Rings and arcs are
+filled up to `RING_CAPACITY` / `ARC_CAPACITY` followers and then the next,
+wider one is started, so that neighbours stay more than `MIN_GAP` apart
+between their bodies (`default_radius`).
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -32,9 +38,9 @@ from bearing_formation.diagrams.scenario import (
 MIN_GAP = 0.3
 #: Range [m] of the first quadrotor ring, and how much wider each next is.
 QUADROTOR_RANGE, QUADROTOR_RING_STEP = 1.3, 0.9
-#: Horizontal range [m] of the first unicycle arc at the leader's final
-#: altitude, and how much wider each next is.
-UNICYCLE_RANGE, UNICYCLE_ARC_STEP = 3.0, 1.5
+#: Horizontal range [m] of the first unicycle arc, and how much wider each
+#: next is.
+UNICYCLE_RANGE, UNICYCLE_ARC_STEP = 2.5, 1.5
 #: Half the arc the unicycles spread over [rad]: the leader well ahead.
 ARC_HALF_WIDTH = math.radians(60.0)
 RING_CAPACITY, ARC_CAPACITY = 6, 6
@@ -57,38 +63,47 @@ def _rings(count, capacity):
     return slots
 
 
-def _quadrotor(name, leader_position, ring, k, on_ring, jacobian_interval):
+def _leader(reference):
+    """The quadrotor leader of `team`, started on `reference`."""
+    x, y, heading = reference.start
+    return dataclasses.replace(
+        UAV_LEADER, position=(x, y, reference.altitude), heading=heading,
+        velocity=(reference.speed * math.cos(heading),
+                  reference.speed * math.sin(heading), 0.0))
+
+
+def _quadrotor(name, leader, ring, k, on_ring, jacobian_interval):
     distance = QUADROTOR_RANGE + ring * QUADROTOR_RING_STEP
     # Rings offset by half a slot, so followers of two rings do not line up.
     azimuth = 2.0 * math.pi * (k + 0.5 * ring) / on_ring
     g = np.array([math.cos(azimuth), math.sin(azimuth), 0.0])
-    position = np.asarray(leader_position) - distance * g
+    position = np.asarray(leader.position) - distance * g
     return AgentSpec(
         name=name, kind="quadrotor", role="follower",
-        position=tuple(position), velocity=UAV_LEADER.velocity,
-        controller=MpcSpec(leader=UAV_LEADER.name, desired_bearing=tuple(g),
+        position=tuple(position), velocity=leader.velocity,
+        heading=leader.heading,
+        controller=MpcSpec(leader=leader.name, desired_bearing=tuple(g),
                            jacobian_interval=jacobian_interval))
 
 
-def _unicycle(name, leader_position, altitude, ring, k, on_ring,
-              jacobian_interval):
+def _unicycle(name, leader, ring, k, on_ring, jacobian_interval):
     horizontal = UNICYCLE_RANGE + ring * UNICYCLE_ARC_STEP
     azimuth = 0.0 if on_ring == 1 else \
         -ARC_HALF_WIDTH + 2.0 * ARC_HALF_WIDTH * k / (on_ring - 1)
+    x, y, height = leader.position
     g = np.array([horizontal * math.cos(azimuth),
-                  horizontal * math.sin(azimuth), altitude])
+                  horizontal * math.sin(azimuth), height])
     g /= np.linalg.norm(g)
-    # At the leader's start altitude the same bearing is a shorter range.
-    start = horizontal * leader_position[2] / altitude
-    position = (leader_position[0] - start * math.cos(azimuth),
-                leader_position[1] - start * math.sin(azimuth), 0.0)
+    position = (x - horizontal * math.cos(azimuth),
+                y - horizontal * math.sin(azimuth), 0.0)
     return AgentSpec(
         name=name, kind="unicycle", role="follower", position=position,
-        controller=MpcSpec(leader=UAV_LEADER.name, desired_bearing=tuple(g),
+        heading=leader.heading,
+        controller=MpcSpec(leader=leader.name, desired_bearing=tuple(g),
                            jacobian_interval=jacobian_interval))
 
 
-def generated_team(followers, jacobian_interval=10):
+def generated_team(followers, jacobian_interval=MpcSpec.jacobian_interval):
     """A Scenario "generated-{followers}": the quadrotor leader of `team`
     on the default reference and `followers` MPC followers (see the
     module docstring), each with `jacobian_interval`. ValueError unless
@@ -98,25 +113,25 @@ def generated_team(followers, jacobian_interval=10):
         raise ValueError(f"followers must be a positive integer, got "
                          f"{followers!r}")
     kinds = follower_kinds(followers)
-    leader = UAV_LEADER.position
-    altitude = ReferenceSpec().altitude
+    reference = ReferenceSpec()
+    leader = _leader(reference)
     quadrotors = _rings(kinds.count("quadrotor"), RING_CAPACITY)
     unicycles = _rings(kinds.count("unicycle"), ARC_CAPACITY)
-    agents = [UAV_LEADER]
+    agents = [leader]
     for k, kind in enumerate(kinds):
         name = f"{'uav' if kind == 'quadrotor' else 'ugv'}_{k + 1}"
         if kind == "quadrotor":
             agents.append(_quadrotor(name, leader, *quadrotors.pop(0),
                                      jacobian_interval))
         else:
-            agents.append(_unicycle(name, leader, altitude,
-                                    *unicycles.pop(0), jacobian_interval))
+            agents.append(_unicycle(name, leader, *unicycles.pop(0),
+                                    jacobian_interval))
     return Scenario(
         name=f"generated-{followers}",
         description=f"A generated team: {followers} bearing-MPC followers "
                     f"({kinds.count('quadrotor')} quadrotors, "
                     f"{kinds.count('unicycle')} unicycles) around one "
-                    "quadrotor leader.", agents=agents)
+                    "quadrotor leader.", agents=agents, reference=reference)
 
 
 def start_gaps(scenario):
