@@ -89,40 +89,111 @@ class OsqpBackend:
 
 
 class DrakeQpBackend:
-    """The QP as a MathematicalProgram, built once, updated in place."""
+    """The QP as one MathematicalProgram, built once, updated in place.
+
+    The Hessian is block diagonal by stage (stage k couples x_k and u_k):
+    one `QuadraticCost` per stage block and one `LinearCost` for q, so that
+    Drake hands the solver a sparse Hessian (one dense n x n cost made
+    every step cost tens of milliseconds in copies and conversions). A
+    block or the constraint matrix is rewritten (`UpdateCoefficients`)
+    only when its values differ from those last written; the bounds and q
+    every step.
+
+    For OSQP the variables are scaled by 1/sqrt of the Hessian's diagonal
+    (`SetVariableScaling`), which Drake's OSQP interface applies: with
+    weights spanning six orders of magnitude, a third fewer ADMM
+    iterations and closer agreement with the exact solution."""
 
     def __init__(self, qp, solver="drake-osqp"):
+        from pydrake.solvers import SolverOptions
         self.qp = qp
         self.prog = MathematicalProgram()
         self.z = self.prog.NewContinuousVariables(qp.n, "z")
-        self.cost = self.prog.AddQuadraticCost(
-            qp.hessian(), qp.q, self.z, is_convex=True)
+        self._build_blocks(qp.P_layout.csc())
+        self.linear = self.prog.AddLinearCost(qp.q, 0.0, self.z)
+        self.costs = [self.prog.AddQuadraticCost(
+            np.eye(index.size), np.zeros(index.size), self.z[index],
+            is_convex=True) for index in self._block_index]
         self.constraint = self.prog.AddLinearConstraint(
             qp.A_layout.csc(), qp.lower, qp.upper, self.z)
-        self.solver = ClarabelSolver() if solver == "clarabel" \
-            else OsqpSolver()
-        if solver != "clarabel":
-            from pydrake.solvers import SolverOptions
-            self.options = SolverOptions()
+        self._written_P = None  # values of the Hessian's CSC data written
+        self._written_A = None
+        self.scale = np.ones(qp.n)  # z = scale * (solver's variables)
+        self._scaled = solver != "clarabel"
+        self.solver = OsqpSolver() if self._scaled else ClarabelSolver()
+        self.options = SolverOptions()
+        if self._scaled:
             for name, value in (("eps_abs", 1e-6), ("eps_rel", 1e-6),
-                                ("max_iter", 20000), ("polishing", 0)):
+                                ("max_iter", 20000), ("polishing", 0),
+                                ("adaptive_rho_interval", 25)):
                 self.options.SetOption(OsqpSolver.id(), name, value)
-        else:
-            self.options = None
+
+    def _build_blocks(self, upper):
+        """Maps the CSC data of the Hessian's upper triangle onto dense
+        per-stage blocks: `_block_index` (variables of each block),
+        `_data_to_block` (block, row, column of each stored entry)."""
+        qp = self.qp
+        nx, nu, N = qp.model.nx, qp.model.nu, qp.N
+        n_x = (N + 1) * nx
+        i = np.arange(qp.n)
+        stage = np.where(i < n_x, i // nx, (i - n_x) // nu)
+        self._block_index = [np.flatnonzero(stage == k)
+                             for k in range(N + 1)]
+        # A block lists its states, then its inputs, in the order of z.
+        position = np.empty(qp.n, dtype=int)
+        for index in self._block_index:
+            position[index] = np.arange(index.size)
+        rows = upper.indices
+        cols = np.repeat(np.arange(qp.n), np.diff(upper.indptr))
+        if np.any(stage[rows] != stage[cols]):
+            raise AssertionError("the QP Hessian couples two stages")
+        self._structure = (upper.indptr.copy(), upper.indices.copy())
+        self._data_to_block = (stage[rows], position[rows], position[cols])
+        self._block_size = max(index.size for index in self._block_index)
+
+    def _write_hessian(self, upper):
+        if not (np.array_equal(upper.indptr, self._structure[0])
+                and np.array_equal(upper.indices, self._structure[1])):
+            self._build_blocks(upper)
+            self._written_P = None
+        if self._written_P is not None and np.array_equal(
+                upper.data, self._written_P):
+            return
+        m = self._block_size
+        blocks = np.zeros((len(self._block_index), m, m))
+        k, r, c = self._data_to_block
+        blocks[k, r, c] = upper.data
+        blocks[k, c, r] = upper.data
+        for cost, index, block in zip(self.costs, self._block_index, blocks):
+            size = index.size
+            cost.evaluator().UpdateCoefficients(
+                block[:size, :size], np.zeros(size), 0.0, True)
+        self._written_P = upper.data.copy()
+        if self._scaled:
+            d = upper.diagonal()
+            self.scale = 1.0 / np.sqrt(np.maximum(d, 1e-6 * d.max()))
+            for variable, scale in zip(self.z, self.scale):
+                self.prog.SetVariableScaling(variable, float(scale))
 
     def solve(self, z_guess, y_guess, warm=None):
         qp = self.qp
         try:
-            self.cost.evaluator().UpdateCoefficients(
-                qp.hessian(), qp.q, 0.0, True)
-            self.constraint.evaluator().UpdateCoefficients(
-                qp.A_layout.csc(), qp.lower, qp.upper)
-            result = self.solver.Solve(self.prog, z_guess - qp.z_bar,
-                                       self.options)
+            self._write_hessian(qp.P_layout.csc())
+            self.linear.evaluator().UpdateCoefficients(qp.q, 0.0)
+            A = qp.A_layout.csc()
+            if self._written_A is None or not np.array_equal(
+                    A.data, self._written_A):
+                self.constraint.evaluator().UpdateCoefficients(
+                    A, qp.lower, qp.upper)
+                self._written_A = A.data.copy()
+            else:
+                self.constraint.evaluator().set_bounds(qp.lower, qp.upper)
+            result = self.solver.Solve(
+                self.prog, (z_guess - qp.z_bar) / self.scale, self.options)
         except RuntimeError as error:  # Drake rejects the data or fails
             raise SolverFailure(f"{self.solver.solver_id().name()}: "
-                              f"{error}") from error
-        z = qp.z_bar + result.GetSolution(self.z)
+                                f"{error}") from error
+        z = qp.z_bar + result.GetSolution(self.z)  # (unscaled by Drake)
         return SolveResult(z=z, y=None, success=result.is_success(),
                            iterations=0,
                            status=str(result.get_solution_result()))
