@@ -19,6 +19,7 @@
 
 import numpy as np
 import osqp
+import scipy.sparse as sparse
 from pydrake.autodiffutils import (
     ExtractGradient,
     ExtractValue,
@@ -30,9 +31,10 @@ from pydrake.solvers import (
     MathematicalProgram,
     OsqpSolver,
     SnoptSolver,
+    SolverOptions,
 )
 
-from bearing_formation.systems.mpc.ocp import rk4_step
+from bearing_formation.systems.mpc.ocp import rk4_step, rk4_values
 from bearing_formation.systems.mpc.result import SolveResult, SolverFailure
 from bearing_formation.systems.mpc.riccati import RiccatiBackend
 
@@ -105,7 +107,6 @@ class DrakeQpBackend:
     iterations and closer agreement with the exact solution."""
 
     def __init__(self, qp, solver="drake-osqp"):
-        from pydrake.solvers import SolverOptions
         self.qp = qp
         self.prog = MathematicalProgram()
         self.z = self.prog.NewContinuousVariables(qp.n, "z")
@@ -199,98 +200,218 @@ class DrakeQpBackend:
                            status=str(result.get_solution_result()))
 
 
-def _stage_params(params, k, N):
-    return {key: (value[k:k + 1] if value.shape[0] == N else value)
-            for key, value in params.items()}
-
-
-def _autodiff_function(evaluate, scalar=False):
-    """Wraps evaluate(values) -> (value, jacobian) for Drake: returns a
-    function that accepts float or AutoDiffXd arrays (a scalar for a
-    cost, a vector for a constraint)."""
-    def function(v):
-        if v.dtype == float:
-            return evaluate(v)[0]
-        value, jacobian = evaluate(ExtractValue(v).ravel())
-        result = InitializeAutoDiff(np.atleast_1d(value),
-                                    np.atleast_2d(jacobian)
-                                    @ ExtractGradient(v)).ravel()
-        return result[0] if scalar else result
-    return function
+def _stages(values, k0, k1, N):
+    """Per-stage entries (first axis N) of stages k0..k1-1; held ones
+    whole."""
+    return {key: (value[k0:k1] if value.shape[0] == N else value)
+            for key, value in values.items()}
 
 
 class NlpBackend:
-    """The full nonlinear program, built once; reads `self.params`."""
+    """The full nonlinear program, one `MathematicalProgram` built once:
 
-    def __init__(self, qp, solver="ipopt"):
+        min  sum_k 1/2 ||r_k(x_k, u_k)||^2_W + 1/2 ||r_N(x_N)||^2_WN
+        s.t. x_0 = x_hat,  x_{k+1} = RK4(x_k, u_k),  lc <= C u_k <= uc,
+
+    solved to convergence every step by IPOPT or SNOPT, warm-started from
+    the shifted plan.
+
+    The unknowns are scaled deviations w from that plan, z = z_ref + s * w,
+    with s = 1/sqrt of the Gauss-Newton Hessian's diagonal at the guess:
+    the cost's Hessian in w is about the identity, where IPOPT's
+    limited-memory and SNOPT's quasi-Newton Hessians start (Drake gives
+    neither solver exact Hessians, and its IPOPT takes no variable
+    scaling): about 6 iterations a step instead of hundreds. The defects
+    are divided by the scale of x_{k+1}.
+
+    The stages are evaluated in blocks of ``stages_per_block``: one Python
+    defect constraint (gradient sparsity declared) and one cost per
+    block, vectorised over its stages. Drake passes an evaluator the
+    AutoDiff identity over all its variables and takes back a dense
+    gradient, so one evaluator over the whole horizon (1292 variables, 972
+    defects for the quadrotor) costs 88 ms an evaluation in conversions
+    alone; blocks keep that linear in N. Every step only the parameters,
+    the bounds (`set_bounds`, `UpdateCoefficients`) and the guess change.
+    Failures (the solver's or Drake's) raise `SolverFailure`.
+    """
+
+    #: Options a solver gets unless ``options`` say otherwise. IPOPT's
+    #: SPRAL re-analyses the matrix at every factorisation with its default
+    #: (matching-based) scaling; the problem is scaled already.
+    DEFAULT_OPTIONS = {"ipopt": {"print_level": 0, "spral_scaling": "none"},
+                       "snopt": {}}
+
+    def __init__(self, qp, solver="ipopt", stages_per_block=5, options=None):
+        if solver not in NLP_SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(NLP_SOLVERS)}"
+                             f"; got {solver!r}")
+        if isinstance(stages_per_block, bool) or not isinstance(
+                stages_per_block, int) or stages_per_block < 1:
+            raise ValueError(f"stages_per_block must be a positive integer, "
+                             f"got {stages_per_block!r}")
         self.qp = qp
         model, N, nx, nu = qp.model, qp.N, qp.model.nx, qp.model.nu
-        self.params, self.reference = None, None
+        self.params = self.reference = None
+        self.z_ref = np.zeros(qp.n)
+        self.scale = np.ones(qp.n)
         prog = self.prog = MathematicalProgram()
-        self.X = prog.NewContinuousVariables(N + 1, nx, "x")
-        self.U = prog.NewContinuousVariables(N, nu, "u")
+        self.w = prog.NewContinuousVariables(qp.n, "w")
         self.initial = prog.AddBoundingBoxConstraint(
-            np.zeros(nx), np.zeros(nx), self.X[0])
-        C = np.asarray(model.input_matrix, dtype=float)
-        for k in range(N):
-            prog.AddLinearConstraint(C, model.input_lower, model.input_upper,
-                                     self.U[k])
-            prog.AddConstraint(
-                _autodiff_function(self._defect(k)), np.zeros(nx),
-                np.zeros(nx),
-                np.concatenate([self.X[k], self.U[k], self.X[k + 1]]))
-            prog.AddCost(_autodiff_function(self._stage_cost(k), True),
-                         np.concatenate([self.X[k], self.U[k]]))
-        prog.AddCost(_autodiff_function(self._terminal_cost, True),
-                     self.X[N])
+            np.zeros(nx), np.zeros(nx), self.w[:nx])
+        self._u = slice((N + 1) * nx, qp.n)
+        self._C = sparse.block_diag(
+            [np.asarray(model.input_matrix, dtype=float)] * N, format="csc")
+        self._input_lower = np.tile(model.input_lower, N)
+        self._input_upper = np.tile(model.input_upper, N)
+        self.inputs = prog.AddLinearConstraint(
+            self._C, self._input_lower, self._input_upper, self.w[self._u])
+        for k0 in range(0, N, stages_per_block):
+            k1 = min(N, k0 + stages_per_block)
+            K = k1 - k0
+            # The block's variables: x_k0..x_k1, then u_k0..u_{k1-1}.
+            index = np.concatenate([
+                qp.x_offsets[k0] + np.arange((K + 1) * nx),
+                qp.u_offsets[k0] + np.arange(K * nu)])
+            binding = prog.AddConstraint(
+                _identity_autodiff(self._defects(k0, k1, index)),
+                np.zeros(K * nx), np.zeros(K * nx), self.w[index])
+            binding.evaluator().SetGradientSparsityPattern(
+                self._defect_pattern(K))
+            prog.AddCost(_identity_autodiff(self._cost(k0, k1, index), True),
+                         self.w[index])
         self.solver = SnoptSolver() if solver == "snopt" else IpoptSolver()
+        self.options = SolverOptions()
+        for name, value in dict(self.DEFAULT_OPTIONS[solver],
+                                **(options or {})).items():
+            self.options.SetOption(self.solver.solver_id(), name, value)
 
-    def _defect(self, k):
+    def _defect_pattern(self, K):
+        """(row, column) of the nonzeros of a block's defect Jacobian."""
         qp = self.qp
         nx, nu = qp.model.nx, qp.model.nu
+        pattern = []
+        for j in range(K):
+            for i in range(nx):
+                row = j * nx + i
+                pattern += [(row, j * nx + int(c))
+                            for c in np.flatnonzero(qp.Ad_pattern[i])]
+                pattern += [(row, (K + 1) * nx + j * nu + int(c))
+                            for c in np.flatnonzero(qp.Bd_pattern[i])]
+                pattern.append((row, (j + 1) * nx + i))
+        return pattern
 
-        def evaluate(v):
-            x, u, x_next = v[:nx], v[nx:nx + nu], v[nx + nu:]
-            p = _stage_params(self.params, k, qp.N)
-            predicted, Ad, Bd = rk4_step(qp.model, x[None], u[None], p, qp.h)
-            jacobian = np.hstack([-Ad[0], -Bd[0], np.eye(nx)])
-            return x_next - predicted[0], jacobian
-        return evaluate
+    def _unscale(self, index, K, w):
+        """(X (K+1, nx), U (K, nu)) of a block and their scales."""
+        nx, nu = self.qp.model.nx, self.qp.model.nu
+        s = self.scale[index]
+        z = self.z_ref[index] + s * w
+        n_x = (K + 1) * nx
+        return (z[:n_x].reshape(K + 1, nx), z[n_x:].reshape(K, nu),
+                s[:n_x].reshape(K + 1, nx), s[n_x:].reshape(K, nu))
 
-    def _stage_cost(self, k):
+    def _defects(self, k0, k1, index):
         qp = self.qp
-        nx = qp.model.nx
+        nx, nu, K = qp.model.nx, qp.model.nu, k1 - k0
 
-        def evaluate(v):
-            ref = _stage_params(self.reference, k, qp.N)
-            r, Jx, Ju = qp.model.stage_residuals(v[None, :nx], v[None, nx:],
-                                                 ref)
-            J = np.concatenate([Jx[0], Ju[0]], axis=1)
-            Wr = qp.W * r[0]
-            return 0.5 * r[0] @ Wr, (J.T @ Wr)[None, :]
+        def evaluate(w, gradient):
+            X, U, sX, sU = self._unscale(index, K, w)
+            p = _stages(self.params, k0, k1, qp.N)
+            if not gradient:
+                F = rk4_values(qp.model, X[:-1], U, p, qp.h)
+                return ((X[1:] - F) / sX[1:]).ravel(), None
+            F, Ad, Bd = rk4_step(qp.model, X[:-1], U, p, qp.h)
+            inverse = (1.0 / sX[1:])[:, :, None]
+            J = np.zeros((K, nx, index.size))
+            stages = np.arange(K)
+            # d/dw of (x_{k+1} - F(x_k, u_k)) / s_{x_{k+1}}, stage by stage.
+            columns = stages[:, None] * nx + np.arange(nx)
+            J[stages[:, None], :, columns] = np.swapaxes(
+                -Ad * sX[:-1, None, :] * inverse, 1, 2)
+            columns = (K + 1) * nx + stages[:, None] * nu + np.arange(nu)
+            J[stages[:, None], :, columns] = np.swapaxes(
+                -Bd * sU[:, None, :] * inverse, 1, 2)
+            columns = (stages[:, None] + 1) * nx + np.arange(nx)
+            J[stages[:, None], np.arange(nx), columns] = 1.0
+            return ((X[1:] - F) / sX[1:]).ravel(), J.reshape(K * nx, -1)
         return evaluate
 
-    def _terminal_cost(self, x):
-        r, J = self.qp.model.terminal_residuals(x, self.reference)
-        Wr = self.qp.WN * r
-        return 0.5 * r @ Wr, (J.T @ Wr)[None, :]
+    def _cost(self, k0, k1, index):
+        qp = self.qp
+        nx, K = qp.model.nx, k1 - k0
+        terminal = k1 == qp.N
+
+        def evaluate(w, gradient):
+            X, U, sX, sU = self._unscale(index, K, w)
+            ref = _stages(self.reference, k0, k1, qp.N)
+            r, Jx, Ju = qp.model.stage_residuals(X[:-1], U, ref)
+            Wr = qp.W * r
+            cost = 0.5 * np.sum(r * Wr)
+            gx = np.zeros((K + 1, nx))
+            gx[:-1] = np.einsum("kr,krn->kn", Wr, Jx)
+            gu = np.einsum("kr,krn->kn", Wr, Ju)
+            if terminal:
+                rN, JN = qp.model.terminal_residuals(X[-1], self.reference)
+                WrN = qp.WN * rN
+                cost += 0.5 * rN @ WrN
+                gx[-1] = JN.T @ WrN
+            return cost, np.concatenate([(gx * sX).ravel(),
+                                         (gu * sU).ravel()])
+        return evaluate
+
+    def _gauss_newton_scale(self, X, U, reference):
+        """1/sqrt of the diagonal of J^T W J (floored) at the plan."""
+        qp = self.qp
+        _, Jx, Ju = qp.model.stage_residuals(X[:-1], U, reference)
+        _, JN = qp.model.terminal_residuals(X[-1], reference)
+        dx = np.zeros((qp.N + 1, qp.model.nx))
+        dx[:-1] = np.einsum("r,krn->kn", qp.W, Jx**2)
+        dx[-1] = qp.WN @ JN**2
+        du = np.einsum("r,krn->kn", qp.W, Ju**2)
+        d = np.concatenate([dx.ravel(), du.ravel()])
+        return 1.0 / np.sqrt(np.maximum(d, 1e-6 * max(d.max(), 1.0)))
 
     def solve(self, z_guess, y_guess, x0, params, reference):
+        qp, nx = self.qp, self.qp.model.nx
         self.params, self.reference = params, reference
-        self.initial.evaluator().set_bounds(x0, x0)
-        X_guess, U_guess = self.qp.split(z_guess)
-        self.prog.SetInitialGuess(self.X, X_guess)
-        self.prog.SetInitialGuess(self.U, U_guess)
         try:
-            result = self.solver.Solve(self.prog)
-        except RuntimeError as error:
+            self.z_ref = np.array(z_guess, dtype=float)
+            self.scale = self._gauss_newton_scale(*qp.split(self.z_ref),
+                                                  reference)
+            gap = (x0 - self.z_ref[:nx]) / self.scale[:nx]
+            self.initial.evaluator().set_bounds(gap, gap)
+            applied = self._C @ self.z_ref[self._u]
+            self.inputs.evaluator().UpdateCoefficients(
+                (self._C @ sparse.diags(self.scale[self._u])).tocsc(),
+                self._input_lower - applied, self._input_upper - applied)
+            result = self.solver.Solve(self.prog, np.zeros(qp.n),
+                                       self.options)
+        except RuntimeError as error:  # Drake rejects the data or fails
             raise SolverFailure(f"{self.solver.solver_id().name()}: "
-                              f"{error}") from error
-        z = np.concatenate([result.GetSolution(self.X).ravel(),
-                            result.GetSolution(self.U).ravel()])
+                                f"{error}") from error
+        z = self.z_ref + self.scale * result.GetSolution(self.w)
         return SolveResult(z=z, y=None, success=result.is_success(),
                            iterations=0,
                            status=str(result.get_solution_result()))
+
+
+def _identity_autodiff(evaluate, scalar=False):
+    """Wraps evaluate(values, gradient) -> (value, jacobian) for Drake: a
+    function of float or AutoDiffXd arrays (a scalar for a cost, a
+    vector for a constraint). Drake's NLP solvers pass the identity as the
+    inputs' derivatives; any other is chained (for other callers)."""
+    def function(v):
+        if v.dtype == float:
+            value = evaluate(v, False)[0]
+            return float(value) if scalar else value
+        value, jacobian = evaluate(ExtractValue(v).ravel(), True)
+        jacobian = np.atleast_2d(jacobian)
+        derivatives = ExtractGradient(v)
+        if derivatives.shape != (v.size, v.size) or not np.array_equal(
+                derivatives, np.eye(v.size)):
+            jacobian = jacobian @ derivatives
+        result = InitializeAutoDiff(np.atleast_1d(value), jacobian).ravel()
+        return result[0] if scalar else result
+    return function
 
 
 def make_backend(qp, solver):

@@ -1,0 +1,216 @@
+"""Drake's solvers behind ``--mpc-solver`` agree with the default (Riccati)
+backend: the QP backends on the same QP, the NLP backends with the SQP
+iterated to convergence, and all of them over the first closed-loop steps
+of a follower."""
+
+import numpy as np
+import pytest
+from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
+from pydrake.solvers import IpoptSolver, SnoptSolver
+
+from bearing_formation.systems.mpc.follower import WarmStart
+from bearing_formation.systems.mpc.quadrotor_follower import (
+    QuadrotorFollowerMpc,
+)
+from bearing_formation.systems.mpc.result import SolverFailure
+from bearing_formation.systems.mpc.solvers import (
+    DrakeQpBackend,
+    NlpBackend,
+    make_backend,
+)
+from bearing_formation.systems.mpc.unicycle_follower import (
+    UnicycleFollowerMpc,
+)
+
+NLP = [pytest.param(name, marks=pytest.mark.skipif(
+    not solver().available(), reason=f"{name} not available"))
+    for name, solver in (("ipopt", IpoptSolver), ("snopt", SnoptSolver))]
+
+
+def _quadrotor(horizon=20):
+    mpc = QuadrotorFollowerMpc(horizon=horizon)
+    state = np.zeros(12)
+    state[6:9] = [0.1, 0.0, -0.3]
+    g = np.array([0.8, 0.3, 0.2])
+    message = np.concatenate([[0.1, 0.02, 0.0], np.zeros(6),
+                              [0, 0, 0, 14.715]])
+    return mpc, mpc.problem(state, g / np.linalg.norm(g), message, 0.4)
+
+
+def _unicycle(horizon=20):
+    mpc = UnicycleFollowerMpc(horizon=horizon)
+    g = np.array([0.3, 0.1, 0.9])
+    return mpc, mpc.problem(np.array([0, 0, 0, 0.2]), g / np.linalg.norm(g),
+                            np.array([0.05, 0.01, 0.0, 0.0, 0.0]), 2.5,
+                            holding=True)
+
+
+def _nominal_loop(mpc, problem, steps):
+    """Commands and plans of `steps` MPC steps on the prediction model as
+    the plant (x0 of each step: the previous plan's x_1)."""
+    x0, params, reference = problem
+    plan, warm = np.zeros(mpc.qp.n + 1), WarmStart()
+    commands, plans = [], []
+    for _ in range(steps):
+        command, plan, solved, _ = mpc.step(x0, params, reference, plan,
+                                            warm)
+        assert solved
+        commands.append(command)
+        plans.append(plan[1:])
+        x0 = mpc.qp.split(plan[1:])[0][1].copy()
+    return np.array(commands), np.array(plans)
+
+
+def _converged_sqp(mpc, problem, iterations=20):
+    """The NLP's minimiser: Gauss-Newton SQP with the exact QP solver,
+    iterated from the first guess until it stands still."""
+    x0, params, reference = problem
+    qp = mpc.qp
+    backend = make_backend(qp, "riccati")
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    for _ in range(iterations):
+        qp.linearize(x0, X, U, params, reference)
+        result = backend.solve(qp.stack(X, U), None, WarmStart())
+        assert result.success
+        X, U = qp.split(result.z)
+    return X, U
+
+
+@pytest.mark.parametrize("solver", ["drake-osqp", "clarabel"])
+@pytest.mark.parametrize("make", [_quadrotor, _unicycle])
+def test_drake_qp_backends_follow_the_default_over_the_first_steps(
+        solver, make):
+    mpc, problem = make()
+    fast_commands, fast_plans = _nominal_loop(mpc, problem, 4)
+    mpc.backend = make_backend(mpc.qp, solver)
+    commands, plans = _nominal_loop(mpc, problem, 4)
+    # The same QPs: Clarabel converges to 1e-8 (interior point), Drake's
+    # OSQP stops at eps 1e-6 on the scaled problem.
+    atol = 1e-6 if solver == "clarabel" else 1e-4
+    scale = 1.0 + np.abs(fast_commands)
+    assert np.all(np.abs(commands - fast_commands) <= atol * scale)
+    np.testing.assert_allclose(plans, fast_plans, atol=10 * atol)
+
+
+def test_drake_qp_backend_rewrites_only_what_changed():
+    mpc, (x0, params, reference) = _quadrotor(horizon=10)
+    qp = mpc.qp
+    backend = DrakeQpBackend(qp, "clarabel")
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    qp.linearize(x0, X, U, params, reference)
+    first = backend.solve(qp.stack(X, U), None)
+    # The stage blocks hold the QP's Hessian.
+    H = np.zeros((qp.n, qp.n))
+    for cost, index in zip(backend.costs, backend._block_index):
+        H[np.ix_(index, index)] = cost.evaluator().Q()
+    np.testing.assert_allclose(H, qp.hessian(), atol=1e-12)
+    # A new Hessian (other weights) reaches the program.
+    qp.W = 2.0 * qp.W
+    qp.linearize(x0, X, U, params, reference)
+    second = backend.solve(qp.stack(X, U), None)
+    for cost, index in zip(backend.costs, backend._block_index):
+        H[np.ix_(index, index)] = cost.evaluator().Q()
+    np.testing.assert_allclose(H, qp.hessian(), atol=1e-12)
+    assert first.success and second.success
+    assert not np.allclose(first.z, second.z)
+
+
+@pytest.mark.parametrize("solver", NLP)
+@pytest.mark.parametrize("make", [_quadrotor, _unicycle])
+def test_nlp_backends_reach_the_converged_sqp(solver, make):
+    mpc, problem = make()
+    X, U = _converged_sqp(mpc, problem)
+    x0, params, reference = problem
+    qp = mpc.qp
+    nlp = NlpBackend(qp, solver)
+    X_guess, U_guess = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    result = nlp.solve(qp.stack(X_guess, U_guess), None, x0, params,
+                       reference)
+    assert result.success
+    X_nlp, U_nlp = qp.split(result.z)
+    # IPOPT stops at a KKT error of 1e-8, SNOPT at a relative optimality
+    # of 1e-6 (on inputs of order 1 to 15: torques, thrust, speeds).
+    atol = 1e-5 if solver == "ipopt" else 1e-3
+    np.testing.assert_allclose(U_nlp, U, atol=atol)
+    np.testing.assert_allclose(X_nlp, X, atol=atol)
+    assert qp.cost(X_nlp, U_nlp, reference) == pytest.approx(
+        qp.cost(X, U, reference), rel=1e-6)
+
+
+@pytest.mark.parametrize("solver", NLP)
+def test_nlp_backends_follow_the_default_over_the_first_steps(solver):
+    mpc, problem = _quadrotor()
+    fast_commands, _ = _nominal_loop(mpc, problem, 4)
+    mpc.backend = make_backend(mpc.qp, solver)
+    mpc.solver_name = solver
+    commands, _ = _nominal_loop(mpc, problem, 4)
+    # The default does one Gauss-Newton step a step (real-time iteration),
+    # the NLP solvers converge: from the cold first guess they differ by
+    # that step's linearisation error (1.1e-4 measured), which the
+    # iteration contracts (IPOPT: 6e-6 from the second step); SNOPT's own
+    # tolerance (relative optimality 1e-6) leaves about 2e-4.
+    scale = 1.0 + np.abs(fast_commands)
+    error = np.max(np.abs(commands - fast_commands) / scale, axis=1)
+    assert error[0] < 5e-4
+    assert np.all(error[1:] < (2e-5 if solver == "ipopt" else 5e-4))
+
+
+def test_nlp_evaluators_match_their_autodiff_gradients():
+    mpc, (x0, params, reference) = _quadrotor(horizon=6)
+    qp = mpc.qp
+    nlp = NlpBackend(qp, "ipopt", stages_per_block=4)
+    nlp.params, nlp.reference = params, reference
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    rng = np.random.default_rng(3)
+    nlp.z_ref = qp.stack(X, U) + 0.01 * rng.normal(size=qp.n)
+    nlp.scale = nlp._gauss_newton_scale(*qp.split(nlp.z_ref), reference)
+    bindings = nlp.prog.generic_constraints() + nlp.prog.generic_costs()
+    assert len(bindings) == 4  # two blocks (4 + 2 stages), each twice
+    for binding in bindings:
+        evaluator = binding.evaluator()
+        w = 0.1 * rng.normal(size=evaluator.num_vars())
+        value = np.atleast_1d(evaluator.Eval(w))
+        derivatives = evaluator.Eval(InitializeAutoDiff(w))
+        jacobian = ExtractGradient(np.atleast_1d(derivatives))
+        numeric = np.stack([
+            (np.atleast_1d(evaluator.Eval(w + e)) -
+             np.atleast_1d(evaluator.Eval(w - e))) / 2e-6
+            for e in 1e-6 * np.eye(w.size)], axis=1)
+        np.testing.assert_allclose(jacobian, numeric,
+                                   atol=1e-5 * (1 + np.abs(numeric).max()))
+        assert value.shape == (evaluator.num_outputs(),)
+        pattern = evaluator.gradient_sparsity_pattern()
+        if pattern is not None:  # every nonzero is declared
+            declared = np.zeros(jacobian.shape, dtype=bool)
+            declared[tuple(np.array(pattern).T)] = True
+            assert np.all(declared | (jacobian == 0))
+
+
+@pytest.mark.parametrize("solver", NLP)
+def test_a_non_finite_problem_is_a_failed_nlp_step(solver):
+    mpc, (x0, params, reference) = _quadrotor(horizon=10)
+    mpc.backend = make_backend(mpc.qp, solver)
+    mpc.solver_name = solver
+    bad = dict(reference, bearing=np.full((1, 3), np.nan))
+    command, plan, solved, _ = mpc.step(x0, params, bad,
+                                        np.zeros(mpc.qp.n + 1), WarmStart())
+    assert not solved
+    assert np.all(np.isfinite(command)) and np.all(np.isfinite(plan))
+
+
+def test_a_drake_error_is_a_solver_failure():
+    mpc, (x0, params, reference) = _quadrotor(horizon=10)
+    nlp = NlpBackend(mpc.qp, "ipopt", options={"no_such_option": 1})
+    X, U = mpc._guess(np.zeros(mpc.qp.n + 1), x0, reference)
+    with pytest.raises(SolverFailure, match="Ipopt"):
+        nlp.solve(mpc.qp.stack(X, U), None, x0, params, reference)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"solver": "cplex"}, "cplex"),
+    ({"stages_per_block": 0}, "stages_per_block"),
+])
+def test_bad_nlp_settings_raise(kwargs, match):
+    mpc, _ = _quadrotor(horizon=4)
+    with pytest.raises(ValueError, match=match):
+        NlpBackend(mpc.qp, **kwargs)
