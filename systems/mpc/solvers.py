@@ -236,9 +236,12 @@ class NlpBackend:
     """
 
     #: Options a solver gets unless ``options`` say otherwise. IPOPT's
-    #: SPRAL re-analyses the matrix at every factorisation with its default
-    #: (matching-based) scaling; the problem is scaled already.
-    DEFAULT_OPTIONS = {"ipopt": {"print_level": 0, "spral_scaling": "none"},
+    #: linear solver SPRAL: its default (matching-based) scaling re-analyses
+    #: the matrix at every factorisation, and the problem is scaled
+    #: already; its default supernode amalgamation (nemin 32) makes dense
+    #: fronts of this banded KKT matrix (a step 320 -> 180 ms of CPU).
+    DEFAULT_OPTIONS = {"ipopt": {"print_level": 0, "spral_scaling": "none",
+                                 "spral_nemin": 2},
                        "snopt": {}}
 
     def __init__(self, qp, solver="ipopt", stages_per_block=5, options=None):
@@ -426,3 +429,28 @@ def make_backend(qp, solver):
         return NlpBackend(qp, solver)
     raise ValueError(f"solver must be one of {', '.join(SOLVERS)}; "
                      f"got {solver!r}")
+
+
+def time_backend(mpc, problems, solver):
+    """Times `solver` on recorded steps of `mpc` (a `FollowerMpc`):
+    ``problems`` as a `StepRecorder` keeps them, (x0, params, reference,
+    plan). Each is one `FollowerMpc.step` from a fresh warm start (the
+    Jacobians refreshed, as at every step with ``jacobian_interval: 1``),
+    its shifted plan the guess. Returns {"median", "p95", "max"} [ms],
+    "steps" and "failures"; the MPC is left with its own backend."""
+    from bearing_formation.systems.mpc.follower import StepRecorder, WarmStart
+    saved = mpc.backend, mpc.solver_name, mpc.recorder
+    mpc.backend, mpc.solver_name = make_backend(mpc.qp, solver), solver
+    mpc.recorder = recorder = StepRecorder()
+    failures = 0
+    try:
+        for x0, params, reference, plan in problems:
+            failures += not mpc.step(x0, params, reference, plan,
+                                     WarmStart())[2]
+    finally:
+        mpc.backend, mpc.solver_name, mpc.recorder = saved
+    ms = 1e3 * np.asarray(recorder.step_times)
+    return {"median": float(np.median(ms)),
+            "p95": float(np.percentile(ms, 95)), "max": float(np.max(ms)),
+            "steps": len(problems), "failures": int(failures)}
+
