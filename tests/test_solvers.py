@@ -229,5 +229,6 @@ def test_time_backend_replays_recorded_steps_and_restores_the_mpc():
     row = time_backend(mpc, problems, "clarabel")
     assert row["steps"] == 3 and row["failures"] == 0
     assert 0 < row["median"] <= row["p95"] <= row["max"]
+    assert row["cpu_median"] > 0
     assert mpc.backend is backend and mpc.recorder is recorder
     assert len(recorder.step_times) == 3  # none of the replays recorded

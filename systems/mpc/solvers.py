@@ -9,13 +9,19 @@
 * ``auto``: the follower's own choice (its ``DEFAULT_SOLVER``).
 * ``drake-osqp``, ``clarabel``: the same QP as one Drake
   `MathematicalProgram`, built once and updated in place
-  (`UpdateCoefficients`), solved by Drake's `OsqpSolver` or
-  `ClarabelSolver`. The reference path for the QP.
+  (`UpdateCoefficients`: one cost per stage block, the constraint matrix
+  only when it changed), solved by Drake's `OsqpSolver` (scaled
+  variables) or `ClarabelSolver`. The reference path for the QP.
 * ``ipopt``, ``snopt``: the full nonlinear program (RK4 defects as
-  nonlinear constraints, the least-squares cost as written), built once as a
-  `MathematicalProgram` whose costs and constraints read the current
-  parameters, solved to convergence every step. For reference: slow.
+  nonlinear constraints, the least-squares cost as written), built once as
+  a `MathematicalProgram` in scaled deviations from the shifted plan and
+  solved to convergence every step (`NlpBackend`).
+
+`time_backend` times any of them on recorded steps (for `formation
+bench`).
 """
+
+import time
 
 import numpy as np
 import osqp
@@ -103,8 +109,10 @@ class DrakeQpBackend:
 
     For OSQP the variables are scaled by 1/sqrt of the Hessian's diagonal
     (`SetVariableScaling`), which Drake's OSQP interface applies: with
-    weights spanning six orders of magnitude, a third fewer ADMM
-    iterations and closer agreement with the exact solution."""
+    weights spanning six orders of magnitude, that and an adaptive step
+    size updated every 25 iterations halve the ADMM iterations (median
+    325 -> 175 on recorded steps) and agree closer with the exact
+    solution."""
 
     def __init__(self, qp, solver="drake-osqp"):
         self.qp = qp
@@ -129,8 +137,9 @@ class DrakeQpBackend:
                                 ("adaptive_rho_interval", 25)):
                 self.options.SetOption(OsqpSolver.id(), name, value)
         else:
-            # Iterative refinement costs a third of Clarabel's time here
-            # and without it the recorded steps stay within 1e-7 of the exact solutions.
+            # Iterative refinement costs a third of Clarabel's time here;
+            # without it the recorded steps stay within 1e-7 of the exact
+            # solutions.
             self.options.SetOption(ClarabelSolver.id(),
                                    "iterative_refinement_enable", False)
 
@@ -441,21 +450,25 @@ def time_backend(mpc, problems, solver):
     ``problems`` as a `StepRecorder` keeps them, (x0, params, reference,
     plan). Each is one `FollowerMpc.step` from a fresh warm start (the
     Jacobians refreshed, as at every step with ``jacobian_interval: 1``),
-    its shifted plan the guess. Returns {"median", "p95", "max"} [ms],
-    "steps" and "failures"; the MPC is left with its own backend."""
+    its shifted plan the guess. Returns the wall-clock {"median", "p95",
+    "max"} and the process' CPU time "cpu_median" [ms] (on a loaded
+    machine the two differ), "steps" and "failures"; the MPC is left with
+    its own backend."""
     from bearing_formation.systems.mpc.follower import StepRecorder, WarmStart
     saved = mpc.backend, mpc.solver_name, mpc.recorder
     mpc.backend, mpc.solver_name = make_backend(mpc.qp, solver), solver
     mpc.recorder = recorder = StepRecorder()
-    failures = 0
+    failures, cpu = 0, []
     try:
         for x0, params, reference, plan in problems:
+            start = time.process_time()
             failures += not mpc.step(x0, params, reference, plan,
                                      WarmStart())[2]
+            cpu.append(time.process_time() - start)
     finally:
         mpc.backend, mpc.solver_name, mpc.recorder = saved
     ms = 1e3 * np.asarray(recorder.step_times)
     return {"median": float(np.median(ms)),
             "p95": float(np.percentile(ms, 95)), "max": float(np.max(ms)),
+            "cpu_median": float(1e3 * np.median(cpu)),
             "steps": len(problems), "failures": int(failures)}
-
