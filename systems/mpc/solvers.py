@@ -235,7 +235,8 @@ class NlpBackend:
     the cost's Hessian in w is about the identity, where IPOPT's
     limited-memory and SNOPT's quasi-Newton Hessians start (Drake gives
     neither solver exact Hessians, and its IPOPT takes no variable
-    scaling): about 6 iterations a step instead of hundreds. The defects
+    scaling): about 6 IPOPT iterations a step (36 for the unscaled QP of
+    the same step). The defects
     are divided by the scale of x_{k+1}.
 
     The stages are evaluated in blocks of ``stages_per_block``: one Python
