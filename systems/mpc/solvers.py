@@ -236,8 +236,7 @@ class NlpBackend:
     limited-memory and SNOPT's quasi-Newton Hessians start (Drake gives
     neither solver exact Hessians, and its IPOPT takes no variable
     scaling): about 6 IPOPT iterations a step (36 for the unscaled QP of
-    the same step). The defects
-    are divided by the scale of x_{k+1}.
+    the same step). The defects are divided by the scale of x_{k+1}.
 
     The stages are evaluated in blocks of ``stages_per_block``: one Python
     defect constraint (gradient sparsity declared) and one cost per
