@@ -1,7 +1,8 @@
 """3-D replay of a run as a standalone Meshcat recording (animation.html).
 
-The agents are the SceneGraph geometry of the run's own diagram
-(`systems/geometry.py`, or the multibody quadrotors' bodies), drawn and
+The agents and obstacles are the SceneGraph geometry of the run's own
+diagram (`systems/geometry.py`, or the multibody quadrotors' bodies;
+`obstacle_geometry.py`), drawn and
 recorded by its `MeshcatVisualizer` with their full attitude
 (`build(scenario, meshcat=...)`, `simulate(record=True)`). What SceneGraph
 does not hold is added here: the leader's reference path and each agent's
@@ -23,20 +24,6 @@ COLOURS = [Rgba(0.12, 0.47, 0.71, 1), Rgba(1.0, 0.5, 0.05, 1),
 BEARING_COLOUR = Rgba(0.85, 0.1, 0.85, 0.9)  # magenta: no agent's colour
 # The camera: this far [m] from the team's centre at the start, at least.
 CAMERA_DISTANCE = 2.5
-
-
-def _draw_obstacles(meshcat, obstacles):
-    """Each obstacle at its place, grey and half transparent."""
-    for obstacle in obstacles:
-        if obstacle.shape == "sphere":
-            shape = Sphere(obstacle.radius)
-        elif obstacle.shape == "cylinder":
-            shape = Cylinder(obstacle.radius, obstacle.height)
-        else:
-            shape = Box(*obstacle.size)
-        path = f"/obstacles/{obstacle.name}"
-        meshcat.SetObject(path, shape, Rgba(0.5, 0.5, 0.5, 0.5))
-        meshcat.SetTransform(path, RigidTransform(list(obstacle.center)))
 
 
 def _rod_pose(a, b):
@@ -66,7 +53,6 @@ def add_paths_and_bearings(run, meshcat, animation, fps):
     for observer, target, _, _ in edges:
         meshcat.SetObject(f"/bearings/{observer}_to_{target}",
                           Cylinder(0.004, 1.0), BEARING_COLOUR)
-    _draw_obstacles(meshcat, run.scenario.obstacles)
     times = run.agents[next(iter(run.agents))].times
     frames = np.arange(0.0, times[-1] + 1e-9, 1.0 / fps)
     indices = np.searchsorted(times, frames).clip(0, times.size - 1)

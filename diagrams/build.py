@@ -25,6 +25,7 @@ from bearing_formation.diagrams.formation import (
     add_formation,
 )
 from bearing_formation.diagrams.monitor import advance, attitude_monitor
+from bearing_formation.diagrams.obstacle_geometry import register_obstacles
 from bearing_formation.diagrams.ports import (
     AgentPorts,
     ScenarioPorts,
@@ -489,6 +490,8 @@ def add_scenario(builder, scenario, prefix="", log_period=None,
               for k, agent in enumerate(scenario.agents)}
     if scene_graph is not None:
         _add_geometry(scene_graph, agents)
+        register_obstacles(scene_graph, scenario.obstacles,
+                           f"{prefix}obstacles")
     references = {}
     built = BuiltScenario(scenario=scenario, diagram=None, agents=agents,
                           reference=reference_for(

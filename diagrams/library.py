@@ -65,8 +65,13 @@ def ugv_distance_lf():
 UAV_FOLLOWER = AgentSpec(
     name="uav_follower", kind="quadrotor", role="follower",
     position=(-0.15, 0.0, 1.04), velocity=(0.1, 0.0, -0.46),
+    # The thesis' start overlaps the leader (0.15 m apart, radii 0.33 m):
+    # its clearance row separates the two within 1 s, and the follower then
+    # holds its bearing at about 0.77 m instead of the thesis' 0.13 m, where
+    # the bearing terms alone converge slowly: the bearing guidance k = 1/s.
     controller=MpcSpec(leader="uav_leader",
-                       desired_bearing=(0.6, 0.6, 0.52915)))
+                       desired_bearing=(0.6, 0.6, 0.52915),
+                       bearing_velocity_gain=1.0))
 UGV_1 = AgentSpec(
     name="ugv_1", kind="unicycle", role="follower", position=(-0.3, 0.0, 0.0),
     controller=MpcSpec(leader="uav_leader",

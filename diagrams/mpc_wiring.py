@@ -125,11 +125,6 @@ def clearance_rows(scenario, follower, leader):
     neighbours = [KnownBody(a.name, a.body_radius) for a in scenario.agents
                   if a.broadcasts_position and a.name not in (
                       follower.name, leader.name)]
-    # Opt in: a scenario with obstacles, a follower that sets `clearance`,
-    # or agents that broadcast their positions (the rows cost about 0.1 ms
-    # a step; without them the thesis' formations run as they did).
-    if not (scenario.obstacles or neighbours or spec.clearance is not None):
-        return None
     return ClearanceRows(
         scenario.obstacles, follower.body_radius,
         DEFAULT_CLEARANCE if spec.clearance is None else spec.clearance,

@@ -298,9 +298,6 @@ def test_team_meets_the_reachable_targets_over_50_s(distance):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 15 open: clearance rows are "
-                   "opt-in, so the thesis' overlapping quadrotors (0.13 m "
-                   "apart, radii 0.33 m) stay overlapped")
 @pytest.mark.parametrize("name", ["team", "uav-uav", "team-noise"])
 def test_thesis_start_is_separated_within_2_s(name):
     _, summary = _run(name, duration=5.0)

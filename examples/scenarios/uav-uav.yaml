@@ -23,6 +23,7 @@ agents:
     solver: auto
     distance: 'true'
     jacobian_interval: 10
+    bearing_velocity_gain: 1.0
     weights: {}
     type: mpc
 reference:

@@ -60,7 +60,7 @@ class ClearanceRows:
     """
 
     def __init__(self, obstacles=(), radius=0.3, clearance=0.1, rate=2.0,
-                 weight=1.0e4, leader=None, neighbours=(), look_ahead=0.0,
+                 weight=1.0e6, leader=None, neighbours=(), look_ahead=0.0,
                  ramp=None):
         for name, value in (("radius", radius), ("rate", rate),
                             ("weight", weight)):
