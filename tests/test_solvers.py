@@ -232,3 +232,22 @@ def test_time_backend_replays_recorded_steps_and_restores_the_mpc():
     assert row["cpu_median"] > 0
     assert mpc.backend is backend and mpc.recorder is recorder
     assert len(recorder.step_times) == 3  # none of the replays recorded
+
+
+def test_osqp_backend_solves_the_closed_loop_with_the_clearance_row():
+    # The thesis' overlapping start: the leader's clearance row binds at
+    # weight 1e6 from the first step (it failed every step at 400 ADMM
+    # iterations).
+    import dataclasses
+    from bearing_formation.diagrams.build import build
+    from bearing_formation.diagrams.library import get_scenario
+    scenario = get_scenario("uav-uav")
+    agents = [dataclasses.replace(a, controller=dataclasses.replace(
+        a.controller, solver="osqp")) if a.role == "follower" else a
+        for a in scenario.agents]
+    built = build(scenario.replace(agents=agents))
+    run = built.simulate(0.02)
+    stats = run.mpc_stats["uav_follower"]
+    assert stats["solves"] == 20
+    assert stats["failures"] == 0
+    assert stats["clearance"]["slack_steps"] > 0  # the row did bind

@@ -50,11 +50,19 @@ SOLVERS = ("auto",) + QP_SOLVERS + NLP_SOLVERS
 
 
 class OsqpBackend:
-    """Persistent OSQP workspace with primal and dual warm start."""
+    """Persistent OSQP workspace with primal and dual warm start.
+
+    ADMM at eps 1e-6 on these QPs takes 700-1600 iterations a step of
+    uav-uav; 400, the limit this backend had, failed 24 of its first 100
+    steps, and all of them once the clearance row's weight 1e6 binds.
+    Neither a diagonal variable scaling (OSQP's Ruiz equilibration already
+    does it) nor adaptive_rho_interval changed that, so the limit is 4000:
+    correct, and slow (about 60 ms a step); the Riccati backend is the fast
+    one."""
 
     RHO = 0.1  # OSQP's default step size, where every solve starts
 
-    def __init__(self, qp, eps_abs=1e-6, eps_rel=1e-6, max_iter=400):
+    def __init__(self, qp, eps_abs=1e-6, eps_rel=1e-6, max_iter=4000):
         self.qp = qp
         self.solver = osqp.OSQP()
         self.solver.setup(
