@@ -650,3 +650,20 @@ def test_riccati_imports_nothing_of_the_other_backends():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True,
                          text=True, check=True).stdout.strip()
     assert out == "False"
+
+
+def test_flop_count_adds_up_and_grows_with_the_horizon():
+    from bearing_formation.systems.mpc.ocp import flop_counts, flops_per_step
+    short = flop_counts(QuadrotorFollowerMpc(horizon=40).qp)
+    full = flop_counts(QuadrotorFollowerMpc(horizon=80).qp)
+    parts = ("sensitivities", "gauss_newton", "factor", "solve")
+    np.testing.assert_allclose(sum(full[p] for p in parts), full["total"])
+    for part in ("sensitivities", "factor", "solve"):
+        np.testing.assert_allclose(full[part], 2 * short[part])
+    # The dense Riccati factor of nx = 12, nu = 4 is about 9.2 kFLOP a
+    # stage: S A alone is 2 nx^3.
+    assert 80 * 2 * 12**3 / 1e6 < full["factor"] < 80 * 12e3 / 1e6
+    assert flops_per_step(QuadrotorFollowerMpc().qp) == full["total"]
+    unicycle = flops_per_step(UnicycleFollowerMpc(
+        desired_bearing=(0.6, 0.6, 0.529)).qp)
+    assert 0 < unicycle < full["total"] / 5

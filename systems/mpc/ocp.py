@@ -378,3 +378,50 @@ class MultipleShootingQp:
         con = y[(N + 1) * nx:].reshape(N, nc)
         con[:-1] = con[1:].copy()
         return y
+
+
+def flop_counts(qp):
+    """Floating-point operations of one full real-time iteration of `qp`
+    (Jacobians refreshed, one Riccati factorisation, one solve), in MFLOP,
+    by part: ``sensitivities`` (the RK4 chain rule through the four stages,
+    products over the structural nonzeros of the continuous Jacobian A),
+    ``gauss_newton`` (J^T W J and J^T W r over the residual rows'
+    nonzeros), ``factor`` (`kernels.riccati_factor`, dense stage blocks),
+    ``solve`` (`kernels.riccati_solve`: backward and forward sweep) and
+    ``total``. A multiply-add counts two; the model's own evaluations
+    (trigonometry, 4 per stage) and the active set's bookkeeping are not
+    counted, and each further active-set iteration adds a factor and a
+    solve. A 4x4 inverse is counted as 2 nu^3."""
+    model, N = qp.model, qp.N
+    nx, nu = model.nx, model.nu
+    nz = nx + nu
+    nnz_A = int(np.count_nonzero(model.A_pattern))
+    # J_i = [A_i | B_i] + c h A_i J_{i-1} (3 products, 3 updates) and
+    # h/6 (J_1 + 2 J_2 + 2 J_3 + J_4) + I.
+    sensitivities = 3 * (2 * nnz_A * nz + 2 * nx * nz) + 8 * nx * nz
+    rows = np.concatenate([model.residual_x_pattern,
+                           model.residual_u_pattern], axis=1)
+    per_row = rows.sum(axis=1)
+    # H += w J_r^T J_r (upper triangle and its mirror) and g += w r J_r.
+    gauss_newton = int(np.sum(2 * per_row**2 + 3 * per_row))
+    terminal = model.terminal_x_pattern.sum(axis=1)
+    gauss_newton_terminal = int(np.sum(2 * terminal**2 + 3 * terminal))
+    upper = nx * (nx + 1) // 2
+    factor = (2 * nx**3 + 2 * nx**2 * nu  # S A, S B
+              + 2 * nx * nu**2 + 2 * nx**2 * nu  # Quu, Qux
+              + 2 * nu**3 + 2 * nu**2 * nx  # Quu^-1, K
+              + upper * (2 * nx + 2 * nu + 1))  # P (symmetric)
+    solve = (2 * nx * nu + 2 * nx**2 + 2 * nx * nu + 2 * nu**2  # backward
+             + 4 * nx * nu + 2 * nx**2
+             + 2 * nu * nx + 2 * nx**2 + 2 * nx * nu)  # forward
+    counts = {"sensitivities": N * sensitivities,
+              "gauss_newton": N * gauss_newton + gauss_newton_terminal,
+              "factor": N * factor, "solve": N * solve}
+    counts = {key: value / 1e6 for key, value in counts.items()}
+    counts["total"] = sum(counts.values())
+    return counts
+
+
+def flops_per_step(qp):
+    """MFLOP of one full real-time iteration of `qp` (see `flop_counts`)."""
+    return flop_counts(qp)["total"]
