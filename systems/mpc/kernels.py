@@ -32,6 +32,137 @@ def stage(values, k):
     return values[k] if values.shape[0] > 1 else values[0]
 
 
+def pattern_rows(pattern):
+    """(starts (n + 1,), columns) of a boolean matrix's nonzeros by row
+    (compressed rows), for the compiled sparse products."""
+    pattern = np.asarray(pattern, dtype=bool)
+    starts = np.concatenate([[0], np.cumsum(pattern.sum(axis=1))])
+    return starts.astype(np.int64), np.nonzero(pattern)[1].astype(np.int64)
+
+
+@njit(cache=True)
+def rk4_buffers(x, nu, jacobians):
+    """Outputs and scratch of an RK4 sweep over the stages x (M, nx)
+    (`rk4_wave`): (x_next (M, nx), Ad (M, nx, nx), Bd (M, nx, nu) (no
+    stages without ``jacobians``), the points of the current evaluation
+    (M, nx) (x first), f there (M, nx), A (M, nx, nx) and B (M, nx, nu)
+    there (zero off their structural nonzeros; one unused stage without
+    ``jacobians``), the sensitivities
+    [dk/dx | dk/du] of the last two evaluations (2, M, nx, nx + nu), their
+    weighted sum, the weighted sum of the k's, a row of scratch)."""
+    M, nx = x.shape
+    K = M if jacobians else 0
+    nz = nx + nu
+    return (np.empty((M, nx)), np.empty((K, nx, nx)), np.empty((K, nx, nu)),
+            x.copy(), np.empty((M, nx)), np.zeros((max(K, 1), nx, nx)),
+            np.zeros((max(K, 1), nx, nu)), np.empty((2, K, nx, nz)),
+            np.empty((K, nx, nz)), np.empty((M, nx)), np.empty(nz))
+
+
+@njit(cache=True)
+def rk4_wave(i, h, x, buffers, starts, columns, jacobians):
+    """Evaluation i = 0..3 of an RK4 step of every stage, after the model
+    wrote f (and A = df/dx, B = df/du) at the points: accumulates x_{k+1}
+    and, with ``jacobians``, its exact derivatives by the chain rule,
+
+        J_i = [A_i | B_i] + c_i A_i J_{i-1},   c = (h/2, h/2, h),
+        [Ad | Bd] = [I | 0] + h/6 (J_1 + 2 J_2 + 2 J_3 + J_4),
+
+    the products over A's structural nonzeros (compressed rows ``starts``,
+    ``columns``); then sets the points of evaluation i + 1. One call per
+    evaluation for all stages (a call per stage costs more than its
+    arithmetic)."""
+    x_next, Ad, Bd, points, f, A, B, J, J_sum, k_sum, row = buffers
+    M, nx = x.shape
+    nu = B.shape[2]
+    nz = nx + nu
+    weight = 1.0 if i == 0 or i == 3 else 2.0
+    step = 0.5 * h if i < 2 else h  # to the next point
+    c = 0.5 * h if i < 3 else h  # of this point
+    src, dst = (i + 1) % 2, i % 2
+    for k in range(M):
+        if i == 0:
+            for j in range(nx):
+                k_sum[k, j] = f[k, j]
+        else:
+            for j in range(nx):
+                k_sum[k, j] += weight * f[k, j]
+        if i < 3:
+            for j in range(nx):
+                points[k, j] = x[k, j] + step * f[k, j]
+        else:
+            for j in range(nx):
+                x_next[k, j] = x[k, j] + (h / 6.0) * k_sum[k, j]
+        if not jacobians:
+            continue
+        for r in range(nx):
+            for j in range(nz):
+                row[j] = 0.0
+            if i > 0:
+                for n in range(starts[r], starts[r + 1]):
+                    a, col = A[k, r, columns[n]], columns[n]
+                    for j in range(nz):
+                        row[j] += a * J[src, k, col, j]
+            for j in range(nx):
+                J[dst, k, r, j] = A[k, r, j] + c * row[j]
+            for j in range(nu):
+                J[dst, k, r, nx + j] = B[k, r, j] + c * row[nx + j]
+            if i == 0:
+                for j in range(nz):
+                    J_sum[k, r, j] = J[dst, k, r, j]
+            else:
+                for j in range(nz):
+                    J_sum[k, r, j] += weight * J[dst, k, r, j]
+        if i == 3:
+            for r in range(nx):
+                for j in range(nx):
+                    Ad[k, r, j] = (h / 6.0) * J_sum[k, r, j] + (
+                        1.0 if r == j else 0.0)
+                for j in range(nu):
+                    Bd[k, r, j] = (h / 6.0) * J_sum[k, r, nx + j]
+
+
+@njit(cache=True)
+def gauss_newton(Jx, Ju, r, W, x_starts, x_columns, u_starts, u_columns,
+                 hessian):
+    """The Gauss-Newton blocks of the stage costs 1/2 sum_r W_r r_r^2:
+    g = J^T W r per stage (gx (M, nx), gu (M, nu)) and, with ``hessian``,
+    H = J^T W J (Hxx (M, nx, nx), Hxu (M, nx, nu), Huu (M, nu, nu); none
+    without), over each residual row's structural nonzeros (compressed
+    rows of the x and u patterns)."""
+    M, nr, nx = Jx.shape
+    nu = Ju.shape[2]
+    K = M if hessian else 0
+    gx, gu = np.zeros((M, nx)), np.zeros((M, nu))
+    Hxx, Hxu = np.zeros((K, nx, nx)), np.zeros((K, nx, nu))
+    Huu = np.zeros((K, nu, nu))
+    for k in range(M):
+        for q in range(nr):
+            w = W[q]
+            if w == 0.0:
+                continue
+            for n in range(x_starts[q], x_starts[q + 1]):
+                gx[k, x_columns[n]] += r[k, q] * (w * Jx[k, q, x_columns[n]])
+            for n in range(u_starts[q], u_starts[q + 1]):
+                gu[k, u_columns[n]] += r[k, q] * (w * Ju[k, q, u_columns[n]])
+            if not hessian:
+                continue
+            for n in range(x_starts[q], x_starts[q + 1]):
+                a = x_columns[n]
+                for m in range(x_starts[q], x_starts[q + 1]):
+                    b = x_columns[m]
+                    Hxx[k, a, b] += Jx[k, q, a] * (w * Jx[k, q, b])
+                for m in range(u_starts[q], u_starts[q + 1]):
+                    b = u_columns[m]
+                    Hxu[k, a, b] += Jx[k, q, a] * (w * Ju[k, q, b])
+            for n in range(u_starts[q], u_starts[q + 1]):
+                a = u_columns[n]
+                for m in range(u_starts[q], u_starts[q + 1]):
+                    b = u_columns[m]
+                    Huu[k, a, b] += Ju[k, q, a] * (w * Ju[k, q, b])
+    return gx, gu, Hxx, Hxu, Huu
+
+
 @njit(cache=True)
 def adjoint_sweep(Ad, Bd, lin_x, lin_u):
     """Gradient in the inputs of sum_k lin_x_k . dx_k + lin_u_k . du_k

@@ -19,49 +19,40 @@ A prediction model provides, for stacked stages (arrays of shape (M, ...)):
 ``B_pattern (nx, nu)``, ``residual_x_pattern (nr, nx)``,
 ``residual_u_pattern (nr, nu)``, ``terminal_x_pattern (nr_terminal, nx)``;
 ``dynamics(x, u, p)``; ``dynamics_jacobians(x, u, p) -> (A, B)``;
+``rk4(x, u, p, h, jacobians) -> (x_next, Ad, Bd)`` (compiled: one RK4 step
+with its exact sensitivities, `kernels.rk4_wave`);
 ``stage_residuals(x, u, ref) -> (r, Jx, Ju)``;
 ``terminal_residuals(x, ref) -> (r, Jx)``; and the input constraint
 ``input_matrix (nc, nu), input_lower (nc,), input_upper (nc,)``.
 """
 
+import collections
 import itertools
 
 import numpy as np
 import scipy.sparse as sparse
 
+from bearing_formation.systems.mpc.kernels import gauss_newton, pattern_rows
+
 
 def rk4_step(model, x, u, p, h):
     """One RK4 step for stacked stages: (x_next, A_d, B_d) with the exact
     Jacobians of the discrete map (chain rule through the four stages)."""
-    k1 = model.dynamics(x, u, p)
-    A1, B1 = model.dynamics_jacobians(x, u, p)
-    x2 = x + 0.5 * h * k1
-    k2 = model.dynamics(x2, u, p)
-    A2, B2 = model.dynamics_jacobians(x2, u, p)
-    x3 = x + 0.5 * h * k2
-    k3 = model.dynamics(x3, u, p)
-    A3, B3 = model.dynamics_jacobians(x3, u, p)
-    x4 = x + h * k3
-    k4 = model.dynamics(x4, u, p)
-    A4, B4 = model.dynamics_jacobians(x4, u, p)
-    # d k_i / d(x, u) stacked as [A | B] so that one matmul serves both.
-    J1 = np.concatenate([A1, B1], axis=2)
-    J2 = np.concatenate([A2, B2], axis=2) + 0.5 * h * (A2 @ J1)
-    J3 = np.concatenate([A3, B3], axis=2) + 0.5 * h * (A3 @ J2)
-    J4 = np.concatenate([A4, B4], axis=2) + h * (A4 @ J3)
-    J = (h / 6.0) * (J1 + 2.0 * J2 + 2.0 * J3 + J4)
-    nx = x.shape[1]
-    x_next = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return x_next, J[:, :, :nx] + np.eye(nx), J[:, :, nx:]
+    return model.rk4(x, u, p, h, True)
 
 
 def rk4_values(model, x, u, p, h):
     """One RK4 step for stacked stages, values only."""
-    k1 = model.dynamics(x, u, p)
-    k2 = model.dynamics(x + 0.5 * h * k1, u, p)
-    k3 = model.dynamics(x + 0.5 * h * k2, u, p)
-    k4 = model.dynamics(x + h * k3, u, p)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return model.rk4(x, u, p, h, False)[0]
+
+
+#: The QP's matrices of one linearisation, in stage blocks: the discrete
+#: dynamics Jacobians Ad (N, nx, nx), Bd (N, nx, nu); the residual
+#: Jacobians Jx (N, nr, nx), Ju (N, nr, nu), JN (nr_terminal, nx); the
+#: Gauss-Newton Hessian blocks Hxx, Hxu, Huu (N, ...) and HN (nx, nx)
+#: (without the regularisation). Never written into once made.
+Jacobians = collections.namedtuple(
+    "Jacobians", "Ad Bd Jx Ju JN Hxx Hxu Huu HN")
 
 
 def rk4_pattern(A_pattern, B_pattern):
@@ -170,6 +161,11 @@ class MultipleShootingQp:
         self.u_offsets = (N + 1) * nx + np.arange(N) * nu
         self._build_hessian_layout()
         self._build_constraint_layout(C)
+        # Compressed rows of the residual Jacobians (`kernels.gauss_newton`).
+        self._stage_rows = pattern_rows(model.residual_x_pattern) + \
+            pattern_rows(model.residual_u_pattern)
+        self._terminal_rows = pattern_rows(model.terminal_x_pattern) + \
+            pattern_rows(np.zeros((model.nr_terminal, 0), dtype=bool))
         self.lower = np.zeros(m)
         self.upper = np.zeros(m)
         self._C = C
@@ -272,25 +268,40 @@ class MultipleShootingQp:
                 if reloaded:
                     self._jacobians = warm.jacobians
                     self._layouts_stale = True
-        if update_matrices or self._jacobians is None:
-            X_next, Ad, Bd = rk4_step(model, X[:N], U, params, self.h)
-            r, Jx, Ju = model.stage_residuals(X[:N], U, reference)
-            rN, JN = model.terminal_residuals(X[N], reference)
-            self._set_matrices(Ad, Bd, np.concatenate([Jx, Ju], axis=2), JN)
+        refresh = update_matrices or self._jacobians is None
+        if refresh:
+            X_next, Ad, Bd = model.rk4(X[:N], U, params, self.h, True)
+        else:
+            X_next = model.rk4(X[:N], U, params, self.h, False)[0]
+        r, Jx, Ju = model.stage_residuals(X[:N], U, reference)
+        rN, JN = model.terminal_residuals(X[N], reference)
+        if refresh:
+            # Gradient and Hessian at once, then the Jacobians are kept.
+            g_x, g_u, Hxx, Hxu, Huu = gauss_newton(
+                Jx, Ju, r, self.W, *self._stage_rows, True)
+            gN, _, HN, _, _ = gauss_newton(
+                JN[None], np.zeros((1, JN.shape[0], 0)), rN[None], self.WN,
+                *self._terminal_rows, True)
+            self._jacobians = Jacobians(Ad, Bd, Jx, Ju, JN, Hxx, Hxu, Huu,
+                                        HN[0])
+            self._layouts_stale = True
             self.matrices_changed = True
             if warm is not None:
                 warm.jacobians = self._jacobians
                 warm.generation = next(_GENERATIONS)
                 warm.steps_since_refresh = 0
         else:
-            X_next = rk4_values(model, X[:N], U, params, self.h)
-            r = model.stage_residuals(X[:N], U, reference)[0]
-            rN = model.terminal_residuals(X[N], reference)[0]
+            # Gauss-Newton gradient J^T W r with the kept Jacobians.
+            kept = self._jacobians
+            g_x, g_u = gauss_newton(kept.Jx, kept.Ju, r, self.W,
+                                    *self._stage_rows, False)[:2]
+            gN = gauss_newton(kept.JN[None], np.zeros((1, JN.shape[0], 0)),
+                              rN[None], self.WN, *self._terminal_rows,
+                              False)[0]
             self.matrices_changed = reloaded
         if warm is not None:
             warm.steps_since_refresh += 1
             self._source_generation = warm.generation
-        Ad, Bd, J, WJ, JN, WJN = self._jacobians
         # In deviations dz from the plan: dx_0 = x0 - xb_0 and
         # dx_{k+1} - Ad dx_k - Bd du_k = F(xb_k, ub_k) - xb_{k+1}.
         self.z_bar = self.stack(X, U)
@@ -303,33 +314,25 @@ class MultipleShootingQp:
         applied = (U @ self._C.T).ravel()
         self.lower[(N + 1) * nx:] = self._input_lower - applied
         self.upper[(N + 1) * nx:] = self._input_upper - applied
-        # Gauss-Newton gradient at the plan: J^T W r.
-        g = (r[:, None, :] @ WJ)[:, 0, :]
-        gN = WJN.T @ rN
         q = self.q
-        q[:(N + 1) * nx].reshape(N + 1, nx)[:N] = g[:, :nx]
-        q[:(N + 1) * nx].reshape(N + 1, nx)[N] = gN
-        q[(N + 1) * nx:] = g[:, nx:].ravel()
-
-    def _set_matrices(self, Ad, Bd, J, JN):
-        WJ = self.W[None, :, None] * J
-        WJN = self.WN[:, None] * JN
-        self._jacobians = (Ad, Bd, J, WJ, JN, WJN)
-        # The sparse values are written when a sparse backend reads them
-        # (the Riccati backend never does).
-        self._layouts_stale = True
+        q[:N * nx] = g_x.ravel()
+        q[N * nx:(N + 1) * nx] = gN[0]
+        q[(N + 1) * nx:] = g_u.ravel()
 
     def _write_layouts(self):
-        Ad, Bd, J, WJ, JN, WJN = self._jacobians
+        jac = self._jacobians
         A_values = self._A_layout.values
-        A_values[self._Ad_slots] = -Ad[:, self._Ad_r, self._Ad_c].ravel()
-        A_values[self._Bd_slots] = -Bd[:, self._Bd_r, self._Bd_c].ravel()
+        A_values[self._Ad_slots] = -jac.Ad[:, self._Ad_r, self._Ad_c].ravel()
+        A_values[self._Bd_slots] = -jac.Bd[:, self._Bd_r, self._Bd_c].ravel()
         nx, nu = self.model.nx, self.model.nu
-        H = J.transpose(0, 2, 1) @ WJ \
-            + self.REGULARIZATION * np.eye(nx + nu)[None]
+        H = np.empty((self.N, nx + nu, nx + nu))
+        H[:, :nx, :nx], H[:, nx:, nx:] = jac.Hxx, jac.Huu
+        H[:, :nx, nx:] = jac.Hxu
+        H[:, nx:, :nx] = jac.Hxu.transpose(0, 2, 1)
+        H += self.REGULARIZATION * np.eye(nx + nu)[None]
         slots, lr, lc = self._stage_hess
         self._P_layout.values[slots] = H[:, lr, lc].ravel()
-        HN = JN.T @ WJN + self.REGULARIZATION * np.eye(nx)
+        HN = jac.HN + self.REGULARIZATION * np.eye(nx)
         slots, lr, lc = self._terminal_hess
         self._P_layout.values[slots] = HN[lr, lc]
         self._layouts_stale = False

@@ -7,7 +7,13 @@ from numba import njit
 
 from bearing_formation.systems.bearing import normalized_desired_bearing, rotation_z
 from bearing_formation.systems.mpc.follower import FollowerMpc, diagonal_weights
-from bearing_formation.systems.mpc.kernels import stage, stage_arrays
+from bearing_formation.systems.mpc.kernels import (
+    pattern_rows,
+    rk4_buffers,
+    rk4_wave,
+    stage,
+    stage_arrays,
+)
 from bearing_formation.systems.quadrotor import QuadrotorParams
 from bearing_formation.systems.tracking import wrap_angle
 
@@ -46,123 +52,175 @@ TUNED_WEIGHTS["T"] = [1.0e6, 1.0e6]
 MAX_TILT = 0.6
 
 
-@njit(cache=True)
-def _stage_terms(x, leader_velocity, d):
-    """Trigonometry of rpy, a = Rz(psi)^T (v_l - v) / d, the yaw rate and
-    g . a for one stage."""
+@njit(cache=True, inline="always")
+def _derivatives(x, u, leader_velocity, d, constants, f, A, B, jacobians):
+    """f(x, u) of one stage into ``f`` and, with ``jacobians``, the
+    structural nonzeros of A = df/dx and B = df/du into ``A``, ``B`` (their
+    other entries are left as they are: zero)."""
+    mass, gravity, J0, J1, J2 = constants
+    g0, g1, g2 = x[0], x[1], x[2]
+    wx, wy, wz = x[6], x[7], x[8]
     sr, cr = np.sin(x[9]), np.cos(x[9])
     sp, cp = np.sin(x[10]), np.cos(x[10])
     sy, cy = np.sin(x[11]), np.cos(x[11])
     dv0 = leader_velocity[0] - x[3]
     dv1 = leader_velocity[1] - x[4]
     dv2 = leader_velocity[2] - x[5]
+    # a = Rz(psi)^T (v_l - v) / d; psi' = (sr w_y + cr w_z) / cp.
     a0 = (cy * dv0 + sy * dv1) / d
     a1 = (-sy * dv0 + cy * dv1) / d
     a2 = dv2 / d
-    yaw_rate = (sr * x[7] + cr * x[8]) / cp
-    ga = x[0] * a0 + x[1] * a1 + x[2] * a2
-    return sr, cr, sp, cp, sy, cy, a0, a1, a2, yaw_rate, ga
+    yaw_rate = (sr * wy + cr * wz) / cp
+    ga = g0 * a0 + g1 * a1 + g2 * a2
+    tp = sp / cp
+    thrust = u[3] / mass
+    # b = R(rpy) e_z.
+    b0 = cr * sp * cy + sr * sy
+    b1 = cr * sp * sy - sr * cy
+    b2 = cr * cp
+    f[0] = a0 - g0 * ga + yaw_rate * g1
+    f[1] = a1 - g1 * ga - yaw_rate * g0
+    f[2] = a2 - g2 * ga
+    f[3] = b0 * thrust
+    f[4] = b1 * thrust
+    f[5] = b2 * thrust - gravity
+    f[6] = (u[0] - (J2 - J1) * wy * wz) / J0
+    f[7] = (u[1] - (J0 - J2) * wz * wx) / J1
+    f[8] = (u[2] - (J1 - J0) * wx * wy) / J2
+    f[9] = wx + sr * tp * wy + cr * tp * wz
+    f[10] = cr * wy - sr * wz
+    f[11] = yaw_rate
+    if not jacobians:
+        return
+    # g' = P Rz^T (v_l - v) / d - psi' S g, P = I - g g^T.
+    g = (g0, g1, g2)
+    a = (a0, a1, a2)
+    Sg = (-g1, g0, 0.0)
+    da_dyaw = (a1, -a0, 0.0)
+    dyaw_droll = (cr * wy - sr * wz) / cp
+    dyaw_dpitch = yaw_rate * tp
+    for i in range(3):
+        for j in range(3):
+            A[i, j] = -g[i] * a[j] - (ga if i == j else 0.0)
+        # -P Rz^T / d (Rz^T rows (cy, sy, 0), (-sy, cy, 0), (0, 0, 1)).
+        P0 = (1.0 if i == 0 else 0.0) - g[i] * g[0]
+        P1 = (1.0 if i == 1 else 0.0) - g[i] * g[1]
+        P2 = (1.0 if i == 2 else 0.0) - g[i] * g[2]
+        A[i, 3] = -(P0 * cy - P1 * sy) / d
+        A[i, 4] = -(P0 * sy + P1 * cy) / d
+        A[i, 5] = -P2 / d
+        A[i, 7] = -Sg[i] * (sr / cp)
+        A[i, 8] = -Sg[i] * (cr / cp)
+        A[i, 9] = -Sg[i] * dyaw_droll
+        A[i, 10] = -Sg[i] * dyaw_dpitch
+        A[i, 11] = P0 * da_dyaw[0] + P1 * da_dyaw[1]
+    A[0, 1] += yaw_rate
+    A[1, 0] -= yaw_rate
+    # v' = R e_z T / m - gravity e_z.
+    A[3, 9] = (-sr * sp * cy + cr * sy) * thrust
+    A[4, 9] = (-sr * sp * sy - cr * cy) * thrust
+    A[5, 9] = -sr * cp * thrust
+    A[3, 10] = cr * cp * cy * thrust
+    A[4, 10] = cr * cp * sy * thrust
+    A[5, 10] = -cr * sp * thrust
+    A[3, 11] = (-cr * sp * sy + sr * cy) * thrust
+    A[4, 11] = (cr * sp * cy + sr * sy) * thrust
+    A[5, 11] = 0.0
+    B[3, 3] = b0 / mass
+    B[4, 3] = b1 / mass
+    B[5, 3] = b2 / mass
+    # w' = J^-1 (tau - w x J w).
+    A[6, 6] = A[7, 7] = A[8, 8] = 0.0
+    A[6, 7] = -(J2 - J1) * wz / J0
+    A[6, 8] = -(J2 - J1) * wy / J0
+    A[7, 6] = -(J0 - J2) * wz / J1
+    A[7, 8] = -(J0 - J2) * wx / J1
+    A[8, 6] = -(J1 - J0) * wy / J2
+    A[8, 7] = -(J1 - J0) * wx / J2
+    B[6, 0] = 1.0 / J0
+    B[7, 1] = 1.0 / J1
+    B[8, 2] = 1.0 / J2
+    # rpy' = E(rpy)^-1 w.
+    A[9, 6] = 1.0
+    A[9, 7] = sr * tp
+    A[9, 8] = cr * tp
+    A[9, 9] = cr * tp * wy - sr * tp * wz
+    A[9, 10] = (sr * wy + cr * wz) / cp**2
+    A[10, 6] = 0.0
+    A[10, 7] = cr
+    A[10, 8] = -sr
+    A[10, 9] = -sr * wy - cr * wz
+    A[10, 10] = 0.0
+    A[11, 6] = 0.0
+    A[11, 7] = sr / cp
+    A[11, 8] = cr / cp
+    A[11, 9] = dyaw_droll
+    A[11, 10] = dyaw_dpitch
 
 
 @njit(cache=True)
 def _dynamics(x, u, leader_velocity, distance, constants):
     """The prediction model's right-hand side, per stage (compiled)."""
-    mass, gravity, J0, J1, J2 = constants
-    out = np.empty_like(x)
+    f = np.empty_like(x)
+    A, B = np.zeros((12, 12)), np.zeros((12, 4))
     for k in range(x.shape[0]):
-        g0, g1, g2 = x[k, 0], x[k, 1], x[k, 2]
-        wx, wy, wz = x[k, 6], x[k, 7], x[k, 8]
-        sr, cr, sp, cp, sy, cy, a0, a1, a2, yaw_rate, ga = _stage_terms(
-            x[k], stage(leader_velocity, k), stage(distance, k))
-        tp = sp / cp
-        out[k, 0] = a0 - g0 * ga + yaw_rate * g1
-        out[k, 1] = a1 - g1 * ga - yaw_rate * g0
-        out[k, 2] = a2 - g2 * ga
-        thrust = u[k, 3] / mass
-        out[k, 3] = (cr * sp * cy + sr * sy) * thrust
-        out[k, 4] = (cr * sp * sy - sr * cy) * thrust
-        out[k, 5] = cr * cp * thrust - gravity
-        out[k, 6] = (u[k, 0] - (J2 - J1) * wy * wz) / J0
-        out[k, 7] = (u[k, 1] - (J0 - J2) * wz * wx) / J1
-        out[k, 8] = (u[k, 2] - (J1 - J0) * wx * wy) / J2
-        out[k, 9] = wx + sr * tp * wy + cr * tp * wz
-        out[k, 10] = cr * wy - sr * wz
-        out[k, 11] = yaw_rate
-    return out
+        _derivatives(x[k], u[k], stage(leader_velocity, k),
+                     stage(distance, k), constants, f[k], A, B, False)
+    return f
 
 
 @njit(cache=True)
 def _dynamics_jacobians(x, u, leader_velocity, distance, constants):
     """(A, B) = d f / d(x, u) of `_dynamics`, per stage (compiled)."""
-    mass, gravity, J0, J1, J2 = constants
     M = x.shape[0]
-    A = np.zeros((M, 12, 12))
-    B = np.zeros((M, 12, 4))
+    A, B = np.zeros((M, 12, 12)), np.zeros((M, 12, 4))
+    f = np.empty(12)
     for k in range(M):
-        g = x[k, 0:3]
-        wx, wy, wz = x[k, 6], x[k, 7], x[k, 8]
-        sr, cr, sp, cp, sy, cy, a0, a1, a2, yaw_rate, ga = _stage_terms(
-            x[k], stage(leader_velocity, k), stage(distance, k))
-        tp = sp / cp
-        d = stage(distance, k)
-        a = np.array([a0, a1, a2])
-        Sg = np.array([-g[1], g[0], 0.0])
-        # g' = P Rz^T (v_l - v) / d - yaw_rate S g, P = I - g g^T.
-        for i in range(3):
-            for j in range(3):
-                A[k, i, j] = -g[i] * a[j]
-            A[k, i, i] -= ga
-        A[k, 0, 1] += yaw_rate
-        A[k, 1, 0] -= yaw_rate
-        R_T = np.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])
-        da_dyaw = np.array([a[1], -a[0], 0.0])
-        dyaw_dw = np.array([0.0, sr / cp, cr / cp])
-        dyaw_droll = (cr * wy - sr * wz) / cp
-        dyaw_dpitch = yaw_rate * tp
-        for i in range(3):
-            for j in range(3):
-                P_ij = (1.0 if i == j else 0.0) - g[i] * g[j]
-                for n in range(3):
-                    A[k, i, 3 + n] -= P_ij * R_T[j, n] / d
-                A[k, i, 11] += P_ij * da_dyaw[j]
-                A[k, i, 6 + j] = -Sg[i] * dyaw_dw[j]
-            A[k, i, 9] = -Sg[i] * dyaw_droll
-            A[k, i, 10] = -Sg[i] * dyaw_dpitch
-        # v' = R e_z T / m - gravity e_z.
-        thrust = u[k, 3] / mass
-        db_droll = (-sr * sp * cy + cr * sy, -sr * sp * sy - cr * cy,
-                    -sr * cp)
-        db_dpitch = (cr * cp * cy, cr * cp * sy, -cr * sp)
-        db_dyaw = (-cr * sp * sy + sr * cy, cr * sp * cy + sr * sy, 0.0)
-        b = (cr * sp * cy + sr * sy, cr * sp * sy - sr * cy, cr * cp)
-        for i in range(3):
-            A[k, 3 + i, 9] = db_droll[i] * thrust
-            A[k, 3 + i, 10] = db_dpitch[i] * thrust
-            A[k, 3 + i, 11] = db_dyaw[i] * thrust
-            B[k, 3 + i, 3] = b[i] / mass
-        # w' = J^-1 (tau - w x J w).
-        A[k, 6, 7] = -(J2 - J1) * wz / J0
-        A[k, 6, 8] = -(J2 - J1) * wy / J0
-        A[k, 7, 6] = -(J0 - J2) * wz / J1
-        A[k, 7, 8] = -(J0 - J2) * wx / J1
-        A[k, 8, 6] = -(J1 - J0) * wy / J2
-        A[k, 8, 7] = -(J1 - J0) * wx / J2
-        B[k, 6, 0] = 1.0 / J0
-        B[k, 7, 1] = 1.0 / J1
-        B[k, 8, 2] = 1.0 / J2
-        # rpy' = E(rpy)^-1 w.
-        A[k, 9, 9] = cr * tp * wy - sr * tp * wz
-        A[k, 9, 10] = (sr * wy + cr * wz) / cp**2
-        A[k, 9, 6] = 1.0
-        A[k, 9, 7] = sr * tp
-        A[k, 9, 8] = cr * tp
-        A[k, 10, 9] = -sr * wy - cr * wz
-        A[k, 10, 7] = cr
-        A[k, 10, 8] = -sr
-        A[k, 11, 9] = dyaw_droll
-        A[k, 11, 10] = dyaw_dpitch
-        A[k, 11, 6:9] = dyaw_dw
+        _derivatives(x[k], u[k], stage(leader_velocity, k),
+                     stage(distance, k), constants, f, A[k], B[k], True)
     return A, B
+
+
+@njit(cache=True)
+def _rk4(x, u, leader_velocity, distance, constants, h, starts, columns,
+         jacobians):
+    """One RK4 step of every stage: (x_next, Ad, Bd) (see
+    `kernels.rk4_wave`)."""
+    buffers = rk4_buffers(x, u.shape[1], jacobians)
+    points, f, A, B = buffers[3], buffers[4], buffers[5], buffers[6]
+    for i in range(4):
+        for k in range(x.shape[0]):
+            _derivatives(points[k], u[k], stage(leader_velocity, k),
+                         stage(distance, k), constants, f[k],
+                         A[k if jacobians else 0], B[k if jacobians else 0],
+                         jacobians)
+        rk4_wave(i, h, x, buffers, starts, columns, jacobians)
+    return buffers[0], buffers[1], buffers[2]
+
+
+@njit(cache=True)
+def _stage_residuals(x, u, target, actuation, max_tilt):
+    """(r, Jx, Ju) of the stage cost, per stage (compiled): [x_ref - x (12,
+    the angles wrapped), act_l - u (4), the tilt beyond +-max_tilt (2)]."""
+    M = x.shape[0]
+    r = np.empty((M, 18))
+    Jx = np.zeros((M, 18, 12))
+    Ju = np.zeros((M, 18, 4))
+    for k in range(M):
+        t, a = stage(target, k), stage(actuation, k)
+        for j in range(12):
+            r[k, j] = t[j] - x[k, j]
+            Jx[k, j, j] = -1.0
+        for j in range(9, 12):  # wrap_angle, to (-pi, pi]
+            r[k, j] = np.pi - np.mod(np.pi - r[k, j], 2.0 * np.pi)
+        for j in range(4):
+            r[k, 12 + j] = a[j] - u[k, j]
+            Ju[k, 12 + j, j] = -1.0
+        for j in range(2):
+            tilt = x[k, 9 + j]
+            r[k, 16 + j] = min(max(tilt, -max_tilt), max_tilt) - tilt
+            Jx[k, 16 + j, 9 + j] = -1.0 if abs(tilt) > max_tilt else 0.0
+    return r, Jx, Ju
 
 
 def rotor_limited_inputs(params, box_lower, box_upper):
@@ -241,6 +299,7 @@ class QuadrotorFollowerModel:
         A[RPY, W] = True
         A[RPY, RPY.start:RPY.start + 2] = True
         self.A_pattern = A
+        self._A_rows = pattern_rows(A)
         B = np.zeros((12, 4), dtype=bool)
         B[V, 3] = True
         B[W, 0:3] = np.eye(3, dtype=bool)
@@ -258,34 +317,33 @@ class QuadrotorFollowerModel:
     def dynamics_jacobians(self, x, u, p):
         return _dynamics_jacobians(*stage_arrays(x, u, p), self._constants)
 
+    def rk4(self, x, u, p, h, jacobians=True):
+        """One RK4 step of length h per stage: (x_next, Ad, Bd), Ad and Bd
+        the exact Jacobians of the discrete map (empty without
+        ``jacobians``)."""
+        return _rk4(*stage_arrays(x, u, p), self._constants, h,
+                    *self._A_rows, jacobians)
+
     def stage_residuals(self, x, u, ref):
         """r = [g* - g, v_ref - v, w_l - w, rpy_l - rpy, act_l - u,
         tilt]: the last two, the attitude limit, are what roll and pitch
         exceed +-max_tilt by (zero inside: a soft bound, Gauss-Newton on a
         hinge; the Riccati backend takes no state bounds)."""
-        M = x.shape[0]
-        target = np.concatenate([ref["bearing"], ref["velocity_reference"],
-                                 ref["leader_rates"], ref["leader_rpy"]],
-                                axis=1)
-        r_x = target - x
-        r_x[:, RPY] = wrap_angle(r_x[:, RPY])
-        tilt = x[:, 9:11]
-        excess = np.clip(tilt, -self.max_tilt, self.max_tilt) - tilt
-        r = np.concatenate([r_x, ref["leader_actuation"] - u, excess], axis=1)
-        Jx = np.zeros((M, 18, 12))
-        Jx[:, :12, :] = -np.eye(12)[None]
-        outside = (np.abs(tilt) > self.max_tilt).astype(float)
-        Jx[:, 16, 9] = -outside[:, 0]
-        Jx[:, 17, 10] = -outside[:, 1]
-        Ju = np.zeros((M, 18, 4))
-        Ju[:, 12:16, :] = -np.eye(4)[None]
-        return r, Jx, Ju
+        return _stage_residuals(
+            np.ascontiguousarray(x, dtype=float),
+            np.ascontiguousarray(u, dtype=float), self._target(ref),
+            np.ascontiguousarray(ref["leader_actuation"], dtype=float),
+            self.max_tilt)
+
+    @staticmethod
+    def _target(ref):
+        """The reference of the state, per stage or held (K, 12)."""
+        return np.concatenate([ref["bearing"], ref["velocity_reference"],
+                               ref["leader_rates"], ref["leader_rpy"]],
+                              axis=1)
 
     def terminal_residuals(self, x, ref):
-        target = np.concatenate([ref["bearing"][0],
-                                 ref["velocity_reference"][0],
-                                 ref["leader_rates"][0], ref["leader_rpy"][0]])
-        r = target - x
+        r = self._target(ref)[0] - x
         r[RPY] = wrap_angle(r[RPY])
         return r, -np.eye(12)
 

@@ -75,16 +75,14 @@ class RiccatiBackend:
 
     def _prepare(self):
         """Stage blocks of the new matrices, in w = C u."""
-        nx = self.qp.model.nx
-        Ad, Bd, J, WJ, JN, WJN = self.qp._jacobians
-        H = J.transpose(0, 2, 1) @ WJ
-        Hxu, Huu = H[:, :nx, nx:], H[:, nx:, nx:]
+        jac = self.qp._jacobians
+        Bd, Hxu, Huu = jac.Bd, jac.Hxu, jac.Huu
         if self.C_inv is not None:
             Bd = Bd @ self.C_inv
             Hxu = Hxu @ self.C_inv
             Huu = self.C_inv.T @ Huu @ self.C_inv
         self._blocks = tuple(np.ascontiguousarray(b) for b in (
-            Ad, Bd, H[:, :nx, :nx], Hxu, Huu, JN.T @ WJN))
+            jac.Ad, Bd, jac.Hxx, Hxu, Huu, jac.HN))
 
     def _warm_start(self, warm, width):
         """(the saved entries, the previous multipliers (N, width) shifted

@@ -51,7 +51,13 @@ from numba import njit
 from bearing_formation.systems.bearing import normalized_desired_bearing, rotation_z
 from bearing_formation.systems.checks import require_positive
 from bearing_formation.systems.mpc.follower import FollowerMpc, diagonal_weights
-from bearing_formation.systems.mpc.kernels import stage, stage_arrays
+from bearing_formation.systems.mpc.kernels import (
+    pattern_rows,
+    rk4_buffers,
+    rk4_wave,
+    stage,
+    stage_arrays,
+)
 from bearing_formation.systems.mpc.leader_estimate import LeaderVelocityFusion
 from bearing_formation.systems.tracking import wrap_angle
 from bearing_formation.systems.unicycle import UnicycleParams
@@ -166,58 +172,80 @@ def bearing_inversion(g, distance, heading, leader_velocity, g_star, gain,
     return v, w, g_ref, offset, lam
 
 
+@njit(cache=True, inline="always")
+def _derivatives(x, u, vl, d, f, A, B, jacobians):
+    """f(x, u) of one stage into ``f`` and, with ``jacobians``, the
+    structural nonzeros of A = df/dx and B = df/du into ``A``, ``B``."""
+    g0, g1, g2 = x[0], x[1], x[2]
+    c, s = np.cos(x[3]), np.sin(x[3])
+    v, w = u[0], u[1]
+    # a = (Rz(theta)^T v_l - v e_x) / d
+    b0 = c * vl[0] + s * vl[1]
+    b1 = -s * vl[0] + c * vl[1]
+    a0 = (b0 - v) / d
+    a1 = b1 / d
+    a2 = vl[2] / d
+    ga = g0 * a0 + g1 * a1 + g2 * a2
+    f[0] = a0 - g0 * ga + w * g1
+    f[1] = a1 - g1 * ga - w * g0
+    f[2] = a2 - g2 * ga
+    f[3] = w
+    if not jacobians:
+        return
+    g = (g0, g1, g2)
+    a = (a0, a1, a2)
+    Sg = (-g1, g0, 0.0)
+    for i in range(3):
+        # P = I - g g^T; da/dtheta = (b1, -b0, 0) / d.
+        P0 = (1.0 if i == 0 else 0.0) - g[i] * g0
+        P1 = (1.0 if i == 1 else 0.0) - g[i] * g1
+        for j in range(3):
+            A[i, j] = -g[i] * a[j] - (ga if i == j else 0.0)
+        A[i, 3] = (P0 * b1 - P1 * b0) / d
+        B[i, 0] = -P0 / d
+        B[i, 1] = -Sg[i]
+    A[0, 1] += w
+    A[1, 0] -= w
+    B[3, 1] = 1.0
+
+
 @njit(cache=True)
 def _dynamics(x, u, leader_velocity, distance):
     """The prediction model's right-hand side, per stage (compiled)."""
-    out = np.empty_like(x)
+    f = np.empty_like(x)
+    A, B = np.zeros((4, 4)), np.zeros((4, 2))
     for k in range(x.shape[0]):
-        g0, g1, g2 = x[k, 0], x[k, 1], x[k, 2]
-        c, s = np.cos(x[k, 3]), np.sin(x[k, 3])
-        v, w, d = u[k, 0], u[k, 1], stage(distance, k)
-        vl = stage(leader_velocity, k)
-        # a = (Rz(theta)^T v_l - v e_x) / d
-        a0 = (c * vl[0] + s * vl[1] - v) / d
-        a1 = (-s * vl[0] + c * vl[1]) / d
-        a2 = vl[2] / d
-        ga = g0 * a0 + g1 * a1 + g2 * a2
-        out[k, 0] = a0 - g0 * ga + w * g1
-        out[k, 1] = a1 - g1 * ga - w * g0
-        out[k, 2] = a2 - g2 * ga
-        out[k, 3] = w
-    return out
+        _derivatives(x[k], u[k], stage(leader_velocity, k),
+                     stage(distance, k), f[k], A, B, False)
+    return f
 
 
 @njit(cache=True)
 def _dynamics_jacobians(x, u, leader_velocity, distance):
     """(A, B) = d f / d(x, u) of `_dynamics`, per stage (compiled)."""
     M = x.shape[0]
-    A = np.zeros((M, 4, 4))
-    B = np.zeros((M, 4, 2))
+    A, B = np.zeros((M, 4, 4)), np.zeros((M, 4, 2))
+    f = np.empty(4)
     for k in range(M):
-        g = x[k, 0:3]
-        c, s = np.cos(x[k, 3]), np.sin(x[k, 3])
-        v, w, d = u[k, 0], u[k, 1], stage(distance, k)
-        vl = stage(leader_velocity, k)
-        b0 = c * vl[0] + s * vl[1]
-        b1 = -s * vl[0] + c * vl[1]
-        a = np.array([(b0 - v) / d, b1 / d, vl[2] / d])
-        ga = g[0] * a[0] + g[1] * a[1] + g[2] * a[2]
-        da_dtheta = np.array([b1 / d, -b0 / d, 0.0])
-        Sg = np.array([-g[1], g[0], 0.0])
-        for i in range(3):
-            total = 0.0
-            for j in range(3):
-                A[k, i, j] = -g[i] * a[j]
-                P_ij = (1.0 if i == j else 0.0) - g[i] * g[j]
-                total += P_ij * da_dtheta[j]
-            A[k, i, i] -= ga
-            A[k, i, 3] = total
-            B[k, i, 0] = -((1.0 if i == 0 else 0.0) - g[i] * g[0]) / d
-            B[k, i, 1] = -Sg[i]
-        A[k, 0, 1] += w
-        A[k, 1, 0] -= w
-        B[k, 3, 1] = 1.0
+        _derivatives(x[k], u[k], stage(leader_velocity, k),
+                     stage(distance, k), f, A[k], B[k], True)
     return A, B
+
+
+@njit(cache=True)
+def _rk4(x, u, leader_velocity, distance, h, starts, columns, jacobians):
+    """One RK4 step of every stage: (x_next, Ad, Bd) (see
+    `kernels.rk4_wave`)."""
+    buffers = rk4_buffers(x, u.shape[1], jacobians)
+    points, f, A, B = buffers[3], buffers[4], buffers[5], buffers[6]
+    for i in range(4):
+        for k in range(x.shape[0]):
+            _derivatives(points[k], u[k], stage(leader_velocity, k),
+                         stage(distance, k), f[k],
+                         A[k if jacobians else 0], B[k if jacobians else 0],
+                         jacobians)
+        rk4_wave(i, h, x, buffers, starts, columns, jacobians)
+    return buffers[0], buffers[1], buffers[2]
 
 
 @njit(cache=True)
@@ -291,6 +319,7 @@ class UnicycleFollowerModel:
         self.input_upper = np.full(2, limit)
         self.A_pattern = np.array([[1, 1, 1, 1]] * 3 + [[0, 0, 0, 0]],
                                   dtype=bool)
+        self._A_rows = pattern_rows(self.A_pattern)
         self.B_pattern = np.array([[1, 1]] * 3 + [[0, 1]], dtype=bool)
         rx = np.zeros((8, 4), dtype=bool)
         rx[0:3, 0:3] = np.eye(3, dtype=bool)
@@ -309,6 +338,12 @@ class UnicycleFollowerModel:
 
     def dynamics_jacobians(self, x, u, p):
         return _dynamics_jacobians(*stage_arrays(x, u, p))
+
+    def rk4(self, x, u, p, h, jacobians=True):
+        """One RK4 step of length h per stage: (x_next, Ad, Bd), Ad and Bd
+        the exact Jacobians of the discrete map (empty without
+        ``jacobians``)."""
+        return _rk4(*stage_arrays(x, u, p), h, *self._A_rows, jacobians)
 
     def stage_residuals(self, x, u, ref):
         def values(key):
