@@ -189,6 +189,43 @@ def adjoint_sweep(Ad, Bd, lin_x, lin_u):
 
 
 @njit(cache=True)
+def _spd_inverse(Q, out):
+    """out = Q^-1 for a symmetric positive definite Q (Cholesky, Q = L L^T,
+    then L^-T L^-1); raises LinAlgError if a pivot is not positive (Q
+    singular or indefinite)."""
+    n = Q.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        pivot = Q[j, j]
+        for m in range(j):
+            pivot -= L[j, m] * L[j, m]
+        if not pivot > 0.0:
+            raise np.linalg.LinAlgError("singular input Hessian")
+        L[j, j] = np.sqrt(pivot)
+        for i in range(j + 1, n):
+            total = Q[i, j]
+            for m in range(j):
+                total -= L[i, m] * L[j, m]
+            L[i, j] = total / L[j, j]
+    # Linv = L^-1 (lower triangular), then out = Linv^T Linv.
+    Linv = np.zeros((n, n))
+    for j in range(n):
+        Linv[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            total = 0.0
+            for m in range(j, i):
+                total -= L[i, m] * Linv[m, j]
+            Linv[i, j] = total / L[i, i]
+    for i in range(n):
+        for j in range(i, n):
+            total = 0.0
+            for m in range(j, n):
+                total += Linv[m, i] * Linv[m, j]
+            out[i, j] = total
+            out[j, i] = total
+
+
+@njit(cache=True)
 def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
     """Riccati recursion of the linear-quadratic problem
     min sum_k 1/2 [dx; du]^T H_k [dx; du] + ... s.t. the linearised
@@ -201,60 +238,80 @@ def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
     A fixed input's row of Qux and K is zero and its block of Quu the
     identity. Returns P (N+1, nx, nx), Quu^-1 (N, nu, nu), Qux (N, nu, nx)
     and K = -Quu^-1 Qux (N, nu, nx). Raises LinAlgError if a Quu is
-    singular. Plain loops: BLAS calls cost more than these small products."""
+    singular. Plain loops, each stage's blocks copied to local matrices and
+    the products written row by row so that they vectorise (BLAS calls
+    cost more than these small products); zeros of Ad are skipped."""
     N, nx, nu = Bd.shape
     P = np.empty((N + 1, nx, nx))
     Quu_inv = np.empty((N, nu, nu))
     Qux = np.zeros((N, nu, nx))
     K = np.zeros((N, nu, nx))
-    SA = np.empty((nx, nx))
-    SB = np.empty((nx, nu))
-    Quu = np.empty((nu, nu))
+    S, A, B = HN.copy(), np.empty((nx, nx)), np.empty((nx, nu))
+    AtS, BtS = np.empty((nx, nx)), np.empty((nu, nx))
+    Quu, Q, G = np.empty((nu, nu)), np.empty((nu, nx)), np.empty((nu, nx))
     P[N] = HN
     for k in range(N - 1, -1, -1):
-        S, A, B = P[k + 1], Ad[k], Bd[k]
-        for i in range(nx):
-            for j in range(nx):
-                total = 0.0
-                for n in range(nx):
-                    total += S[i, n] * A[n, j]
-                SA[i, j] = total
+        A[:] = Ad[k]
+        B[:] = Bd[k]
+        # A^T S and B^T S (S = P_{k+1} symmetric), row by row of S.
+        AtS[:] = 0.0
+        BtS[:] = 0.0
+        for n in range(nx):
+            for i in range(nx):
+                a = A[n, i]
+                if a != 0.0:
+                    for j in range(nx):
+                        AtS[i, j] += a * S[n, j]
+            for m in range(nu):
+                b = B[n, m]
+                if b != 0.0 and free[k, m]:
+                    for j in range(nx):
+                        BtS[m, j] += b * S[n, j]
+        for m in range(nu):
             for j in range(nu):
-                total = 0.0
-                for n in range(nx):
-                    total += S[i, n] * B[n, j]
-                SB[i, j] = total
-        for i in range(nu):
-            for j in range(nu):
-                if free[k, i] and free[k, j]:
-                    total = Huu[k, i, j]
+                if free[k, m] and free[k, j]:
+                    total = Huu[k, m, j]
                     for n in range(nx):
-                        total += B[n, i] * SB[n, j]
-                    Quu[i, j] = total
+                        total += BtS[m, n] * B[n, j]
+                    Quu[m, j] = total
                 else:
-                    Quu[i, j] = 1.0 if i == j else 0.0
-            if free[k, i]:
+                    Quu[m, j] = 1.0 if m == j else 0.0
+            if free[k, m]:
                 for j in range(nx):
-                    total = Hxu[k, j, i]
-                    for n in range(nx):
-                        total += B[n, i] * SA[n, j]
-                    Qux[k, i, j] = total
-        Quu_inv[k] = np.linalg.inv(Quu)
-        for i in range(nu):
-            for j in range(nx):
-                total = 0.0
-                for n in range(nu):
-                    total -= Quu_inv[k, i, n] * Qux[k, n, j]
-                K[k, i, j] = total
-        for i in range(nx):
-            for j in range(i, nx):
-                total = Hxx[k, i, j]
+                    Q[m, j] = Hxu[k, j, m]
                 for n in range(nx):
-                    total += A[n, i] * SA[n, j]
-                for n in range(nu):
-                    total += Qux[k, n, i] * K[k, n, j]
-                P[k, i, j] = total
-                P[k, j, i] = total
+                    c = BtS[m, n]
+                    for j in range(nx):
+                        Q[m, j] += c * A[n, j]
+            else:
+                Q[m, :] = 0.0
+        _spd_inverse(Quu, Quu_inv[k])
+        G[:] = 0.0  # K = -Quu^-1 Qux
+        for m in range(nu):
+            for n in range(nu):
+                c = Quu_inv[k, m, n]
+                for j in range(nx):
+                    G[m, j] -= c * Q[n, j]
+        # P_k = Hxx + (A^T S) A + Qux^T K, then exactly symmetric.
+        for i in range(nx):
+            for j in range(nx):
+                S[i, j] = Hxx[k, i, j]
+            for n in range(nx):
+                c = AtS[i, n]
+                for j in range(nx):
+                    S[i, j] += c * A[n, j]
+            for m in range(nu):
+                c = Q[m, i]
+                for j in range(nx):
+                    S[i, j] += c * G[m, j]
+        for i in range(nx):
+            for j in range(i + 1, nx):
+                mean = 0.5 * (S[i, j] + S[j, i])
+                S[i, j] = mean
+                S[j, i] = mean
+        P[k] = S
+        Qux[k] = Q
+        K[k] = G
     return P, Quu_inv, Qux, K
 
 
@@ -493,6 +550,38 @@ def _row_state(C, du, mu, lower, upper, k, i):
 
 
 @njit(cache=True)
+def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut):
+    """Stage k in the inputs w with du = T w: B T, Hxu T, T^T Huu T,
+    T^T gu into the t-arrays (loops: a BLAS call per small product costs
+    more)."""
+    nx, nu = Bd.shape[1], Bd.shape[2]
+    for i in range(nx):
+        for j in range(nu):
+            b, h = 0.0, 0.0
+            for n in range(nu):
+                b += Bd[k, i, n] * T[n, j]
+                h += Hxu[k, i, n] * T[n, j]
+            Bt[k, i, j], Hxut[k, i, j] = b, h
+    HT = np.empty((nu, nu))
+    for i in range(nu):
+        for j in range(nu):
+            total = 0.0
+            for n in range(nu):
+                total += Huu[k, i, n] * T[n, j]
+            HT[i, j] = total
+    for i in range(nu):
+        g = 0.0
+        for n in range(nu):
+            g += T[n, i] * gu[k, n]
+        gut[k, i] = g
+        for j in range(nu):
+            total = 0.0
+            for n in range(nu):
+                total += T[n, i] * HT[n, j]
+            Huut[k, i, j] = total
+
+
+@njit(cache=True)
 def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                               defects, C, lower, upper, mu, max_iterations,
                               free_factor, have_free_factor):
@@ -543,11 +632,15 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
             mu_new = np.zeros((N, nc))
         else:
             for k in range(N):
-                Minv[k] = _stage_change_of_variables(C, rows[k], counts[k])
-                Bt[k] = Bd[k] @ Minv[k]
-                Hxut[k] = Hxu[k] @ Minv[k]
-                Huut[k] = Minv[k].T @ Huu[k] @ Minv[k]
-                gut[k] = Minv[k].T @ gu[k]
+                if counts[k] == 0:  # M = I: the stage as it is
+                    Minv[k] = np.eye(nu)
+                    Bt[k], Hxut[k], Huut[k], gut[k] = Bd[k], Hxu[k], \
+                        Huu[k], gu[k]
+                else:
+                    Minv[k] = _stage_change_of_variables(C, rows[k],
+                                                         counts[k])
+                    _change_inputs(k, Minv[k], Bd, Hxu, Huu, gu, Bt, Hxut,
+                                   Huut, gut)
                 for j in range(nu):
                     free[k, j] = j >= counts[k]
                     fixed[k, j] = 0.0
@@ -563,7 +656,11 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
             du_new = np.empty((N, nu))
             mu_new = np.zeros((N, nc))
             for k in range(N):
-                du_new[k] = Minv[k] @ w[k]
+                for i in range(nu):
+                    total = 0.0
+                    for j in range(nu):
+                        total += Minv[k, i, j] * w[k, j]
+                    du_new[k, i] = total
                 for j in range(counts[k]):
                     mu_new[k, rows[k, j]] = lam[k, j]
         same = True
