@@ -220,3 +220,102 @@ def test_polytope_active_set_without_binding_rows_reuses_the_factor(lq):
     np.testing.assert_allclose(du, _riccati(lq, free, np.zeros((N, NU)))[1],
                                atol=1e-12)
     assert np.all(mu == 0.0)
+
+
+# ---- the linearisation kernels ---------------------------------------
+
+def _rk4_by_numpy(model, x, u, p, h):
+    """One RK4 step and its Jacobians by the chain rule in numpy, from the
+    model's f and (A, B) (the definition the compiled `rk4` follows)."""
+    ks, Js, point = [], [], x
+    for c in (0.5 * h, 0.5 * h, h, None):
+        k = model.dynamics(point, u, p)
+        A, B = model.dynamics_jacobians(point, u, p)
+        J = np.concatenate([A, B], axis=2)
+        if Js:
+            J = J + (h if len(Js) == 3 else 0.5 * h) * (A @ Js[-1])
+        ks.append(k)
+        Js.append(J)
+        if c is not None:
+            point = x + c * k
+    x_next = x + h / 6.0 * (ks[0] + 2 * ks[1] + 2 * ks[2] + ks[3])
+    J = h / 6.0 * (Js[0] + 2 * Js[1] + 2 * Js[2] + Js[3])
+    nx = x.shape[1]
+    return x_next, J[:, :, :nx] + np.eye(nx), J[:, :, nx:]
+
+
+@pytest.mark.parametrize("kind", ["quadrotor", "unicycle"])
+def test_compiled_rk4_is_the_chain_rule_through_the_four_stages(kind):
+    from bearing_formation.systems.mpc.quadrotor_follower import (
+        QuadrotorFollowerModel)
+    from bearing_formation.systems.mpc.unicycle_follower import (
+        UnicycleFollowerModel)
+    model = QuadrotorFollowerModel() if kind == "quadrotor" else \
+        UnicycleFollowerModel()
+    rng = np.random.default_rng(4)
+    M = 7
+    x = 0.3 * rng.normal(size=(M, model.nx))
+    x[:, :3] /= np.linalg.norm(x[:, :3], axis=1)[:, None]
+    u = 0.3 * rng.normal(size=(M, model.nu))
+    if kind == "quadrotor":
+        u[:, 3] += 15.0
+    p = {"leader_velocity": 0.2 * rng.normal(size=(M, 3)),
+         "distance": np.full((M, 1), 0.6)}
+    h = 0.01
+    expected = _rk4_by_numpy(model, x, u, p, h)
+    for got, want in zip(model.rk4(x, u, p, h, True), expected):
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(model.rk4(x, u, p, h, False)[0], expected[0],
+                               rtol=1e-14, atol=1e-15)
+    # The Jacobians vanish off the declared structure (the products and
+    # the QP's sparsity rely on it).
+    A, B = model.dynamics_jacobians(x, u, p)
+    assert np.all(A[:, ~model.A_pattern] == 0.0)
+    assert np.all(B[:, ~model.B_pattern] == 0.0)
+
+
+def test_gauss_newton_blocks_are_the_dense_products():
+    from bearing_formation.systems.mpc.kernels import (
+        gauss_newton, pattern_rows)
+    rng = np.random.default_rng(8)
+    M, nr, nx, nu = 5, 6, 4, 2
+    x_pattern = rng.random((nr, nx)) < 0.5
+    u_pattern = rng.random((nr, nu)) < 0.5
+    Jx = rng.normal(size=(M, nr, nx)) * x_pattern
+    Ju = rng.normal(size=(M, nr, nu)) * u_pattern
+    r = rng.normal(size=(M, nr))
+    W = rng.random(nr)
+    W[2] = 0.0  # a row of weight zero (an undirected edge's K, off)
+    gx, gu, Hxx, Hxu, Huu = gauss_newton(
+        Jx, Ju, r, W, *pattern_rows(x_pattern), *pattern_rows(u_pattern),
+        True)
+    J = np.concatenate([Jx, Ju], axis=2)
+    WJ = W[None, :, None] * J
+    H = J.transpose(0, 2, 1) @ WJ
+    g = (r[:, None, :] @ WJ)[:, 0]
+    np.testing.assert_allclose(np.concatenate([gx, gu], axis=1), g,
+                               atol=1e-14)
+    np.testing.assert_allclose(Hxx, H[:, :nx, :nx], atol=1e-14)
+    np.testing.assert_allclose(Hxu, H[:, :nx, nx:], atol=1e-14)
+    np.testing.assert_allclose(Huu, H[:, nx:, nx:], atol=1e-14)
+    gradient_only = gauss_newton(
+        Jx, Ju, r, W, *pattern_rows(x_pattern), *pattern_rows(u_pattern),
+        False)
+    np.testing.assert_array_equal(gradient_only[0], gx)
+    assert gradient_only[2].shape[0] == 0
+
+
+def test_riccati_factor_inverts_the_input_hessian_by_cholesky(lq):
+    free = np.ones((N, NU), dtype=bool)
+    P, Quu_inv, Qux, K = riccati_factor(lq["Ad"], lq["Bd"], lq["Hxx"],
+                                        lq["Hxu"], lq["Huu"], lq["HN"], free)
+    for k in range(N):
+        S, A, B = P[k + 1], lq["Ad"][k], lq["Bd"][k]
+        Quu = lq["Huu"][k] + B.T @ S @ B
+        np.testing.assert_allclose(Quu_inv[k], np.linalg.inv(Quu),
+                                   rtol=1e-12)
+        np.testing.assert_allclose(K[k], -Quu_inv[k] @ Qux[k], atol=1e-12)
+        np.testing.assert_allclose(
+            P[k], lq["Hxx"][k] + A.T @ S @ A - Qux[k].T @ Quu_inv[k] @ Qux[k],
+            rtol=1e-10, atol=1e-10)
+        np.testing.assert_array_equal(P[k], P[k].T)

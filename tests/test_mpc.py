@@ -660,10 +660,67 @@ def test_flop_count_adds_up_and_grows_with_the_horizon():
     np.testing.assert_allclose(sum(full[p] for p in parts), full["total"])
     for part in ("sensitivities", "factor", "solve"):
         np.testing.assert_allclose(full[part], 2 * short[part])
-    # The dense Riccati factor of nx = 12, nu = 4 is about 9.2 kFLOP a
-    # stage: S A alone is 2 nx^3.
-    assert 80 * 2 * 12**3 / 1e6 < full["factor"] < 80 * 12e3 / 1e6
+    # The Riccati factor of nx = 12, nu = 4: (A^T S) A alone is 2 nx^3 a
+    # stage, the dense recursion about 11 kFLOP.
+    assert 80 * 2 * 12**3 / 1e6 < full["factor"] < 80 * 11.2e3 / 1e6
     assert flops_per_step(QuadrotorFollowerMpc().qp) == full["total"]
     unicycle = flops_per_step(UnicycleFollowerMpc(
         desired_bearing=(0.6, 0.6, 0.529)).qp)
     assert 0 < unicycle < full["total"] / 5
+
+
+@pytest.mark.parametrize("make", [
+    lambda: QuadrotorFollowerMpc(horizon=6),
+    lambda: UnicycleFollowerMpc(horizon=6, desired_bearing=(0.6, 0.6, 0.529))])
+def test_qp_vectors_and_matrices_are_the_linearisation(make):
+    """The compiled assembly of q, the bounds and the Hessian against their
+    definitions: J^T W r, the gap and defects, the limits minus C U, and
+    the OSQP layout's H = J^T W J + regularisation."""
+    mpc = make()
+    qp, model, N = mpc.qp, mpc.model, mpc.qp.N
+    rng = np.random.default_rng(12)
+    x, u, _ = _random_problem(model, rng, M=N + 1)
+    X, U = x, u[:N]
+    if model.nx == 12:
+        x0, params, reference = mpc.problem(
+            np.zeros(12), X[0, :3], np.concatenate(
+                [[0.1, 0.0, 0.02], np.zeros(6), [0, 0, 0, 15.0]]), 0.5)
+    else:
+        x0, params, reference = mpc.problem(
+            np.array([0, 0, 0, 0.2]), X[0, :3],
+            np.array([0.05, 0.01, 0.0, 0.0, 0.3]), 2.0)
+    x0 = x0 + 0.01
+    qp.linearize(x0, X, U, params, reference)
+    X_next, Ad, Bd = rk4_step(model, X[:N], U, params, qp.h)
+    r, Jx, Ju = model.stage_residuals(X[:N], U, reference)
+    rN, JN = model.terminal_residuals(X[N], reference)
+    J = np.concatenate([Jx, Ju], axis=2)
+    g = np.einsum("kr,r,krj->kj", r, qp.W, J)
+    nx = model.nx
+    q = np.concatenate([g[:, :nx].ravel(), JN.T @ (qp.WN * rN),
+                        g[:, nx:].ravel()])
+    np.testing.assert_allclose(qp.q, q, rtol=1e-12, atol=1e-12)
+    equalities = np.concatenate([x0 - X[0], (X_next - X[1:]).ravel()])
+    np.testing.assert_allclose(qp.lower[:(N + 1) * nx], equalities,
+                               atol=1e-15)
+    np.testing.assert_array_equal(qp.upper[:(N + 1) * nx],
+                                  qp.lower[:(N + 1) * nx])
+    applied = U @ np.asarray(model.input_matrix).T
+    np.testing.assert_allclose(qp.lower[(N + 1) * nx:],
+                               (model.input_lower - applied).ravel(),
+                               atol=1e-12)
+    np.testing.assert_allclose(qp.upper[(N + 1) * nx:],
+                               (model.input_upper - applied).ravel(),
+                               atol=1e-12)
+    np.testing.assert_array_equal(qp.z_bar, qp.stack(X, U))
+    H = qp.hessian()
+    for k in range(N):
+        rows = np.r_[qp.x_offsets[k]:qp.x_offsets[k] + nx,
+                     qp.u_offsets[k]:qp.u_offsets[k] + model.nu]
+        block = J[k].T @ (qp.W[:, None] * J[k]) + \
+            qp.REGULARIZATION * np.eye(len(rows))
+        np.testing.assert_allclose(H[np.ix_(rows, rows)], block,
+                                   rtol=1e-12, atol=1e-12)
+    # The residual Jacobians vanish off the declared structure.
+    assert np.all(Jx[:, ~model.residual_x_pattern] == 0.0)
+    assert np.all(Ju[:, ~model.residual_u_pattern] == 0.0)

@@ -183,11 +183,13 @@ class ClearanceModel:
     def __getattr__(self, name):
         return getattr(self._model, name)
 
-    def stage_residuals(self, x, u, ref):
-        r, Jx, Ju = self._model.stage_residuals(x, u, ref)
+    def stage_residuals(self, x, u, ref, jacobians=True):
+        r, Jx, Ju = self._model.stage_residuals(x, u, ref, jacobians)
         normals = ref["clearance_normals"]
         velocity, dx, du = self._point_velocity(x, u)
         slack = _slack(normals, ref["clearance_bounds"], velocity)
+        if not jacobians:
+            return np.concatenate([r, slack], axis=1), Jx, Ju
         active = (slack > 0.0)[:, :, None]
         Jcx = -np.einsum("kj,mjn->mkn", normals[0], dx) * active
         Jcu = -np.einsum("kj,mjn->mkn", normals[0], du) * active

@@ -20,6 +20,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from bearing_formation.systems.checks import require_positive
+from bearing_formation.systems.mpc.kernels import within_limits
 from bearing_formation.systems.mpc.ocp import MultipleShootingQp
 from bearing_formation.systems.mpc.result import SolverFailure
 from bearing_formation.systems.mpc.solvers import NLP_SOLVERS, make_backend
@@ -135,6 +136,12 @@ class FollowerMpc(LeafSystem):
     is counted; any other exception propagates. ``solver_statistics`` outputs
     [solves, failures, consecutive failures, QP iterations of the last
     step]. State: see the module docstring.
+
+    ``jacobian_interval`` k: the Jacobians (and the Riccati factor) are
+    refreshed every k steps, the defects and residuals every step (1 is
+    the thesis' full real-time iteration). The scenarios use 10: over 50 s
+    of `team` the errors agree with those of 1 to the third digit, at a
+    third of the median step time (README, "Follower MPCs").
     """
 
     DEFAULT_SOLVER = "riccati"
@@ -173,6 +180,15 @@ class FollowerMpc(LeafSystem):
         self._warmed_up = False
         self._default_discrete = None
         self._input_box = self._command_box(model)
+        # The input limits widened by 1e-4 (1 + |bound|) (an infinite bound
+        # on one side: the scale of the other), for `_within_bounds`.
+        scale = np.where(np.isfinite(model.input_upper), model.input_upper,
+                         model.input_lower)
+        tol = 1e-4 * (1.0 + np.abs(scale))
+        self._tolerant_limits = (
+            np.ascontiguousarray(model.input_matrix, dtype=float),
+            np.asarray(model.input_lower - tol, dtype=float),
+            np.asarray(model.input_upper + tol, dtype=float))
 
     def set_bearing_velocity_gain(self, gain):
         """k of the bearing guidance added to the velocity to match."""
@@ -342,14 +358,7 @@ class FollowerMpc(LeafSystem):
         return X, U
 
     def _within_bounds(self, U):
-        model = self.model
-        values = U @ np.asarray(model.input_matrix).T
-        # (An infinite bound on one side: the scale of the other.)
-        scale = np.where(np.isfinite(model.input_upper), model.input_upper,
-                         model.input_lower)
-        tol = 1e-4 * (1.0 + np.abs(scale))
-        return bool((values <= model.input_upper + tol).all()
-                    and (values >= model.input_lower - tol).all())
+        return within_limits(U, *self._tolerant_limits)
 
     def _solve(self, z_guess, warm, x0, params, reference):
         """The backend's result, or SolverFailure when it is unusable."""

@@ -15,6 +15,10 @@ contiguous arrays its compiled functions take.
 import numpy as np
 from numba import njit
 
+#: States from which `riccati_factor` calls BLAS for its nx x nx x nx
+#: products (about 0.3 us a call; loops win below).
+BLAS_SIZE = 8
+
 
 def stage_arrays(x, u, params):
     """(x, u, leader velocity (K, 3), distance (K,)) as contiguous float
@@ -71,7 +75,8 @@ def rk4_wave(i, h, x, buffers, starts, columns, jacobians):
     the products over A's structural nonzeros (compressed rows ``starts``,
     ``columns``); then sets the points of evaluation i + 1. One call per
     evaluation for all stages (a call per stage costs more than its
-    arithmetic)."""
+    arithmetic). Each model has its own few-line driver around it (its
+    `_rk4`): numba caches no kernel that takes a function argument."""
     x_next, Ad, Bd, points, f, A, B, J, J_sum, k_sum, row = buffers
     M, nx = x.shape
     nu = B.shape[2]
@@ -164,6 +169,52 @@ def gauss_newton(Jx, Ju, r, W, x_starts, x_columns, u_starts, u_columns,
 
 
 @njit(cache=True)
+def qp_vectors(x0, X, U, X_next, gx, gu, gN, C, input_lower, input_upper,
+               q, lower, upper):
+    """Writes the deviation QP's vectors about the plan (X (N+1, nx),
+    U (N, nu)) in place: q = [gx; gN; gu]; the gap dx_0 = x0 - X_0 and the
+    defects F(X_k, U_k) - X_{k+1} (X_next the F) as equalities; the input
+    limits minus C U_k. Returns the plan stacked [X; U]."""
+    N, nx = X_next.shape
+    nu, nc = U.shape[1], C.shape[0]
+    offset = (N + 1) * nx
+    z = np.empty(offset + N * nu)
+    for i in range(nx):
+        lower[i] = upper[i] = x0[i] - X[0, i]
+        q[N * nx + i] = gN[i]
+        z[N * nx + i] = X[N, i]
+    for k in range(N):
+        for i in range(nx):
+            q[k * nx + i] = gx[k, i]
+            z[k * nx + i] = X[k, i]
+            lower[nx + k * nx + i] = upper[nx + k * nx + i] = \
+                X_next[k, i] - X[k + 1, i]
+        for i in range(nu):
+            q[offset + k * nu + i] = gu[k, i]
+            z[offset + k * nu + i] = U[k, i]
+        for i in range(nc):
+            applied = 0.0
+            for j in range(nu):
+                applied += C[i, j] * U[k, j]
+            lower[offset + k * nc + i] = input_lower[i] - applied
+            upper[offset + k * nc + i] = input_upper[i] - applied
+    return z
+
+
+@njit(cache=True)
+def within_limits(U, C, lower, upper):
+    """Whether lower <= C U_k <= upper at every stage (U (N, nu))."""
+    for k in range(U.shape[0]):
+        for i in range(C.shape[0]):
+            value = 0.0
+            for j in range(U.shape[1]):
+                value += C[i, j] * U[k, j]
+            if not (lower[i] <= value <= upper[i]):
+                return False
+    return True
+
+
+@njit(cache=True)
 def adjoint_sweep(Ad, Bd, lin_x, lin_u):
     """Gradient in the inputs of sum_k lin_x_k . dx_k + lin_u_k . du_k
     through the linearised dynamics (reverse mode): lambda_N = lin_x_N,
@@ -238,9 +289,11 @@ def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
     A fixed input's row of Qux and K is zero and its block of Quu the
     identity. Returns P (N+1, nx, nx), Quu^-1 (N, nu, nu), Qux (N, nu, nx)
     and K = -Quu^-1 Qux (N, nu, nx). Raises LinAlgError if a Quu is
-    singular. Plain loops, each stage's blocks copied to local matrices and
-    the products written row by row so that they vectorise (BLAS calls
-    cost more than these small products); zeros of Ad are skipped."""
+    singular. Each stage's blocks are copied to local matrices; the two
+    nx x nx x nx products go to BLAS from nx = `BLAS_SIZE` (the
+    quadrotor's 12: 0.3 us a call against 0.5 us of loops), the rest are
+    loops written row by row (axpy) so that they vectorise and no sum is a
+    chain of dependent additions."""
     N, nx, nu = Bd.shape
     P = np.empty((N + 1, nx, nx))
     Quu_inv = np.empty((N, nu, nu))
@@ -254,14 +307,18 @@ def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
         A[:] = Ad[k]
         B[:] = Bd[k]
         # A^T S and B^T S (S = P_{k+1} symmetric), row by row of S.
-        AtS[:] = 0.0
+        if nx >= BLAS_SIZE:
+            np.dot(A.T, S, AtS)
+        else:
+            AtS[:] = 0.0
+            for n in range(nx):
+                for i in range(nx):
+                    a = A[n, i]
+                    if a != 0.0:
+                        for j in range(nx):
+                            AtS[i, j] += a * S[n, j]
         BtS[:] = 0.0
         for n in range(nx):
-            for i in range(nx):
-                a = A[n, i]
-                if a != 0.0:
-                    for j in range(nx):
-                        AtS[i, j] += a * S[n, j]
             for m in range(nu):
                 b = B[n, m]
                 if b != 0.0 and free[k, m]:
@@ -269,22 +326,20 @@ def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
                         BtS[m, j] += b * S[n, j]
         for m in range(nu):
             for j in range(nu):
-                if free[k, m] and free[k, j]:
-                    total = Huu[k, m, j]
-                    for n in range(nx):
-                        total += BtS[m, n] * B[n, j]
-                    Quu[m, j] = total
-                else:
-                    Quu[m, j] = 1.0 if m == j else 0.0
-            if free[k, m]:
-                for j in range(nx):
-                    Q[m, j] = Hxu[k, j, m]
-                for n in range(nx):
-                    c = BtS[m, n]
-                    for j in range(nx):
-                        Q[m, j] += c * A[n, j]
-            else:
+                Quu[m, j] = Huu[k, m, j] if free[k, m] and free[k, j] else (
+                    1.0 if m == j else 0.0)
+            if not free[k, m]:
                 Q[m, :] = 0.0
+                continue
+            for j in range(nx):
+                Q[m, j] = Hxu[k, j, m]
+            for n in range(nx):
+                c = BtS[m, n]
+                for j in range(nu):
+                    if free[k, j]:
+                        Quu[m, j] += c * B[n, j]
+                for j in range(nx):
+                    Q[m, j] += c * A[n, j]
         _spd_inverse(Quu, Quu_inv[k])
         G[:] = 0.0  # K = -Quu^-1 Qux
         for m in range(nu):
@@ -293,13 +348,18 @@ def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
                 for j in range(nx):
                     G[m, j] -= c * Q[n, j]
         # P_k = Hxx + (A^T S) A + Qux^T K, then exactly symmetric.
+        if nx >= BLAS_SIZE:
+            np.dot(AtS, A, S)
+        else:
+            S[:] = 0.0
+            for i in range(nx):
+                for n in range(nx):
+                    c = AtS[i, n]
+                    for j in range(nx):
+                        S[i, j] += c * A[n, j]
         for i in range(nx):
             for j in range(nx):
-                S[i, j] = Hxx[k, i, j]
-            for n in range(nx):
-                c = AtS[i, n]
-                for j in range(nx):
-                    S[i, j] += c * A[n, j]
+                S[i, j] += Hxx[k, i, j]
             for m in range(nu):
                 c = Q[m, i]
                 for j in range(nx):
@@ -331,44 +391,46 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     v = np.empty(nx)
     shifted = np.empty(nx)
     qu = np.empty(nu)
+    # Products as sums of rows (axpy): no chain of dependent additions.
     for k in range(N - 1, -1, -1):
-        A, B = Ad[k], Bd[k]
         for j in range(nx):  # the defect with the held inputs: d + B_X u_X
             total = defects[k, j]
             for n in range(nu):
                 if not free[k, n]:
-                    total += B[j, n] * fixed[k, n]
+                    total += Bd[k, j, n] * fixed[k, n]
             shifted[j] = total
-        for i in range(nx):  # v = P (d + B_X u_X) + p
-            total = p[i]
-            for j in range(nx):
-                total += P[k + 1, i, j] * shifted[j]
-            v[i] = total
+        v[:] = p  # v = P (d + B_X u_X) + p (P symmetric: by rows)
+        for j in range(nx):
+            c = shifted[j]
+            for i in range(nx):
+                v[i] += P[k + 1, j, i] * c
         for i in range(nu):
+            qu[i] = gu[k, i] if free[k, i] else 0.0
             if free[k, i]:
-                total = gu[k, i]
                 for n in range(nu):
                     if not free[k, n]:
-                        total += Huu[k, i, n] * fixed[k, n]
-                for j in range(nx):
-                    total += B[j, i] * v[j]
-                qu[i] = total
-            else:
-                qu[i] = 0.0
+                        qu[i] += Huu[k, i, n] * fixed[k, n]
+        for j in range(nx):
+            c = v[j]
+            for i in range(nu):
+                if free[k, i]:
+                    qu[i] += Bd[k, j, i] * c
         for i in range(nu):
             total = 0.0
             for n in range(nu):
                 total -= Quu_inv[k, i, n] * qu[n]
             feedforward[k, i] = total
-        for i in range(nx):  # p = gx + Hxu_X u_X + A^T v + Qux^T kff
+        for i in range(nx):  # p = gx + Hxu_X u_X + Qux^T kff + A^T v
             total = gx[k, i]
             for n in range(nu):
                 if not free[k, n]:
                     total += Hxu[k, i, n] * fixed[k, n]
                 total += Qux[k, n, i] * feedforward[k, n]
-            for j in range(nx):
-                total += A[j, i] * v[j]
             p[i] = total
+        for j in range(nx):
+            c = v[j]
+            for i in range(nx):
+                p[i] += c * Ad[k, j, i]
     dx = np.empty((N + 1, nx))
     du = np.empty((N, nu))
     dx[0] = gap
@@ -382,12 +444,15 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
             else:
                 du[k, i] = fixed[k, i]
         for i in range(nx):
-            total = defects[k, i]
-            for j in range(nx):
-                total += Ad[k, i, j] * dx[k, j]
-            for j in range(nu):
-                total += Bd[k, i, j] * du[k, j]
-            dx[k + 1, i] = total
+            dx[k + 1, i] = defects[k, i]
+        for j in range(nx):
+            c = dx[k, j]
+            for i in range(nx):
+                dx[k + 1, i] += Ad[k, i, j] * c
+        for j in range(nu):
+            c = du[k, j]
+            for i in range(nx):
+                dx[k + 1, i] += Bd[k, i, j] * c
     return dx, du
 
 

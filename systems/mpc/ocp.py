@@ -21,7 +21,8 @@ A prediction model provides, for stacked stages (arrays of shape (M, ...)):
 ``dynamics(x, u, p)``; ``dynamics_jacobians(x, u, p) -> (A, B)``;
 ``rk4(x, u, p, h, jacobians) -> (x_next, Ad, Bd)`` (compiled: one RK4 step
 with its exact sensitivities, `kernels.rk4_wave`);
-``stage_residuals(x, u, ref) -> (r, Jx, Ju)``;
+``stage_residuals(x, u, ref, jacobians=True) -> (r, Jx, Ju)`` (Jx, Ju
+empty without ``jacobians``);
 ``terminal_residuals(x, ref) -> (r, Jx)``; and the input constraint
 ``input_matrix (nc, nu), input_lower (nc,), input_upper (nc,)``.
 """
@@ -32,7 +33,11 @@ import itertools
 import numpy as np
 import scipy.sparse as sparse
 
-from bearing_formation.systems.mpc.kernels import gauss_newton, pattern_rows
+from bearing_formation.systems.mpc.kernels import (
+    gauss_newton,
+    pattern_rows,
+    qp_vectors,
+)
 
 
 def rk4_step(model, x, u, p, h):
@@ -169,8 +174,8 @@ class MultipleShootingQp:
         self.lower = np.zeros(m)
         self.upper = np.zeros(m)
         self._C = C
-        self._input_lower = np.tile(model.input_lower, N)
-        self._input_upper = np.tile(model.input_upper, N)
+        self._input_limits = (np.asarray(model.input_lower, dtype=float),
+                              np.asarray(model.input_upper, dtype=float))
         self.z_bar = np.zeros(n)
         self.q = np.zeros(n)
         self._jacobians = None
@@ -273,7 +278,7 @@ class MultipleShootingQp:
             X_next, Ad, Bd = model.rk4(X[:N], U, params, self.h, True)
         else:
             X_next = model.rk4(X[:N], U, params, self.h, False)[0]
-        r, Jx, Ju = model.stage_residuals(X[:N], U, reference)
+        r, Jx, Ju = model.stage_residuals(X[:N], U, reference, refresh)
         rN, JN = model.terminal_residuals(X[N], reference)
         if refresh:
             # Gradient and Hessian at once, then the Jacobians are kept.
@@ -304,20 +309,9 @@ class MultipleShootingQp:
             self._source_generation = warm.generation
         # In deviations dz from the plan: dx_0 = x0 - xb_0 and
         # dx_{k+1} - Ad dx_k - Bd du_k = F(xb_k, ub_k) - xb_{k+1}.
-        self.z_bar = self.stack(X, U)
-        gap = x0 - X[0]
-        self.lower[:nx] = gap
-        self.upper[:nx] = gap
-        defect = (X_next - X[1:]).ravel()
-        self.lower[nx:(N + 1) * nx] = defect
-        self.upper[nx:(N + 1) * nx] = defect
-        applied = (U @ self._C.T).ravel()
-        self.lower[(N + 1) * nx:] = self._input_lower - applied
-        self.upper[(N + 1) * nx:] = self._input_upper - applied
-        q = self.q
-        q[:N * nx] = g_x.ravel()
-        q[N * nx:(N + 1) * nx] = gN[0]
-        q[(N + 1) * nx:] = g_u.ravel()
+        self.z_bar = qp_vectors(
+            np.asarray(x0, dtype=float), X, U, X_next, g_x, g_u, gN[0],
+            self._C, *self._input_limits, self.q, self.lower, self.upper)
 
     def _write_layouts(self):
         jac = self._jacobians
@@ -389,7 +383,8 @@ def flop_counts(qp):
     by part: ``sensitivities`` (the RK4 chain rule through the four stages,
     products over the structural nonzeros of the continuous Jacobian A),
     ``gauss_newton`` (J^T W J and J^T W r over the residual rows'
-    nonzeros), ``factor`` (`kernels.riccati_factor`, dense stage blocks),
+    nonzeros), ``factor`` (`kernels.riccati_factor`: A^T P and B^T P over
+    the structural nonzeros of Ad and Bd, the rest dense),
     ``solve`` (`kernels.riccati_solve`: backward and forward sweep) and
     ``total``. A multiply-add counts two; the model's own evaluations
     (trigonometry, 4 per stage) and the active set's bookkeeping are not
@@ -409,11 +404,13 @@ def flop_counts(qp):
     gauss_newton = int(np.sum(2 * per_row**2 + 3 * per_row))
     terminal = model.terminal_x_pattern.sum(axis=1)
     gauss_newton_terminal = int(np.sum(2 * terminal**2 + 3 * terminal))
-    upper = nx * (nx + 1) // 2
-    factor = (2 * nx**3 + 2 * nx**2 * nu  # S A, S B
-              + 2 * nx * nu**2 + 2 * nx**2 * nu  # Quu, Qux
-              + 2 * nu**3 + 2 * nu**2 * nx  # Quu^-1, K
-              + upper * (2 * nx + 2 * nu + 1))  # P (symmetric)
+    # A^T S and B^T S over the nonzeros of Ad and Bd, Quu, Qux, Quu^-1, K,
+    # then P = Hxx + (A^T S) A + Qux^T K (dense) made symmetric.
+    factor = (2 * nx * int(np.count_nonzero(qp.Ad_pattern))
+              + 2 * nx * int(np.count_nonzero(qp.Bd_pattern))
+              + 2 * nx * nu**2 + 2 * nx**2 * nu
+              + 2 * nu**3 + 2 * nu**2 * nx
+              + 2 * nx**3 + 2 * nx**2 * nu + nx**2)
     solve = (2 * nx * nu + 2 * nx**2 + 2 * nx * nu + 2 * nu**2  # backward
              + 4 * nx * nu + 2 * nx**2
              + 2 * nu * nx + 2 * nx**2 + 2 * nx * nu)  # forward

@@ -199,27 +199,34 @@ def _rk4(x, u, leader_velocity, distance, constants, h, starts, columns,
 
 
 @njit(cache=True)
-def _stage_residuals(x, u, target, actuation, max_tilt):
+def _stage_residuals(x, u, target, actuation, max_tilt, jacobians):
     """(r, Jx, Ju) of the stage cost, per stage (compiled): [x_ref - x (12,
-    the angles wrapped), act_l - u (4), the tilt beyond +-max_tilt (2)]."""
+    the angles wrapped), act_l - u (4), the tilt beyond +-max_tilt (2)];
+    without ``jacobians`` Jx and Ju have no stages."""
     M = x.shape[0]
     r = np.empty((M, 18))
-    Jx = np.zeros((M, 18, 12))
-    Ju = np.zeros((M, 18, 4))
+    K = M if jacobians else 0
+    Jx = np.zeros((K, 18, 12))
+    Ju = np.zeros((K, 18, 4))
     for k in range(M):
         t, a = stage(target, k), stage(actuation, k)
         for j in range(12):
             r[k, j] = t[j] - x[k, j]
-            Jx[k, j, j] = -1.0
         for j in range(9, 12):  # wrap_angle, to (-pi, pi]
             r[k, j] = np.pi - np.mod(np.pi - r[k, j], 2.0 * np.pi)
         for j in range(4):
             r[k, 12 + j] = a[j] - u[k, j]
-            Ju[k, 12 + j, j] = -1.0
         for j in range(2):
             tilt = x[k, 9 + j]
             r[k, 16 + j] = min(max(tilt, -max_tilt), max_tilt) - tilt
-            Jx[k, 16 + j, 9 + j] = -1.0 if abs(tilt) > max_tilt else 0.0
+        if jacobians:
+            for j in range(12):
+                Jx[k, j, j] = -1.0
+            for j in range(4):
+                Ju[k, 12 + j, j] = -1.0
+            for j in range(2):
+                Jx[k, 16 + j, 9 + j] = -1.0 if abs(x[k, 9 + j]) > max_tilt \
+                    else 0.0
     return r, Jx, Ju
 
 
@@ -324,16 +331,17 @@ class QuadrotorFollowerModel:
         return _rk4(*stage_arrays(x, u, p), self._constants, h,
                     *self._A_rows, jacobians)
 
-    def stage_residuals(self, x, u, ref):
+    def stage_residuals(self, x, u, ref, jacobians=True):
         """r = [g* - g, v_ref - v, w_l - w, rpy_l - rpy, act_l - u,
         tilt]: the last two, the attitude limit, are what roll and pitch
         exceed +-max_tilt by (zero inside: a soft bound, Gauss-Newton on a
-        hinge; the Riccati backend takes no state bounds)."""
+        hinge; the Riccati backend takes no state bounds). Without
+        ``jacobians`` Jx and Ju are empty."""
         return _stage_residuals(
             np.ascontiguousarray(x, dtype=float),
             np.ascontiguousarray(u, dtype=float), self._target(ref),
             np.ascontiguousarray(ref["leader_actuation"], dtype=float),
-            self.max_tilt)
+            self.max_tilt, jacobians)
 
     @staticmethod
     def _target(ref):

@@ -67,6 +67,7 @@ class RiccatiBackend:
         self.max_iterations = max_iterations
         load()
         self._blocks = None  # scratch: the QP's matrices in stage blocks
+        self._placeholder = None
         # For general limits: makes the backend that takes a QP whose
         # active set did not settle (`make_backend` gives Clarabel's).
         self._fallback = fallback
@@ -83,6 +84,16 @@ class RiccatiBackend:
             Huu = self.C_inv.T @ Huu @ self.C_inv
         self._blocks = tuple(np.ascontiguousarray(b) for b in (
             jac.Ad, Bd, jac.Hxx, Hxu, Huu, jac.HN))
+
+    def _no_factor(self):
+        """A factor of the right types that the kernels never read (with
+        have_factor False), made once."""
+        if self._placeholder is None:
+            N, nx, nu = self.qp.N, self.qp.model.nx, self.qp.model.nu
+            self._placeholder = (
+                np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
+                np.zeros((N, nu, nx)), np.zeros((N, nu, nx)))
+        return self._placeholder
 
     def _warm_start(self, warm, width):
         """(the saved entries, the previous multipliers (N, width) shifted
@@ -116,13 +127,11 @@ class RiccatiBackend:
         saved, lam, cached = self._warm_start(warm, nu)
         have_factor = cached is not None
         if cached is None:  # typed placeholders; have_factor=False
-            cached = (np.ones((N, nu), dtype=bool), (
-                np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
-                np.zeros((N, nu, nx)), np.zeros((N, nu, nx))))
+            cached = (np.ones((N, nu), dtype=bool), self._no_factor())
         try:
             # (Views of the QP's contiguous vectors: no copies.)
             dX, w, lam, iterations, success, free, factor = active_set_solve(
-                *self._blocks, gx, np.ascontiguousarray(gu), qp.lower[:nx],
+                *self._blocks, gx, gu, qp.lower[:nx],
                 qp.lower[nx:(N + 1) * nx].reshape(N, nx),
                 qp.lower[(N + 1) * nx:].reshape(N, nu),
                 qp.upper[(N + 1) * nx:].reshape(N, nu), lam,
@@ -151,8 +160,7 @@ class RiccatiBackend:
         saved, lam, factor = self._warm_start(warm, nc)
         have_factor = factor is not None
         if factor is None:  # typed placeholders; have_factor=False
-            factor = (np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
-                      np.zeros((N, nu, nx)), np.zeros((N, nu, nx)))
+            factor = self._no_factor()
         try:
             dX, du, lam, iterations, success, factor, have_factor = \
                 polytope_active_set_solve(

@@ -250,14 +250,15 @@ def _rk4(x, u, leader_velocity, distance, h, starts, columns, jacobians):
 
 @njit(cache=True)
 def _stage_residuals(x, u, bearing, input_reference, leader_heading,
-                     reverse_bearing, bearing_scale, sign):
+                     reverse_bearing, bearing_scale, sign, jacobians):
     """(r, Jx, Ju) of the stage cost, per stage (compiled): [s_g (g_ref -
     g) (3), v_ref - v, w_ref - w, leader-frame bearing error (3)], s_g the
     ``bearing_scale`` (1 - 0.9 lambda of `bearing_inversion`)."""
     M = x.shape[0]
     r = np.empty((M, 8))
-    Jx = np.zeros((M, 8, 4))
-    Ju = np.zeros((M, 8, 2))
+    K = M if jacobians else 0  # no Jacobians without ``jacobians``
+    Jx = np.zeros((K, 8, 4))
+    Ju = np.zeros((K, 8, 2))
     for k in range(M):
         g0, g1, g2, theta = x[k, 0], x[k, 1], x[k, 2], x[k, 3]
         g_ref, u_ref = stage(bearing, k), stage(input_reference, k)
@@ -277,6 +278,8 @@ def _stage_residuals(x, u, bearing, input_reference, leader_heading,
         r[k, 5] = g12_star[0] - b0
         r[k, 6] = g12_star[1] - b1
         r[k, 7] = g12_star[2] - b2
+        if not jacobians:
+            continue
         Jx[k, 0, 0] = Jx[k, 1, 1] = Jx[k, 2, 2] = -scale
         Ju[k, 3, 0] = Ju[k, 4, 1] = -1.0
         Jx[k, 5, 0], Jx[k, 5, 1] = -sign * cp, sign * sp
@@ -345,7 +348,7 @@ class UnicycleFollowerModel:
         ``jacobians``)."""
         return _rk4(*stage_arrays(x, u, p), h, *self._A_rows, jacobians)
 
-    def stage_residuals(self, x, u, ref):
+    def stage_residuals(self, x, u, ref, jacobians=True):
         def values(key):
             return np.ascontiguousarray(ref[key], dtype=float)
         return _stage_residuals(
@@ -353,7 +356,7 @@ class UnicycleFollowerModel:
             np.ascontiguousarray(u, dtype=float),
             values("bearing"), values("input_reference"),
             values("leader_heading")[:, 0], values("reverse_bearing"),
-            values("bearing_scale")[:, 0], self.leader_frame_sign)
+            values("bearing_scale")[:, 0], self.leader_frame_sign, jacobians)
 
     def terminal_residuals(self, x, ref):
         """[g_ref - g, leader-frame bearing error]: those rows of the stage
