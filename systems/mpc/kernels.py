@@ -44,60 +44,71 @@ def pattern_rows(pattern):
     return starts.astype(np.int64), np.nonzero(pattern)[1].astype(np.int64)
 
 
+#: Stages an RK4 sweep takes at a time: its scratch stays in the L1/L2
+#: cache (a whole horizon's sensitivities are 0.4 MB for the quadrotor).
+RK4_CHUNK = 8
+
+
 @njit(cache=True)
 def rk4_buffers(x, nu, jacobians):
     """Outputs and scratch of an RK4 sweep over the stages x (M, nx)
-    (`rk4_wave`): (x_next (M, nx), Ad (M, nx, nx), Bd (M, nx, nu) (no
-    stages without ``jacobians``), the points of the current evaluation
-    (M, nx) (x first), f there (M, nx), A (M, nx, nx) and B (M, nx, nu)
-    there (zero off their structural nonzeros; one unused stage without
-    ``jacobians``), the sensitivities
-    [dk/dx | dk/du] of the last two evaluations (2, M, nx, nx + nu), their
-    weighted sum, the weighted sum of the k's, a row of scratch)."""
+    (`rk4_wave`): x_next (M, nx), Ad (M, nx, nx), Bd (M, nx, nu) (no
+    stages without ``jacobians``); then for a chunk of RK4_CHUNK stages:
+    the points of the current evaluation, f there, A (C, nx, nx) and
+    B (C, nx, nu) there (zero off their structural nonzeros; one unused
+    stage without ``jacobians``), the sensitivities [dk/dx | dk/du] of the
+    last two evaluations (2, C, nx, nx + nu), their weighted sum, the
+    weighted sum of the k's, a row of scratch."""
     M, nx = x.shape
     K = M if jacobians else 0
+    C = RK4_CHUNK
+    CJ = C if jacobians else 0
     nz = nx + nu
     return (np.empty((M, nx)), np.empty((K, nx, nx)), np.empty((K, nx, nu)),
-            x.copy(), np.empty((M, nx)), np.zeros((max(K, 1), nx, nx)),
-            np.zeros((max(K, 1), nx, nu)), np.empty((2, K, nx, nz)),
-            np.empty((K, nx, nz)), np.empty((M, nx)), np.empty(nz))
+            np.empty((C, nx)), np.empty((C, nx)),
+            np.zeros((max(CJ, 1), nx, nx)), np.zeros((max(CJ, 1), nx, nu)),
+            np.empty((2, CJ, nx, nz)), np.empty((CJ, nx, nz)),
+            np.empty((C, nx)), np.empty(nz))
 
 
 @njit(cache=True)
-def rk4_wave(i, h, x, buffers, starts, columns, jacobians):
-    """Evaluation i = 0..3 of an RK4 step of every stage, after the model
-    wrote f (and A = df/dx, B = df/du) at the points: accumulates x_{k+1}
-    and, with ``jacobians``, its exact derivatives by the chain rule,
+def rk4_wave(i, h, x, first, count, buffers, starts, columns, jacobians):
+    """Evaluation i = 0..3 of an RK4 step of the stages first ..
+    first + count - 1 (a chunk, at most RK4_CHUNK), after the model wrote f
+    (and A = df/dx, B = df/du) at their points: accumulates x_{k+1} and,
+    with ``jacobians``, its exact derivatives by the chain rule,
 
         J_i = [A_i | B_i] + c_i A_i J_{i-1},   c = (h/2, h/2, h),
         [Ad | Bd] = [I | 0] + h/6 (J_1 + 2 J_2 + 2 J_3 + J_4),
 
     the products over A's structural nonzeros (compressed rows ``starts``,
-    ``columns``); then sets the points of evaluation i + 1. One call per
-    evaluation for all stages (a call per stage costs more than its
-    arithmetic). Each model has its own few-line driver around it (its
-    `_rk4`): numba caches no kernel that takes a function argument."""
+    ``columns``); then sets the points of evaluation i + 1 (the caller
+    sets those of evaluation 0: x). One call per evaluation and chunk (a
+    call per stage costs more than its arithmetic). Each model has its own
+    few-line driver around it (its `_rk4`): numba caches no kernel that
+    takes a function argument."""
     x_next, Ad, Bd, points, f, A, B, J, J_sum, k_sum, row = buffers
-    M, nx = x.shape
+    nx = x.shape[1]
     nu = B.shape[2]
     nz = nx + nu
     weight = 1.0 if i == 0 or i == 3 else 2.0
     step = 0.5 * h if i < 2 else h  # to the next point
     c = 0.5 * h if i < 3 else h  # of this point
     src, dst = (i + 1) % 2, i % 2
-    for k in range(M):
+    for s in range(count):
+        k = first + s
         if i == 0:
             for j in range(nx):
-                k_sum[k, j] = f[k, j]
+                k_sum[s, j] = f[s, j]
         else:
             for j in range(nx):
-                k_sum[k, j] += weight * f[k, j]
+                k_sum[s, j] += weight * f[s, j]
         if i < 3:
             for j in range(nx):
-                points[k, j] = x[k, j] + step * f[k, j]
+                points[s, j] = x[k, j] + step * f[s, j]
         else:
             for j in range(nx):
-                x_next[k, j] = x[k, j] + (h / 6.0) * k_sum[k, j]
+                x_next[k, j] = x[k, j] + (h / 6.0) * k_sum[s, j]
         if not jacobians:
             continue
         for r in range(nx):
@@ -105,26 +116,26 @@ def rk4_wave(i, h, x, buffers, starts, columns, jacobians):
                 row[j] = 0.0
             if i > 0:
                 for n in range(starts[r], starts[r + 1]):
-                    a, col = A[k, r, columns[n]], columns[n]
+                    a, col = A[s, r, columns[n]], columns[n]
                     for j in range(nz):
-                        row[j] += a * J[src, k, col, j]
+                        row[j] += a * J[src, s, col, j]
             for j in range(nx):
-                J[dst, k, r, j] = A[k, r, j] + c * row[j]
+                J[dst, s, r, j] = A[s, r, j] + c * row[j]
             for j in range(nu):
-                J[dst, k, r, nx + j] = B[k, r, j] + c * row[nx + j]
+                J[dst, s, r, nx + j] = B[s, r, j] + c * row[nx + j]
             if i == 0:
                 for j in range(nz):
-                    J_sum[k, r, j] = J[dst, k, r, j]
+                    J_sum[s, r, j] = J[dst, s, r, j]
             else:
                 for j in range(nz):
-                    J_sum[k, r, j] += weight * J[dst, k, r, j]
+                    J_sum[s, r, j] += weight * J[dst, s, r, j]
         if i == 3:
             for r in range(nx):
                 for j in range(nx):
-                    Ad[k, r, j] = (h / 6.0) * J_sum[k, r, j] + (
+                    Ad[k, r, j] = (h / 6.0) * J_sum[s, r, j] + (
                         1.0 if r == j else 0.0)
                 for j in range(nu):
-                    Bd[k, r, j] = (h / 6.0) * J_sum[k, r, nx + j]
+                    Bd[k, r, j] = (h / 6.0) * J_sum[s, r, nx + j]
 
 
 @njit(cache=True)

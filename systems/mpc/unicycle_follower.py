@@ -52,6 +52,7 @@ from bearing_formation.systems.bearing import normalized_desired_bearing, rotati
 from bearing_formation.systems.checks import require_positive
 from bearing_formation.systems.mpc.follower import FollowerMpc, diagonal_weights
 from bearing_formation.systems.mpc.kernels import (
+    RK4_CHUNK,
     pattern_rows,
     rk4_buffers,
     rk4_wave,
@@ -238,13 +239,17 @@ def _rk4(x, u, leader_velocity, distance, h, starts, columns, jacobians):
     `kernels.rk4_wave`)."""
     buffers = rk4_buffers(x, u.shape[1], jacobians)
     points, f, A, B = buffers[3], buffers[4], buffers[5], buffers[6]
-    for i in range(4):
-        for k in range(x.shape[0]):
-            _derivatives(points[k], u[k], stage(leader_velocity, k),
-                         stage(distance, k), f[k],
-                         A[k if jacobians else 0], B[k if jacobians else 0],
-                         jacobians)
-        rk4_wave(i, h, x, buffers, starts, columns, jacobians)
+    for first in range(0, x.shape[0], RK4_CHUNK):
+        count = min(RK4_CHUNK, x.shape[0] - first)
+        points[:count] = x[first:first + count]
+        for i in range(4):
+            for s in range(count):
+                k, a = first + s, s if jacobians else 0
+                _derivatives(points[s], u[k], stage(leader_velocity, k),
+                             stage(distance, k), f[s], A[a], B[a],
+                             jacobians)
+            rk4_wave(i, h, x, first, count, buffers, starts, columns,
+                     jacobians)
     return buffers[0], buffers[1], buffers[2]
 
 
