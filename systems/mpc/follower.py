@@ -140,8 +140,9 @@ class FollowerMpc(LeafSystem):
     ``jacobian_interval`` k: the Jacobians (and the Riccati factor) are
     refreshed every k steps, the defects and residuals every step (1 is
     the thesis' full real-time iteration). The scenarios use 10: over 50 s
-    of `team` the errors agree with those of 1 to the third digit, at a
-    third of the median step time (README, "Follower MPCs").
+    of `team` the errors agree with those of 1 to the third digit, at
+    about half the quadrotor follower's median step time and 40 % of its
+    mean (README, "Follower MPCs").
     """
 
     DEFAULT_SOLVER = "riccati"
