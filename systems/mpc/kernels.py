@@ -15,6 +15,10 @@ contiguous arrays its compiled functions take.
 import numpy as np
 from numba import njit
 
+#: States from which `riccati_factor` calls BLAS for its nx x nx x nx
+#: products (about 0.3 us a call; loops win below).
+BLAS_SIZE = 8
+
 
 def stage_arrays(x, u, params):
     """(x, u, leader velocity (K, 3), distance (K,)) as contiguous float
@@ -30,6 +34,195 @@ def stage(values, k):
     """Entry k of per-stage values, or their one entry held over the
     horizon (parameters and references come either way)."""
     return values[k] if values.shape[0] > 1 else values[0]
+
+
+def pattern_rows(pattern):
+    """(starts (n + 1,), columns) of a boolean matrix's nonzeros by row
+    (compressed rows), for the compiled sparse products."""
+    pattern = np.asarray(pattern, dtype=bool)
+    starts = np.concatenate([[0], np.cumsum(pattern.sum(axis=1))])
+    return starts.astype(np.int64), np.nonzero(pattern)[1].astype(np.int64)
+
+
+#: Stages an RK4 sweep takes at a time: its scratch stays in the L1/L2
+#: cache (a whole horizon's sensitivities are 0.4 MB for the quadrotor).
+RK4_CHUNK = 8
+
+
+@njit(cache=True)
+def rk4_buffers(x, nu, jacobians):
+    """Outputs and scratch of an RK4 sweep over the stages x (M, nx)
+    (`rk4_wave`): x_next (M, nx), Ad (M, nx, nx), Bd (M, nx, nu) (no
+    stages without ``jacobians``); then for a chunk of RK4_CHUNK stages:
+    the points of the current evaluation, f there, A (C, nx, nx) and
+    B (C, nx, nu) there (zero off their structural nonzeros; one unused
+    stage without ``jacobians``), the sensitivities [dk/dx | dk/du] of the
+    last two evaluations (2, C, nx, nx + nu), their weighted sum, the
+    weighted sum of the k's, a row of scratch."""
+    M, nx = x.shape
+    K = M if jacobians else 0
+    C = RK4_CHUNK
+    CJ = C if jacobians else 0
+    nz = nx + nu
+    return (np.empty((M, nx)), np.empty((K, nx, nx)), np.empty((K, nx, nu)),
+            np.empty((C, nx)), np.empty((C, nx)),
+            np.zeros((max(CJ, 1), nx, nx)), np.zeros((max(CJ, 1), nx, nu)),
+            np.empty((2, CJ, nx, nz)), np.empty((CJ, nx, nz)),
+            np.empty((C, nx)), np.empty(nz))
+
+
+@njit(cache=True)
+def rk4_wave(i, h, x, first, count, buffers, starts, columns, jacobians):
+    """Evaluation i = 0..3 of an RK4 step of the stages first ..
+    first + count - 1 (a chunk, at most RK4_CHUNK), after the model wrote f
+    (and A = df/dx, B = df/du) at their points: accumulates x_{k+1} and,
+    with ``jacobians``, its exact derivatives by the chain rule,
+
+        J_i = [A_i | B_i] + c_i A_i J_{i-1},   c = (h/2, h/2, h),
+        [Ad | Bd] = [I | 0] + h/6 (J_1 + 2 J_2 + 2 J_3 + J_4),
+
+    the products over A's structural nonzeros (compressed rows ``starts``,
+    ``columns``); then sets the points of evaluation i + 1 (the caller
+    sets those of evaluation 0: x). One call per evaluation and chunk (a
+    call per stage costs more than its arithmetic). Each model has its own
+    few-line driver around it (its `_rk4`): numba caches no kernel that
+    takes a function argument."""
+    x_next, Ad, Bd, points, f, A, B, J, J_sum, k_sum, row = buffers
+    nx = x.shape[1]
+    nu = B.shape[2]
+    nz = nx + nu
+    weight = 1.0 if i == 0 or i == 3 else 2.0
+    step = 0.5 * h if i < 2 else h  # to the next point
+    c = 0.5 * h if i < 3 else h  # of this point
+    src, dst = (i + 1) % 2, i % 2
+    for s in range(count):
+        k = first + s
+        if i == 0:
+            for j in range(nx):
+                k_sum[s, j] = f[s, j]
+        else:
+            for j in range(nx):
+                k_sum[s, j] += weight * f[s, j]
+        if i < 3:
+            for j in range(nx):
+                points[s, j] = x[k, j] + step * f[s, j]
+        else:
+            for j in range(nx):
+                x_next[k, j] = x[k, j] + (h / 6.0) * k_sum[s, j]
+        if not jacobians:
+            continue
+        for r in range(nx):
+            for j in range(nz):
+                row[j] = 0.0
+            if i > 0:
+                for n in range(starts[r], starts[r + 1]):
+                    a, col = A[s, r, columns[n]], columns[n]
+                    for j in range(nz):
+                        row[j] += a * J[src, s, col, j]
+            for j in range(nx):
+                J[dst, s, r, j] = A[s, r, j] + c * row[j]
+            for j in range(nu):
+                J[dst, s, r, nx + j] = B[s, r, j] + c * row[nx + j]
+            if i == 0:
+                for j in range(nz):
+                    J_sum[s, r, j] = J[dst, s, r, j]
+            else:
+                for j in range(nz):
+                    J_sum[s, r, j] += weight * J[dst, s, r, j]
+        if i == 3:
+            for r in range(nx):
+                for j in range(nx):
+                    Ad[k, r, j] = (h / 6.0) * J_sum[s, r, j] + (
+                        1.0 if r == j else 0.0)
+                for j in range(nu):
+                    Bd[k, r, j] = (h / 6.0) * J_sum[s, r, nx + j]
+
+
+@njit(cache=True)
+def gauss_newton(Jx, Ju, r, W, x_starts, x_columns, u_starts, u_columns,
+                 hessian):
+    """The Gauss-Newton blocks of the stage costs 1/2 sum_r W_r r_r^2:
+    g = J^T W r per stage (gx (M, nx), gu (M, nu)) and, with ``hessian``,
+    H = J^T W J (Hxx (M, nx, nx), Hxu (M, nx, nu), Huu (M, nu, nu); none
+    without), over each residual row's structural nonzeros (compressed
+    rows of the x and u patterns)."""
+    M, nr, nx = Jx.shape
+    nu = Ju.shape[2]
+    K = M if hessian else 0
+    gx, gu = np.zeros((M, nx)), np.zeros((M, nu))
+    Hxx, Hxu = np.zeros((K, nx, nx)), np.zeros((K, nx, nu))
+    Huu = np.zeros((K, nu, nu))
+    for k in range(M):
+        for q in range(nr):
+            w = W[q]
+            if w == 0.0:
+                continue
+            for n in range(x_starts[q], x_starts[q + 1]):
+                gx[k, x_columns[n]] += r[k, q] * (w * Jx[k, q, x_columns[n]])
+            for n in range(u_starts[q], u_starts[q + 1]):
+                gu[k, u_columns[n]] += r[k, q] * (w * Ju[k, q, u_columns[n]])
+            if not hessian:
+                continue
+            for n in range(x_starts[q], x_starts[q + 1]):
+                a = x_columns[n]
+                for m in range(x_starts[q], x_starts[q + 1]):
+                    b = x_columns[m]
+                    Hxx[k, a, b] += Jx[k, q, a] * (w * Jx[k, q, b])
+                for m in range(u_starts[q], u_starts[q + 1]):
+                    b = u_columns[m]
+                    Hxu[k, a, b] += Jx[k, q, a] * (w * Ju[k, q, b])
+            for n in range(u_starts[q], u_starts[q + 1]):
+                a = u_columns[n]
+                for m in range(u_starts[q], u_starts[q + 1]):
+                    b = u_columns[m]
+                    Huu[k, a, b] += Ju[k, q, a] * (w * Ju[k, q, b])
+    return gx, gu, Hxx, Hxu, Huu
+
+
+@njit(cache=True)
+def qp_vectors(x0, X, U, X_next, gx, gu, gN, C, input_lower, input_upper,
+               q, lower, upper):
+    """Writes the deviation QP's vectors about the plan (X (N+1, nx),
+    U (N, nu)) in place: q = [gx; gN; gu]; the gap dx_0 = x0 - X_0 and the
+    defects F(X_k, U_k) - X_{k+1} (X_next the F) as equalities; the input
+    limits minus C U_k. Returns the plan stacked [X; U]."""
+    N, nx = X_next.shape
+    nu, nc = U.shape[1], C.shape[0]
+    offset = (N + 1) * nx
+    z = np.empty(offset + N * nu)
+    for i in range(nx):
+        lower[i] = upper[i] = x0[i] - X[0, i]
+        q[N * nx + i] = gN[i]
+        z[N * nx + i] = X[N, i]
+    for k in range(N):
+        for i in range(nx):
+            q[k * nx + i] = gx[k, i]
+            z[k * nx + i] = X[k, i]
+            lower[nx + k * nx + i] = upper[nx + k * nx + i] = \
+                X_next[k, i] - X[k + 1, i]
+        for i in range(nu):
+            q[offset + k * nu + i] = gu[k, i]
+            z[offset + k * nu + i] = U[k, i]
+        for i in range(nc):
+            applied = 0.0
+            for j in range(nu):
+                applied += C[i, j] * U[k, j]
+            lower[offset + k * nc + i] = input_lower[i] - applied
+            upper[offset + k * nc + i] = input_upper[i] - applied
+    return z
+
+
+@njit(cache=True)
+def within_limits(U, C, lower, upper):
+    """Whether lower <= C U_k <= upper at every stage (U (N, nu))."""
+    for k in range(U.shape[0]):
+        for i in range(C.shape[0]):
+            value = 0.0
+            for j in range(U.shape[1]):
+                value += C[i, j] * U[k, j]
+            if not (lower[i] <= value <= upper[i]):
+                return False
+    return True
 
 
 @njit(cache=True)
@@ -58,6 +251,43 @@ def adjoint_sweep(Ad, Bd, lin_x, lin_u):
 
 
 @njit(cache=True)
+def _spd_inverse(Q, out):
+    """out = Q^-1 for a symmetric positive definite Q (Cholesky, Q = L L^T,
+    then L^-T L^-1); raises LinAlgError if a pivot is not positive (Q
+    singular or indefinite)."""
+    n = Q.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        pivot = Q[j, j]
+        for m in range(j):
+            pivot -= L[j, m] * L[j, m]
+        if not pivot > 0.0:
+            raise np.linalg.LinAlgError("singular input Hessian")
+        L[j, j] = np.sqrt(pivot)
+        for i in range(j + 1, n):
+            total = Q[i, j]
+            for m in range(j):
+                total -= L[i, m] * L[j, m]
+            L[i, j] = total / L[j, j]
+    # Linv = L^-1 (lower triangular), then out = Linv^T Linv.
+    Linv = np.zeros((n, n))
+    for j in range(n):
+        Linv[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            total = 0.0
+            for m in range(j, i):
+                total -= L[i, m] * Linv[m, j]
+            Linv[i, j] = total / L[i, i]
+    for i in range(n):
+        for j in range(i, n):
+            total = 0.0
+            for m in range(j, n):
+                total += Linv[m, i] * Linv[m, j]
+            out[i, j] = total
+            out[j, i] = total
+
+
+@njit(cache=True)
 def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
     """Riccati recursion of the linear-quadratic problem
     min sum_k 1/2 [dx; du]^T H_k [dx; du] + ... s.t. the linearised
@@ -70,60 +300,89 @@ def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
     A fixed input's row of Qux and K is zero and its block of Quu the
     identity. Returns P (N+1, nx, nx), Quu^-1 (N, nu, nu), Qux (N, nu, nx)
     and K = -Quu^-1 Qux (N, nu, nx). Raises LinAlgError if a Quu is
-    singular. Plain loops: BLAS calls cost more than these small products."""
+    singular. Each stage's blocks are copied to local matrices; the two
+    nx x nx x nx products go to BLAS from nx = `BLAS_SIZE` (the
+    quadrotor's 12: 0.3 us a call against 0.5 us of loops), the rest are
+    loops written row by row (axpy) so that they vectorise and no sum is a
+    chain of dependent additions."""
     N, nx, nu = Bd.shape
     P = np.empty((N + 1, nx, nx))
     Quu_inv = np.empty((N, nu, nu))
     Qux = np.zeros((N, nu, nx))
     K = np.zeros((N, nu, nx))
-    SA = np.empty((nx, nx))
-    SB = np.empty((nx, nu))
-    Quu = np.empty((nu, nu))
+    S, A, B = HN.copy(), np.empty((nx, nx)), np.empty((nx, nu))
+    AtS, BtS = np.empty((nx, nx)), np.empty((nu, nx))
+    Quu, Q, G = np.empty((nu, nu)), np.empty((nu, nx)), np.empty((nu, nx))
     P[N] = HN
     for k in range(N - 1, -1, -1):
-        S, A, B = P[k + 1], Ad[k], Bd[k]
-        for i in range(nx):
+        A[:] = Ad[k]
+        B[:] = Bd[k]
+        # A^T S and B^T S (S = P_{k+1} symmetric), row by row of S.
+        if nx >= BLAS_SIZE:
+            np.dot(A.T, S, AtS)
+        else:
+            AtS[:] = 0.0
+            for n in range(nx):
+                for i in range(nx):
+                    a = A[n, i]
+                    if a != 0.0:
+                        for j in range(nx):
+                            AtS[i, j] += a * S[n, j]
+        BtS[:] = 0.0
+        for n in range(nx):
+            for m in range(nu):
+                b = B[n, m]
+                if b != 0.0 and free[k, m]:
+                    for j in range(nx):
+                        BtS[m, j] += b * S[n, j]
+        for m in range(nu):
+            for j in range(nu):
+                Quu[m, j] = Huu[k, m, j] if free[k, m] and free[k, j] else (
+                    1.0 if m == j else 0.0)
+            if not free[k, m]:
+                Q[m, :] = 0.0
+                continue
             for j in range(nx):
-                total = 0.0
-                for n in range(nx):
-                    total += S[i, n] * A[n, j]
-                SA[i, j] = total
-            for j in range(nu):
-                total = 0.0
-                for n in range(nx):
-                    total += S[i, n] * B[n, j]
-                SB[i, j] = total
-        for i in range(nu):
-            for j in range(nu):
-                if free[k, i] and free[k, j]:
-                    total = Huu[k, i, j]
-                    for n in range(nx):
-                        total += B[n, i] * SB[n, j]
-                    Quu[i, j] = total
-                else:
-                    Quu[i, j] = 1.0 if i == j else 0.0
-            if free[k, i]:
+                Q[m, j] = Hxu[k, j, m]
+            for n in range(nx):
+                c = BtS[m, n]
+                for j in range(nu):
+                    if free[k, j]:
+                        Quu[m, j] += c * B[n, j]
                 for j in range(nx):
-                    total = Hxu[k, j, i]
-                    for n in range(nx):
-                        total += B[n, i] * SA[n, j]
-                    Qux[k, i, j] = total
-        Quu_inv[k] = np.linalg.inv(Quu)
-        for i in range(nu):
-            for j in range(nx):
-                total = 0.0
-                for n in range(nu):
-                    total -= Quu_inv[k, i, n] * Qux[k, n, j]
-                K[k, i, j] = total
-        for i in range(nx):
-            for j in range(i, nx):
-                total = Hxx[k, i, j]
+                    Q[m, j] += c * A[n, j]
+        _spd_inverse(Quu, Quu_inv[k])
+        G[:] = 0.0  # K = -Quu^-1 Qux
+        for m in range(nu):
+            for n in range(nu):
+                c = Quu_inv[k, m, n]
+                for j in range(nx):
+                    G[m, j] -= c * Q[n, j]
+        # P_k = Hxx + (A^T S) A + Qux^T K, then exactly symmetric.
+        if nx >= BLAS_SIZE:
+            np.dot(AtS, A, S)
+        else:
+            S[:] = 0.0
+            for i in range(nx):
                 for n in range(nx):
-                    total += A[n, i] * SA[n, j]
-                for n in range(nu):
-                    total += Qux[k, n, i] * K[k, n, j]
-                P[k, i, j] = total
-                P[k, j, i] = total
+                    c = AtS[i, n]
+                    for j in range(nx):
+                        S[i, j] += c * A[n, j]
+        for i in range(nx):
+            for j in range(nx):
+                S[i, j] += Hxx[k, i, j]
+            for m in range(nu):
+                c = Q[m, i]
+                for j in range(nx):
+                    S[i, j] += c * G[m, j]
+        for i in range(nx):
+            for j in range(i + 1, nx):
+                mean = 0.5 * (S[i, j] + S[j, i])
+                S[i, j] = mean
+                S[j, i] = mean
+        P[k] = S
+        Qux[k] = Q
+        K[k] = G
     return P, Quu_inv, Qux, K
 
 
@@ -143,44 +402,46 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     v = np.empty(nx)
     shifted = np.empty(nx)
     qu = np.empty(nu)
+    # Products as sums of rows (axpy): no chain of dependent additions.
     for k in range(N - 1, -1, -1):
-        A, B = Ad[k], Bd[k]
         for j in range(nx):  # the defect with the held inputs: d + B_X u_X
             total = defects[k, j]
             for n in range(nu):
                 if not free[k, n]:
-                    total += B[j, n] * fixed[k, n]
+                    total += Bd[k, j, n] * fixed[k, n]
             shifted[j] = total
-        for i in range(nx):  # v = P (d + B_X u_X) + p
-            total = p[i]
-            for j in range(nx):
-                total += P[k + 1, i, j] * shifted[j]
-            v[i] = total
+        v[:] = p  # v = P (d + B_X u_X) + p (P symmetric: by rows)
+        for j in range(nx):
+            c = shifted[j]
+            for i in range(nx):
+                v[i] += P[k + 1, j, i] * c
         for i in range(nu):
+            qu[i] = gu[k, i] if free[k, i] else 0.0
             if free[k, i]:
-                total = gu[k, i]
                 for n in range(nu):
                     if not free[k, n]:
-                        total += Huu[k, i, n] * fixed[k, n]
-                for j in range(nx):
-                    total += B[j, i] * v[j]
-                qu[i] = total
-            else:
-                qu[i] = 0.0
+                        qu[i] += Huu[k, i, n] * fixed[k, n]
+        for j in range(nx):
+            c = v[j]
+            for i in range(nu):
+                if free[k, i]:
+                    qu[i] += Bd[k, j, i] * c
         for i in range(nu):
             total = 0.0
             for n in range(nu):
                 total -= Quu_inv[k, i, n] * qu[n]
             feedforward[k, i] = total
-        for i in range(nx):  # p = gx + Hxu_X u_X + A^T v + Qux^T kff
+        for i in range(nx):  # p = gx + Hxu_X u_X + Qux^T kff + A^T v
             total = gx[k, i]
             for n in range(nu):
                 if not free[k, n]:
                     total += Hxu[k, i, n] * fixed[k, n]
                 total += Qux[k, n, i] * feedforward[k, n]
-            for j in range(nx):
-                total += A[j, i] * v[j]
             p[i] = total
+        for j in range(nx):
+            c = v[j]
+            for i in range(nx):
+                p[i] += c * Ad[k, j, i]
     dx = np.empty((N + 1, nx))
     du = np.empty((N, nu))
     dx[0] = gap
@@ -194,12 +455,15 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
             else:
                 du[k, i] = fixed[k, i]
         for i in range(nx):
-            total = defects[k, i]
-            for j in range(nx):
-                total += Ad[k, i, j] * dx[k, j]
-            for j in range(nu):
-                total += Bd[k, i, j] * du[k, j]
-            dx[k + 1, i] = total
+            dx[k + 1, i] = defects[k, i]
+        for j in range(nx):
+            c = dx[k, j]
+            for i in range(nx):
+                dx[k + 1, i] += Ad[k, i, j] * c
+        for j in range(nu):
+            c = du[k, j]
+            for i in range(nx):
+                dx[k + 1, i] += Bd[k, i, j] * c
     return dx, du
 
 
@@ -362,6 +626,38 @@ def _row_state(C, du, mu, lower, upper, k, i):
 
 
 @njit(cache=True)
+def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut):
+    """Stage k in the inputs w with du = T w: B T, Hxu T, T^T Huu T,
+    T^T gu into the t-arrays (loops: a BLAS call per small product costs
+    more)."""
+    nx, nu = Bd.shape[1], Bd.shape[2]
+    for i in range(nx):
+        for j in range(nu):
+            b, h = 0.0, 0.0
+            for n in range(nu):
+                b += Bd[k, i, n] * T[n, j]
+                h += Hxu[k, i, n] * T[n, j]
+            Bt[k, i, j], Hxut[k, i, j] = b, h
+    HT = np.empty((nu, nu))
+    for i in range(nu):
+        for j in range(nu):
+            total = 0.0
+            for n in range(nu):
+                total += Huu[k, i, n] * T[n, j]
+            HT[i, j] = total
+    for i in range(nu):
+        g = 0.0
+        for n in range(nu):
+            g += T[n, i] * gu[k, n]
+        gut[k, i] = g
+        for j in range(nu):
+            total = 0.0
+            for n in range(nu):
+                total += T[n, i] * HT[n, j]
+            Huut[k, i, j] = total
+
+
+@njit(cache=True)
 def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                               defects, C, lower, upper, mu, max_iterations,
                               free_factor, have_free_factor):
@@ -412,11 +708,15 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
             mu_new = np.zeros((N, nc))
         else:
             for k in range(N):
-                Minv[k] = _stage_change_of_variables(C, rows[k], counts[k])
-                Bt[k] = Bd[k] @ Minv[k]
-                Hxut[k] = Hxu[k] @ Minv[k]
-                Huut[k] = Minv[k].T @ Huu[k] @ Minv[k]
-                gut[k] = Minv[k].T @ gu[k]
+                if counts[k] == 0:  # M = I: the stage as it is
+                    Minv[k] = np.eye(nu)
+                    Bt[k], Hxut[k], Huut[k], gut[k] = Bd[k], Hxu[k], \
+                        Huu[k], gu[k]
+                else:
+                    Minv[k] = _stage_change_of_variables(C, rows[k],
+                                                         counts[k])
+                    _change_inputs(k, Minv[k], Bd, Hxu, Huu, gu, Bt, Hxut,
+                                   Huut, gut)
                 for j in range(nu):
                     free[k, j] = j >= counts[k]
                     fixed[k, j] = 0.0
@@ -432,7 +732,11 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
             du_new = np.empty((N, nu))
             mu_new = np.zeros((N, nc))
             for k in range(N):
-                du_new[k] = Minv[k] @ w[k]
+                for i in range(nu):
+                    total = 0.0
+                    for j in range(nu):
+                        total += Minv[k, i, j] * w[k, j]
+                    du_new[k, i] = total
                 for j in range(counts[k]):
                     mu_new[k, rows[k, j]] = lam[k, j]
         same = True
