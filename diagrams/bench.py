@@ -262,59 +262,27 @@ def bench_solvers(problems, steps, nlp_steps, budget_s,
     return report
 
 
-def step_flops(nx, nu, horizon):
-    """MFLOP of one full real-time iteration of an MPC with `nx` states,
-    `nu` inputs and `horizon` intervals, by parts (this module's count):
-
-    * ``factorisation``: the classical Riccati recursion per stage,
-      P A, A^T (P A), P B, B^T (P B), B^T (P A) and K^T (B^T P A)
-      (4 nx^3 + 6 nx^2 nu + 2 nx nu^2 multiply-adds counted as 2 flops),
-      the Cholesky factor of R + B^T P B (nu^3 / 3) and K from it
-      (2 nu^2 nx);
-    * ``solve``: the backward vector sweep and the forward rollout
-      (4 nx^2 + 6 nx nu + 2 nu^2 per stage);
-    * ``sensitivities``: RK4's chain rule through its 4 stages,
-      3 products of an nx x nx Jacobian with an nx x (nx + nu) matrix
-      plus the sums (6 nx^2 (nx + nu) + 8 nx (nx + nu) per stage); the
-      model's own Jacobian evaluations are not counted.
-
-    One QP iteration of the active-set method is one factorisation and one
-    solve; `mflop_per_step` in the report multiplies them by the median
-    iterations."""
-    n, m = nx, nu
-    factorisation = (4 * n**3 + 6 * n**2 * m + 2 * n * m**2 + m**3 / 3.0
-                     + 2 * m**2 * n)
-    solve = 4 * n**2 + 6 * n * m + 2 * m**2
-    sensitivities = 6 * n**2 * (n + m) + 8 * n * (n + m)
-    return {key: horizon * value / 1e6 for key, value in (
-        ("factorisation", factorisation), ("solve", solve),
-        ("sensitivities", sensitivities))}
-
-
-#: The FLOP count `bench_flops` uses: (nx, nu, horizon) -> {factorisation,
-#: solve, sensitivities} in MFLOP. Swap it for a count kept with the
-#: solver (systems/mpc) when there is one.
-FLOP_COUNT = step_flops
-
-
 def bench_flops(full_rti, mpcs):
     """kind -> {mflop_per_step, achieved_gflops}: the work of a full
-    real-time iteration (`FLOP_COUNT`, one factorisation and solve per
-    median QP iteration) and what the measured `full_rti` median makes of
-    it (MFLOP / ms = GFLOP/s)."""
+    real-time iteration as the kernels do it (`ocp.flop_counts`: RK4
+    sensitivities, Gauss-Newton blocks, and one Riccati factorisation and
+    solve per median QP iteration) and what the measured `full_rti` median
+    makes of it (MFLOP / ms = GFLOP/s)."""
+    from bearing_formation.systems.mpc.ocp import flop_counts
     report = {}
     for kind, row in full_rti.items():
         mpc = mpcs[kind]
-        parts = FLOP_COUNT(mpc.model.nx, mpc.model.nu, mpc.qp.N)
+        parts = flop_counts(mpc.qp)
         iterations = max(1.0, row["qp_iterations_median"] or 1.0)
-        mflop = parts["sensitivities"] + iterations * (
-            parts["factorisation"] + parts["solve"])
+        mflop = parts["sensitivities"] + parts["gauss_newton"] + \
+            iterations * (parts["factor"] + parts["solve"])
         report[kind] = dict(
             mflop_per_step=float(mflop),
             achieved_gflops=float(mflop / row["median"]),
             qp_iterations=float(iterations), nx=mpc.model.nx,
             nu=mpc.model.nu, horizon=mpc.qp.N,
-            **{f"{key}_mflop": float(value) for key, value in parts.items()})
+            **{f"{key}_mflop": float(value) for key, value in parts.items()
+               if key != "total"})
     return report
 
 

@@ -174,7 +174,7 @@ class MpcSpec:
     # bound); None takes the follower's 0.6 rad.
     max_tilt: Optional[float] = None
     # Quadrotor followers: integrate the wrench the plant lacks (a worn
-    # rotor) and add it to the command; None: off.
+    # rotor) and add it to the command; None: the follower's default (on).
     disturbance_observer: Optional[bool] = None
     # Bearing of the leader to the follower, in the leader's frame, when the
     # graph is undirected (App. D); None for the directed edge only.

@@ -126,17 +126,20 @@ def test_solver_backends_and_a_skipped_one(report, monkeypatch):
 
 def test_flops_of_the_full_rti(report):
     # The estimate: about 0.8 MFLOP for the Riccati factorisation
-    # of nx = 12, nu = 4, N = 80.
-    parts = bench.step_flops(12, 4, 80)
-    assert 0.7 < parts["factorisation"] < 1.0
-    assert parts["solve"] < parts["factorisation"]
+    # of nx = 12, nu = 4, N = 80, the sensitivities about the same.
+    quadrotor = report["flops"]["quadrotor"]
+    assert 0.5 < quadrotor["factor_mflop"] < 1.0
+    assert 0.5 < quadrotor["sensitivities_mflop"] < 1.0
+    assert quadrotor["solve_mflop"] < quadrotor["factor_mflop"]
     for kind, (nx, nu) in (("quadrotor", (12, 4)), ("unicycle", (4, 2))):
         row = report["flops"][kind]
         assert (row["nx"], row["nu"], row["horizon"]) == (nx, nu, 80)
-        assert row["mflop_per_step"] >= sum(
-            bench.step_flops(nx, nu, 80).values())
+        assert row["mflop_per_step"] >= row["sensitivities_mflop"] + \
+            row["factor_mflop"] + row["solve_mflop"]
         assert row["achieved_gflops"] == pytest.approx(
             row["mflop_per_step"] / report["full_rti"][kind]["median"])
+    assert report["flops"]["unicycle"]["mflop_per_step"] < \
+        quadrotor["mflop_per_step"]
 
 
 def test_table_shows_every_section(report):

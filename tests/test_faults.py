@@ -355,11 +355,17 @@ def test_max_tilt_is_a_quadrotor_setting():
 
 
 def test_the_disturbance_observer_estimates_what_a_worn_rotor_lacks():
+    # On by default (the scenario sets nothing), off when set false.
     data = scenario_to_dict(bearing_formation.load_scenario("uav-uav"))
-    data["agents"][1]["controller"]["disturbance_observer"] = True
+    assert "disturbance_observer" not in data["agents"][1]["controller"]
+    data["agents"][1]["controller"]["disturbance_observer"] = False
+    assert not build(scenario_from_dict(data)).mpcs[
+        "uav_follower"].disturbance_observer
+    del data["agents"][1]["controller"]["disturbance_observer"]
     data["faults"] = [{"type": "rotor_efficiency", "agent": "uav_follower",
                        "rotor": 0, "factor": 0.8, "start": 0.3}]
     built = build(scenario_from_dict(data))
+    assert built.mpcs["uav_follower"].disturbance_observer
     simulator = Simulator(built.diagram)
     simulator.Initialize()
     simulator.AdvanceTo(1.3)

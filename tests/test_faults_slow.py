@@ -58,14 +58,11 @@ def test_five_percent_forced_solver_failures_on_every_mpc():
 
 
 @pytest.mark.slow
-def test_a_worn_rotor_keeps_the_quadrotor_flying_with_the_observer():
-    # The default follower (no integral action) sinks 1.06 m (README).
+def test_a_worn_rotor_keeps_the_default_quadrotor_flying():
+    # Its disturbance observer (on by default) makes it offset-free; with
+    # it off the follower sinks 1.06 m (README).
     scenario = _team_with(dict(type="rotor_efficiency", agent="uav_follower",
                                rotor=0, factor=0.8, start=25.0))
-    scenario = scenario.replace(agents=[
-        dataclasses.replace(a, controller=dataclasses.replace(
-            a.controller, disturbance_observer=True))
-        if a.name == "uav_follower" else a for a in scenario.agents])
     run = build(scenario).simulate(seed=0)
     summary = run.summary()
     assert summary["faults"][0]["counts"]["altitude_loss_m"] < 0.2

@@ -191,8 +191,12 @@ class ClearanceModel:
         if not jacobians:
             return np.concatenate([r, slack], axis=1), Jx, Ju
         active = (slack > 0.0)[:, :, None]
-        Jcx = -np.einsum("kj,mjn->mkn", normals[0], dx) * active
-        Jcu = -np.einsum("kj,mjn->mkn", normals[0], du) * active
+        if active.any():
+            Jcx = -np.einsum("kj,mjn->mkn", normals[0], dx) * active
+            Jcu = -np.einsum("kj,mjn->mkn", normals[0], du) * active
+        else:  # no row binds (the usual case): zero rows, no products
+            Jcx = np.zeros((x.shape[0], slack.shape[1], dx.shape[2]))
+            Jcu = np.zeros((x.shape[0], slack.shape[1], du.shape[2]))
         return (np.concatenate([r, slack], axis=1),
                 np.concatenate([Jx, Jcx], axis=1),
                 np.concatenate([Ju, Jcu], axis=1))

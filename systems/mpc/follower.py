@@ -13,6 +13,7 @@ the system is scratch, overwritten before use, and caches keyed to the
 `WarmStart` they were computed from."""
 
 import os
+from array import array
 import time
 
 import numpy as np
@@ -104,8 +105,10 @@ class StepRecorder:
     (x0, params, reference, plan), e.g. to replay them in a benchmark."""
 
     def __init__(self, keep_problems=False):
-        self.step_times, self.linearize_times = [], []
-        self.solve_times, self.iterations = [], []
+        # Typed arrays, 8 bytes a step (a list of floats takes 32): a 500-s
+        # run of three followers keeps 6 million of them.
+        self.step_times, self.linearize_times = array("d"), array("d")
+        self.solve_times, self.iterations = array("d"), array("l")
         self.problems = [] if keep_problems else None
 
 

@@ -389,7 +389,7 @@ class QuadrotorFollowerMpc(FollowerMpc):
                  period=0.001, weights=None, solver="auto", params=None,
                  bearing_velocity_gain=0.0,
                  stage_scale=1.0, jacobian_interval=1, max_tilt=MAX_TILT,
-                 disturbance_observer=False, clearance=None):
+                 disturbance_observer=True, clearance=None):
         self.weights = diagonal_weights(TUNED_WEIGHTS, weights,
                                         "quadrotor follower")
         w = self.weights
@@ -414,9 +414,11 @@ class QuadrotorFollowerMpc(FollowerMpc):
             self.DeclareVectorInputPort(
                 "neighbour_states", 6 * len(self.clearance.neighbours))
         self.declare_command_output()
-        #: Offset-free option (issue 16, a worn rotor): the wrench the
-        #: plant lacks, integrated from the one-step prediction error of the
-        #: body rates and the vertical velocity, added to the command.
+        #: Offset-free by default (a worn rotor): the wrench the plant
+        #: lacks, integrated from the one-step prediction error of the body
+        #: rates and the vertical velocity, added to the command. Without
+        #: a fault it stays near zero (the 50-s team's results agree to
+        #: three digits with it off).
         self.disturbance_observer = bool(disturbance_observer)
         self._disturbance_index = self.DeclareDiscreteState(4)
 
