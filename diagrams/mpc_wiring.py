@@ -122,6 +122,8 @@ def clearance_rows(scenario, follower, leader):
     from bearing_formation.systems.mpc.clearance import (
         ClearanceRows, KnownBody)
     spec = follower.controller
+    if spec.clearance is False:  # the thesis' cost: no rows at all
+        return None
     neighbours = [KnownBody(a.name, a.body_radius) for a in scenario.agents
                   if a.broadcasts_position and a.name not in (
                       follower.name, leader.name)]

@@ -1,7 +1,13 @@
 """A scenario's obstacles as anchored SceneGraph geometry: drawn by any
 MeshcatVisualizer on that SceneGraph (the live view and the replay) and,
-with their proximity role, queryable by the caller's own systems (signed
-distances, contacts) like any other geometry of their model."""
+registered with the proximity role, queryable by a caller's own systems
+(signed distances) like any other geometry of their model.
+
+`add_scenario` registers them for illustration only: a MultibodyPlant on
+the same SceneGraph rejects contact results with geometry it does not own
+("GeometryId ... not known to this plant"), so proximity is the caller's
+choice (`register_obstacles(..., proximity=True)` on a SceneGraph whose
+plants have no collision geometry that could touch them)."""
 
 from pydrake.geometry import (
     Box,
@@ -31,11 +37,13 @@ def obstacle_shape(obstacle):
                      f"{obstacle.shape!r}")
 
 
-def register_obstacles(scene_graph, obstacles, source_name):
+def register_obstacles(scene_graph, obstacles, source_name,
+                       proximity=False):
     """Registers each obstacle with `scene_graph` as anchored geometry named
-    "{source_name}::{obstacle name}" (illustration and proximity roles)
-    under a new source `source_name`; returns {obstacle name: GeometryId}
-    (empty, and no source registered, without obstacles)."""
+    "{source_name}::{obstacle name}" (the illustration role, and the
+    proximity role with `proximity`) under a new source `source_name`;
+    returns {obstacle name: GeometryId} (empty, and no source registered,
+    without obstacles)."""
     if not obstacles:
         return {}
     source_id = scene_graph.RegisterSource(source_name)
@@ -46,7 +54,8 @@ def register_obstacles(scene_graph, obstacles, source_name):
                                     f"{source_name}::{obstacle.name}")
         instance.set_illustration_properties(
             MakePhongIllustrationProperties(OBSTACLE_COLOUR.rgba))
-        instance.set_proximity_properties(ProximityProperties())
+        if proximity:
+            instance.set_proximity_properties(ProximityProperties())
         ids[obstacle.name] = scene_graph.RegisterAnchoredGeometry(
             source_id, instance)
     return ids

@@ -181,7 +181,8 @@ class MpcSpec:
     reverse_desired_bearing: Optional[tuple] = None
     # Clearance [m] the follower keeps from obstacles and the agents it
     # knows of (its leader, agents that broadcast their positions); None
-    # takes 0.1 m. See `bearing_formation.systems.mpc.clearance`.
+    # takes 0.1 m; false: no clearance rows (the thesis' cost). See
+    # `bearing_formation.systems.mpc.clearance`.
     clearance: Optional[float] = None
     type: str = "mpc"
 
@@ -226,7 +227,10 @@ class MpcSpec:
             if min(sigma) < 0:
                 _fail(f"{path}.leader_velocity_noise",
                       f"must be non-negative, got {sigma!r}")
-        if self.clearance is not None:
+        if self.clearance is not None and self.clearance is not False:
+            if self.clearance is True:
+                _fail(f"{path}.clearance", "a distance [m], or false for "
+                      "no clearance rows (true is not a distance)")
             _number(f"{path}.clearance", self.clearance, nonnegative=True)
         if self.leader_position_sigma is not None:
             _number(f"{path}.leader_position_sigma",

@@ -247,6 +247,42 @@ def test_clearance_rows_jacobians_match_finite_differences():
     np.testing.assert_allclose(Jx[:, 8:, 3], numeric, atol=1e-5)
 
 
+def test_rows_far_from_binding_are_skipped_exactly():
+    # A unicycle 3.8 m from its leader (the team's): no row can bind within
+    # its speed bound, and the skipped rows are what the full ones give.
+    from bearing_formation.systems.mpc.clearance import (
+        ClearanceModel, ClearanceRows, KnownBody, unicycle_point_velocity)
+    from bearing_formation.systems.mpc.unicycle_follower import (
+        UnicycleFollowerModel)
+    rows = ClearanceRows(radius=0.14, leader=KnownBody("leader", 0.33),
+                         look_ahead=0.1)
+    model = ClearanceModel(UnicycleFollowerModel(), rows,
+                           unicycle_point_velocity(0.1), [3], [0, 1])
+    leader = dict(leader_position=np.array([2.0, 2.0, 3.0]),
+                  leader_velocity=np.array([0.1, 0.0, 0.0]))
+    far = rows.reference(4, 0.001, np.zeros(3), speed_limit=1.3, **leader)
+    assert far["clearance_far"]
+    assert not rows.reference(4, 0.001, np.zeros(3), **leader)[
+        "clearance_far"]  # no speed bound given: never skipped
+    near = rows.reference(4, 0.001, np.array([1.8, 1.8, 2.4]),
+                          speed_limit=1.3, **leader)
+    assert not near["clearance_far"]
+    rng = np.random.default_rng(3)
+    x = np.column_stack([rng.normal(size=(4, 3)), rng.uniform(-3, 3, 4)])
+    u = np.column_stack([rng.uniform(-0.4, 0.4, 4), rng.uniform(-4, 4, 4)])
+    base = {"bearing": x[:, :3], "input_reference": np.zeros((1, 2)),
+            "leader_heading": np.zeros((1, 1)),
+            "reverse_bearing": np.zeros((1, 3)),
+            "bearing_scale": np.ones((1, 1))}
+    full = dict(far, clearance_far=False, **base)
+    skipped = dict(far, **base)
+    for a, b in zip(model.stage_residuals(x, u, skipped),
+                    model.stage_residuals(x, u, full)):
+        np.testing.assert_array_equal(a, b)
+    assert model.slack(np.vstack([x, x[:1]]), u, skipped) == 0.0
+    assert not model.active_rows(np.vstack([x, x[:1]]), u, skipped).any()
+
+
 def test_projected_reference_meets_the_condition():
     from bearing_formation.systems.mpc.clearance import ClearanceRows
     normals = np.array([[1.0, 0.0, 0.0]])
@@ -300,3 +336,22 @@ def test_unicycle_driving_straight_at_a_pillar_goes_around_it():
     passing = np.abs(pose[0] + 3.8) < 0.05
     # It went round (beside the pillar by more than the two radii).
     assert np.min(np.abs(pose[1, passing] + 2.25)) > 0.1 + 0.14
+
+
+def test_clearance_rows_are_on_by_default_and_false_turns_them_off():
+    from bearing_formation.diagrams import scenario_io
+    from bearing_formation.diagrams.build import build
+    data = scenario_io.scenario_to_dict(get_scenario("uav-uav"))
+    controller = data["agents"][1]["controller"]
+    assert "clearance" not in controller
+    rows = build(scenario_io.scenario_from_dict(data)).mpcs[
+        "uav_follower"].clearance
+    assert rows.bodies == ("uav_leader",) and rows.clearance == 0.1
+    controller["clearance"] = False
+    scenario = scenario_io.scenario_from_dict(data)
+    assert build(scenario).mpcs["uav_follower"].clearance is None
+    assert "clearance: false" in scenario_io.dump_scenario(scenario)
+    controller["clearance"] = True
+    with pytest.raises(ValueError, match=r"agents\[1\]\.controller\."
+                       r"clearance: a distance"):
+        scenario_io.scenario_from_dict(data)

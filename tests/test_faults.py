@@ -388,6 +388,29 @@ def test_the_disturbance_observer_estimates_what_a_worn_rotor_lacks():
         scenario_from_dict(data)
 
 
+def test_the_disturbance_estimate_is_bounded_when_a_rotor_nearly_dies():
+    # A rotor at 5 %: the rotors saturate and more is "lacking" than they
+    # can give; the estimate stops at half their authority per component.
+    data = scenario_to_dict(bearing_formation.load_scenario("uav-uav"))
+    data["faults"] = [{"type": "rotor_efficiency", "agent": "uav_follower",
+                       "rotor": 0, "factor": 0.05, "start": 0.1}]
+    built = build(scenario_from_dict(data))
+    simulator = Simulator(built.diagram)
+    simulator.Initialize()
+    mpc = built.mpcs["uav_follower"]
+    largest = np.zeros(4)
+    for t in np.arange(0.1, 0.8, 0.05):
+        simulator.AdvanceTo(t)
+        estimate = mpc.GetMyContextFromRoot(
+            simulator.get_context()).get_discrete_state(
+            mpc._disturbance_index).get_value()
+        assert np.all(np.isfinite(estimate))
+        largest = np.maximum(largest, np.abs(estimate))
+    limit = mpc._disturbance_limit
+    assert np.all(largest <= limit + 1e-12)
+    assert np.any(largest >= limit - 1e-12)  # it did wind up to the bound
+
+
 def test_recovery_time_is_from_a_windows_end_until_the_error_stays_low():
     from bearing_formation.diagrams.metrics import recovery_time
     t = np.arange(0.0, 10.0, 0.01)

@@ -23,10 +23,11 @@ OBSTACLES = (
 )
 
 
-def _scene(obstacles):
+def _scene(obstacles, proximity=True):
     builder = DiagramBuilder()
     scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
-    ids = register_obstacles(scene_graph, obstacles, "obstacles")
+    ids = register_obstacles(scene_graph, obstacles, "obstacles",
+                             proximity=proximity)
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
     query = scene_graph.get_query_output_port().Eval(
@@ -77,8 +78,19 @@ def test_add_scenario_puts_the_scenarios_obstacles_in_the_scene_graph():
     ports = add_scenario(builder, get_scenario("team-obstacles"),
                          prefix="lab_", scene_graph=True)
     inspector = ports.scene_graph.model_inspector()
-    names = {inspector.GetName(g) for g in inspector.GetAllGeometryIds()}
-    assert {"lab_obstacles::pillar_1", "lab_obstacles::pillar_2"} <= names
+    ids = {inspector.GetName(g): g for g in inspector.GetAllGeometryIds()}
+    for name in ("lab_obstacles::pillar_1", "lab_obstacles::pillar_2"):
+        # Drawn, never in contact with a caller's MultibodyPlant.
+        assert inspector.GetProperties(ids[name], Role.kIllustration)
+        assert inspector.GetProperties(ids[name], Role.kProximity) is None
+
+
+def test_illustration_only_unless_proximity_is_asked_for():
+    scene_graph, ids, _ = _scene(OBSTACLES, proximity=False)
+    inspector = scene_graph.model_inspector()
+    for gid in ids.values():
+        assert inspector.GetProperties(gid, Role.kProximity) is None
+        assert inspector.GetProperties(gid, Role.kIllustration) is not None
 
 
 def test_an_unknown_shape_is_named_in_the_error():

@@ -59,6 +59,10 @@ class ClearanceRows:
     follower's ``neighbour_states`` input.
     """
 
+    #: Margin on a follower's speed bound for `clearance_far`: the plan's
+    #: speeds are predictions, not measurements.
+    SPEED_MARGIN = 1.5
+
     def __init__(self, obstacles=(), radius=0.3, clearance=0.1, rate=2.0,
                  weight=1.0e6, leader=None, neighbours=(), look_ahead=0.0,
                  ramp=None):
@@ -87,14 +91,20 @@ class ClearanceRows:
             n.name for n in self.neighbours)
         self.count = len(self.bodies)
 
-    def reference(self, horizon, step, point, velocity=None, **bodies):
-        """The reference entries ``clearance_normals`` (1, K, 3) and
-        ``clearance_bounds`` (horizon, K) at the point q moving at
-        `velocity`: with ``ramp`` [m/s^2] set (a quadrotor, whose velocity
-        is a state), a bound above n . q'_now is reached at that
-        acceleration along the horizon, so that no stage asks for a jump
-        the dynamics cannot make."""
+    def reference(self, horizon, step, point, velocity=None,
+                  speed_limit=np.inf, **bodies):
+        """The reference entries ``clearance_normals`` (1, K, 3),
+        ``clearance_bounds`` (horizon, K) and ``clearance_far`` at the
+        point q moving at `velocity`: with ``ramp`` [m/s^2] set (a
+        quadrotor, whose velocity is a state), a bound above n . q'_now is
+        reached at that acceleration along the horizon, so that no stage
+        asks for a jump the dynamics cannot make. `speed_limit` [m/s]
+        bounds |q'| over the plan: when every bound lies below -speed_limit
+        no row can bind at any stage (|n . q'| <= |q'|), and
+        ``clearance_far`` lets the model skip the rows (zero residuals and
+        Jacobians, exactly what they would be)."""
         normals, bounds, _ = self.barrier(point, **bodies)
+        far = bool(np.all(bounds < -speed_limit))
         bounds = np.tile(bounds, (horizon, 1))
         if self.ramp is not None and velocity is not None:
             now = normals @ velocity
@@ -102,7 +112,7 @@ class ClearanceRows:
                 1, horizon + 1)[:, None]
             bounds = np.minimum(bounds, np.maximum(reach, now[None, :]))
         return {"clearance_normals": normals[None],
-                "clearance_bounds": bounds}
+                "clearance_bounds": bounds, "clearance_far": far}
 
     @staticmethod
     def project(normals, bounds, value, jacobian, metric):
@@ -185,6 +195,15 @@ class ClearanceModel:
 
     def stage_residuals(self, x, u, ref, jacobians=True):
         r, Jx, Ju = self._model.stage_residuals(x, u, ref, jacobians)
+        if ref.get("clearance_far", False):  # no row can bind
+            K, M = self.rows.count, x.shape[0]
+            r = np.concatenate([r, np.zeros((M, K))], axis=1)
+            if not jacobians:
+                return r, Jx, Ju
+            return (r, np.concatenate([Jx, np.zeros((M, K, x.shape[1]))],
+                                      axis=1),
+                    np.concatenate([Ju, np.zeros((M, K, u.shape[1]))],
+                                   axis=1))
         normals = ref["clearance_normals"]
         velocity, dx, du = self._point_velocity(x, u)
         slack = _slack(normals, ref["clearance_bounds"], velocity)
@@ -203,6 +222,8 @@ class ClearanceModel:
 
     def slack(self, X, U, ref):
         """The largest violation [m/s] over the plan's stages and rows."""
+        if ref.get("clearance_far", False):
+            return 0.0
         velocity = self._point_velocity(X[:U.shape[0]], U)[0]
         slack = _slack(ref["clearance_normals"], ref["clearance_bounds"],
                        velocity)
@@ -212,6 +233,8 @@ class ClearanceModel:
         """Which rows bind at some stage of the plan (K,): the Jacobians
         are refreshed when this set changes (a row switching on between
         refreshes would have a zero Jacobian)."""
+        if ref.get("clearance_far", False):
+            return np.zeros(self.rows.count, dtype=bool)
         velocity = self._point_velocity(X[:U.shape[0]], U)[0]
         return np.any(_slack(ref["clearance_normals"],
                              ref["clearance_bounds"], velocity) > 0.0,

@@ -421,6 +421,9 @@ class QuadrotorFollowerMpc(FollowerMpc):
         #: three digits with it off).
         self.disturbance_observer = bool(disturbance_observer)
         self._disturbance_index = self.DeclareDiscreteState(4)
+        p = self.model.params
+        self._disturbance_limit = 0.5 * np.abs(np.linalg.inv(
+            p.wrench_mapper_matrix())) @ np.full(4, p.max_rotor_speed**2)
 
     #: Gain of the disturbance integrator per step (time constant 50 ms
     #: at 1-ms steps).
@@ -454,8 +457,11 @@ class QuadrotorFollowerMpc(FollowerMpc):
             return
         estimate = context.get_discrete_state(
             self._disturbance_index).get_value()
-        discrete_state.set_value(self._disturbance_index,
-                                 estimate + self.DISTURBANCE_GAIN * deficit)
+        # Anti-windup: rotors at their limits read as a deficit too; no
+        # estimate beyond half of what the rotors can give per component.
+        discrete_state.set_value(self._disturbance_index, np.clip(
+            estimate + self.DISTURBANCE_GAIN * deficit,
+            -self._disturbance_limit, self._disturbance_limit))
 
     def applied_command(self, command, discrete_state):
         if not self.disturbance_observer:
@@ -486,6 +492,7 @@ class QuadrotorFollowerMpc(FollowerMpc):
             leader = position + distance * (rotation_z(state[5]) @ bearing)
             rows = self.clearance.reference(
                 self.qp.N, self.qp.h, position, state[6:9],
+                speed_limit=self._point_speed_limit(state[6:9]),
                 leader_position=leader, leader_velocity=message[0:3],
                 neighbour_states=neighbour_states)
             reference.update(rows)
@@ -496,6 +503,15 @@ class QuadrotorFollowerMpc(FollowerMpc):
                 reference["velocity_reference"][0], np.eye(3),
                 self.weights["D"][0:3])[None]
         return x0, params, reference
+
+    def _point_speed_limit(self, velocity):
+        """A bound on |v| over the horizon: the present speed plus what
+        full thrust and gravity add in N h, with a margin."""
+        p = self.model.params
+        acceleration = 4.0 * p.thrust_coefficient * p.max_rotor_speed**2 \
+            / p.mass + p.gravity
+        return self.clearance.SPEED_MARGIN * (
+            np.linalg.norm(velocity) + acceleration * self.qp.N * self.qp.h)
 
     def read_problem(self, context):
         neighbours = self.GetInputPort("neighbour_states").Eval(context) \

@@ -486,8 +486,14 @@ class UnicycleFollowerMpc(FollowerMpc):
             heading = np.array([np.cos(pose[3]), np.sin(pose[3]), 0.0])
             point = pose[0:3] + self.clearance.look_ahead * heading
             leader = pose[0:3] + distance * (rotation_z(pose[3]) @ bearing)
+            # |q'| <= v + l |w| <= r w_max (1 + 2 l / d) within the wheel
+            # limits, which bound the plan's inputs.
+            p = self.model.params
+            speed_limit = self.clearance.SPEED_MARGIN * p.wheel_radius * \
+                p.wheel_speed_limit * (1.0 + 2.0 * self.clearance.look_ahead
+                                       / p.wheel_distance)
             rows = self.clearance.reference(
-                N, h, point, leader_position=leader,
+                N, h, point, speed_limit=speed_limit, leader_position=leader,
                 leader_velocity=velocity, neighbour_states=neighbour_states)
             reference.update(rows)
             # The guidance (v, w) moved onto the safe side of every
