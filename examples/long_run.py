@@ -61,6 +61,9 @@ def main(argv=None):
         value = getattr(args, name)
         if not np.isfinite(value) or value <= 0:
             parser.error(f"--{name} must be positive, got {value!r}")
+    if args.single is None and args.reference >= args.duration:
+        parser.error(f"--reference ({args.reference:g} s) must be shorter "
+                     f"than --duration ({args.duration:g} s)")
     if args.single is not None:
         print(json.dumps(single(args.scenario, args.single, args.window)))
         return 0
