@@ -216,24 +216,6 @@ def test_bad_nlp_settings_raise(kwargs, match):
         NlpBackend(mpc.qp, **kwargs)
 
 
-def test_time_backend_replays_recorded_steps_and_restores_the_mpc():
-    from bearing_formation.systems.mpc.follower import StepRecorder
-    from bearing_formation.systems.mpc.solvers import time_backend
-    mpc, (x0, params, reference) = _quadrotor(horizon=10)
-    mpc.recorder = StepRecorder(keep_problems=True)
-    plan, warm = np.zeros(mpc.qp.n + 1), WarmStart()
-    for _ in range(3):
-        _, plan, _, _ = mpc.step(x0, params, reference, plan, warm)
-    problems, backend, recorder = mpc.recorder.problems, mpc.backend, \
-        mpc.recorder
-    row = time_backend(mpc, problems, "clarabel")
-    assert row["steps"] == 3 and row["failures"] == 0
-    assert 0 < row["median"] <= row["p95"] <= row["max"]
-    assert row["cpu_median"] > 0
-    assert mpc.backend is backend and mpc.recorder is recorder
-    assert len(recorder.step_times) == 3  # none of the replays recorded
-
-
 def test_osqp_backend_solves_the_closed_loop_with_the_clearance_row():
     # The thesis' overlapping start: the leader's clearance row binds at
     # weight 1e6 from the first step (it failed every step at 400 ADMM

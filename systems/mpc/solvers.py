@@ -16,12 +16,8 @@
   nonlinear constraints, the least-squares cost as written), built once as
   a `MathematicalProgram` in scaled deviations from the shifted plan and
   solved to convergence every step (`NlpBackend`).
-
-`time_backend` times any of them on recorded steps (for `formation
-bench`).
 """
 
-import time
 
 import numpy as np
 import osqp
@@ -451,32 +447,3 @@ def make_backend(qp, solver):
         return NlpBackend(qp, solver)
     raise ValueError(f"solver must be one of {', '.join(SOLVERS)}; "
                      f"got {solver!r}")
-
-
-def time_backend(mpc, problems, solver):
-    """Times `solver` on recorded steps of `mpc` (a `FollowerMpc`):
-    ``problems`` as a `StepRecorder` keeps them, (x0, params, reference,
-    plan). Each is one `FollowerMpc.step` from a fresh warm start (the
-    Jacobians refreshed, as at every step with ``jacobian_interval: 1``),
-    its shifted plan the guess. Returns the wall-clock {"median", "p95",
-    "max"} and the process' CPU time "cpu_median" [ms] (on a loaded
-    machine the two differ), "steps" and "failures"; the MPC is left with
-    its own backend."""
-    from bearing_formation.systems.mpc.follower import StepRecorder, WarmStart
-    saved = mpc.backend, mpc.solver_name, mpc.recorder
-    mpc.backend, mpc.solver_name = make_backend(mpc.qp, solver), solver
-    mpc.recorder = recorder = StepRecorder()
-    failures, cpu = 0, []
-    try:
-        for x0, params, reference, plan in problems:
-            start = time.process_time()
-            failures += not mpc.step(x0, params, reference, plan,
-                                     WarmStart())[2]
-            cpu.append(time.process_time() - start)
-    finally:
-        mpc.backend, mpc.solver_name, mpc.recorder = saved
-    ms = 1e3 * np.asarray(recorder.step_times)
-    return {"median": float(np.median(ms)),
-            "p95": float(np.percentile(ms, 95)), "max": float(np.max(ms)),
-            "cpu_median": float(1e3 * np.median(cpu)),
-            "steps": len(problems), "failures": int(failures)}
