@@ -724,3 +724,25 @@ def test_qp_vectors_and_matrices_are_the_linearisation(make):
     # The residual Jacobians vanish off the declared structure.
     assert np.all(Jx[:, ~model.residual_x_pattern] == 0.0)
     assert np.all(Ju[:, ~model.residual_u_pattern] == 0.0)
+
+
+def test_quadrotor_bearing_guidance_is_capped_in_speed():
+    # k d (g - g*) with a distance (or an estimate of it) of 5 m and g
+    # opposite to g*: 10 m/s asked; the follower adds at most 0.3 m/s.
+    from bearing_formation.systems.mpc.quadrotor_follower import (
+        QuadrotorFollowerMpc)
+    mpc = QuadrotorFollowerMpc(horizon=4, bearing_velocity_gain=1.0)
+    message = np.zeros(13)
+    message[0:3] = [0.1, 0.0, 0.0]
+    state = np.zeros(12)
+    g_star = mpc.desired_bearing
+    _, _, reference = mpc.problem(state, -g_star, message, 5.0)
+    added = reference["velocity_reference"][0] - message[0:3]
+    assert np.linalg.norm(added) == pytest.approx(mpc.GUIDANCE_SPEED)
+    np.testing.assert_allclose(added / np.linalg.norm(added), -g_star)
+    # Near g* the law is linear, uncapped.
+    g = g_star + np.array([0.01, -0.01, 0.0])
+    _, _, reference = mpc.problem(state, g / np.linalg.norm(g), message, 1.0)
+    added = reference["velocity_reference"][0] - message[0:3]
+    np.testing.assert_allclose(added, g / np.linalg.norm(g) - g_star,
+                               atol=1e-12)

@@ -425,6 +425,9 @@ class QuadrotorFollowerMpc(FollowerMpc):
         self._disturbance_limit = 0.5 * np.abs(np.linalg.inv(
             p.wrench_mapper_matrix())) @ np.full(4, p.max_rotor_speed**2)
 
+    #: Largest speed [m/s] the bearing guidance adds to the leader's.
+    GUIDANCE_SPEED = 0.3
+
     #: Gain of the disturbance integrator per step (time constant 50 ms
     #: at 1-ms steps).
     DISTURBANCE_GAIN = 0.02
@@ -480,6 +483,11 @@ class QuadrotorFollowerMpc(FollowerMpc):
         # Eq. 4.24, k d (g - g*) in the world frame (zero at g = g*).
         correction = self.bearing_velocity_gain * distance * (
             rotation_z(state[5]) @ (bearing - self.desired_bearing))
+        # At most GUIDANCE_SPEED: far from g* (or with a distance estimate
+        # still far from the truth) the law asks for metres per second.
+        speed = np.linalg.norm(correction)
+        if speed > self.GUIDANCE_SPEED:
+            correction = correction * (self.GUIDANCE_SPEED / speed)
         reference = {"bearing": self.desired_bearing[None],
                      "velocity_reference": (message[0:3] + correction)[None],
                      "leader_rates": message[None, 3:6],
