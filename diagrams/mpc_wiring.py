@@ -137,16 +137,16 @@ def clearance_rows(scenario, follower, leader):
         ramp=QUADROTOR_RAMP if follower.kind == "quadrotor" else None)
 
 
-def _neighbour_states(builder, built, name, neighbours):
-    """[p (3), v (3)] of each broadcasting agent, stacked."""
+def _neighbour_states(builder, built, follower, neighbours):
+    """[p (3), v (3)] of each broadcasting agent, stacked (each through an
+    input of the follower's subdiagram, like its leader's signals)."""
+    name = follower.name
     mux = builder.AddNamedSystem(f"{name}_neighbour_states",
                                  Multiplexer([4, 4] * len(neighbours)))
     for k, body in enumerate(neighbours):
         agent = built.agents[body.name]
-        builder.Connect(agent.system.GetOutputPort("pose"),
-                        mux.get_input_port(2 * k))
-        builder.Connect(agent.system.GetOutputPort("velocity"),
-                        mux.get_input_port(2 * k + 1))
+        follower.link(agent, "pose", mux.get_input_port(2 * k))
+        follower.link(agent, "velocity", mux.get_input_port(2 * k + 1))
     select = np.zeros((6 * len(neighbours), 8 * len(neighbours)))
     for k in range(len(neighbours)):
         select[6 * k:6 * k + 3, 8 * k:8 * k + 3] = np.eye(3)
@@ -222,7 +222,7 @@ def add_mpc_follower(builder, built, follower, leader):
                                     sensor, message)
     builder.Connect(distance, mpc.GetInputPort("distance"))
     if mpc.clearance is not None and mpc.clearance.neighbours:
-        builder.Connect(_neighbour_states(builder, built, name,
+        builder.Connect(_neighbour_states(builder, built, follower,
                                           mpc.clearance.neighbours),
                         mpc.GetInputPort("neighbour_states"))
     command = mpc.GetOutputPort("command")

@@ -355,3 +355,37 @@ def test_clearance_rows_are_on_by_default_and_false_turns_them_off():
     with pytest.raises(ValueError, match=r"agents\[1\]\.controller\."
                        r"clearance: a distance"):
         scenario_io.scenario_from_dict(data)
+
+
+def test_broadcast_positions_reach_every_follower_mpc():
+    # Agents in their own subdiagrams: a broadcaster's pose and velocity
+    # enter each follower's subdiagram as inputs, like its leader's.
+    from pathlib import Path
+    from pydrake.systems.analysis import Simulator
+    from bearing_formation.diagrams.build import build
+    from bearing_formation.diagrams.scenario_io import load_scenario
+    scenario = load_scenario(Path(__file__).parents[1] / "examples" /
+                             "scenarios" / "six-agents.yaml")
+    broadcasters = [a.name for a in scenario.agents if a.broadcasts_position]
+    assert broadcasters == ["ugv_left", "ugv_centre", "ugv_right"]
+    built = build(scenario)
+    simulator = Simulator(built.diagram)
+    built.set_initial_conditions(simulator.get_mutable_context())
+    simulator.Initialize()
+    simulator.AdvanceTo(0.003)
+    context = simulator.get_context()
+    mpc = built.mpcs["uav_left"]
+    assert mpc.clearance.bodies[1:] == tuple(broadcasters)
+    states = mpc.GetInputPort("neighbour_states").Eval(
+        mpc.GetMyContextFromRoot(context)).reshape(-1, 6)
+    for name, state in zip(broadcasters, states):
+        agent = built.agents[name].system
+        agent_context = agent.GetMyContextFromRoot(context)
+        np.testing.assert_allclose(
+            state[0:3], agent.GetOutputPort("pose").Eval(agent_context)[0:3])
+        np.testing.assert_allclose(
+            state[3:6],
+            agent.GetOutputPort("velocity").Eval(agent_context)[0:3])
+    # A unicycle follower keeps clear of the other two, not of itself.
+    assert built.mpcs["ugv_centre"].clearance.bodies[1:] == (
+        "ugv_left", "ugv_right")

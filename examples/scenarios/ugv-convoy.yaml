@@ -1,5 +1,7 @@
 # A unicycle leader and two unicycle followers keeping it ahead-left and
-# ahead-right, each with its own bearing MPC (directed edges).
+# ahead-right, each with its own bearing MPC (directed edges). They start
+# 0.72 m from the leader, clear of the 0.1 m its clearance rows keep (from
+# 0.36 m the rows first pushed them away: settling 7.2 s, 10 fallbacks).
 name: ugv-convoy
 description: A unicycle leader with two unicycle followers on either side behind it.
 duration: 50.0
@@ -9,10 +11,10 @@ agents:
 - name: ugv_left
   kind: unicycle
   role: follower
-  position: [-0.2, 0.3, 0.0]
+  position: [-0.4, 0.6, 0.0]
   controller: {type: mpc, leader: ugv_leader, desired_bearing: [0.8, -0.6, 0.0]}
 - name: ugv_right
   kind: unicycle
   role: follower
-  position: [-0.2, -0.3, 0.0]
+  position: [-0.4, -0.6, 0.0]
   controller: {type: mpc, leader: ugv_leader, desired_bearing: [0.8, 0.6, 0.0]}
