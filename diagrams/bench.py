@@ -78,7 +78,8 @@ def replay(mpc, problems, jacobian_interval):
     carried along as in the closed loop, with its Jacobians refreshed every
     `jacobian_interval` steps; returns the `StepRecorder` of the replay."""
     saved = mpc.jacobian_interval, mpc.recorder
-    mpc.jacobian_interval, mpc.recorder = jacobian_interval, StepRecorder()
+    mpc.jacobian_interval, mpc.recorder = jacobian_interval, StepRecorder(
+        detail=True)
     warm = WarmStart()
     try:
         for x0, params, reference, plan in problems:

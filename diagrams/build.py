@@ -166,9 +166,10 @@ class BuiltScenario:
             context, RandomGenerator(0 if seed is None else int(seed)))
         self.set_initial_conditions(context)
         for mpc in self.mpcs.values():  # this run's step times
-            keep = mpc.recorder is not None and \
-                mpc.recorder.problems is not None
-            mpc.recorder = StepRecorder(keep_problems=keep)
+            old = mpc.recorder
+            mpc.recorder = StepRecorder(
+                keep_problems=old is not None and old.problems is not None,
+                detail=old is not None and old.detail)
         if realtime_rate is not None:
             simulator.set_target_realtime_rate(realtime_rate)
         if record:

@@ -98,3 +98,15 @@ def test_drake_random_simulation_per_seed_gives_the_formation_run():
                                    for agent in scenario.agents])
         np.testing.assert_array_equal(poses[seed], expected)
     assert not np.array_equal(poses[1], poses[2])
+
+
+def test_step_recorder_keeps_only_step_times_unless_asked():
+    # 4 bytes a step by default (long runs); the bench asks for the split.
+    from bearing_formation.systems.mpc.follower import StepRecorder
+    plain = StepRecorder()
+    assert plain.step_times.itemsize == 4 and not plain.detail
+    assert plain.linearize_times is None and plain.problems is None
+    detailed = StepRecorder(keep_problems=True)
+    assert detailed.detail and detailed.problems == []
+    assert detailed.iterations is not None
+    assert StepRecorder(detail=True).problems is None

@@ -102,13 +102,19 @@ class WarmStart:
 class StepRecorder:
     """Wall-clock times of the steps of one MPC (not state: measurements
     a caller asks for). ``problems``, when a list, also keeps every step's
-    (x0, params, reference, plan), e.g. to replay them in a benchmark."""
+    (x0, params, reference, plan), e.g. to replay them in a benchmark;
+    with `detail` (by default when it keeps problems) the linearisation
+    and solve times and the QP iterations of each step are kept too.
 
-    def __init__(self, keep_problems=False):
-        # Typed arrays, 8 bytes a step (a list of floats takes 32): a 500-s
-        # run of three followers keeps 6 million of them.
-        self.step_times, self.linearize_times = array("d"), array("d")
-        self.solve_times, self.iterations = array("d"), array("l")
+    Typed arrays, 4 bytes a time (a list of floats takes 32): a 500-s
+    run of three followers times 1.5 million steps."""
+
+    def __init__(self, keep_problems=False, detail=None):
+        self.detail = bool(keep_problems if detail is None else detail)
+        self.step_times = array("f")
+        self.linearize_times = array("f") if self.detail else None
+        self.solve_times = array("f") if self.detail else None
+        self.iterations = array("l") if self.detail else None
         self.problems = [] if keep_problems else None
 
 
@@ -425,10 +431,11 @@ class FollowerMpc(LeafSystem):
         if recorder is not None:
             done = time.perf_counter()
             recorder.step_times.append(done - start)
-            recorder.linearize_times.append(linearized - start)
-            recorder.solve_times.append(done - linearized)
-            if solved:
-                recorder.iterations.append(iterations)
+            if recorder.detail:
+                recorder.linearize_times.append(linearized - start)
+                recorder.solve_times.append(done - linearized)
+                if solved:
+                    recorder.iterations.append(iterations)
         return command, new_plan, solved, iterations
 
     @staticmethod
