@@ -328,11 +328,13 @@ def _add_sweep_parser(commands):
                        help="print a commented example sweep file")
     sweep.add_argument("--bench", action="store_true",
                        help="measure sweep throughput with 1 and 2 workers")
-    sweep.add_argument("--bench-runs", type=_positive_int, default=8,
-                       help="runs per bench sweep (default 8)")
+    # 24 runs of 4 s: each run's wall time well above the cluster's
+    # per-task overhead, as in a real study (8 of 2 s measured 1.71x).
+    sweep.add_argument("--bench-runs", type=_positive_int, default=24,
+                       help="runs per bench sweep (default 24)")
     sweep.add_argument("--bench-duration", type=_positive_float,
-                       default=2.0, help="simulated seconds per bench run "
-                       "(default 2)")
+                       default=4.0, help="simulated seconds per bench run "
+                       "(default 4)")
     sweep.set_defaults(handler=command_sweep)
 
 # --- end of formation sweep ----------------------------------------------

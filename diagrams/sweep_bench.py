@@ -49,7 +49,7 @@ def bench_sweep(runs, duration, workers):
             "runs_per_minute": 60.0 * runs / outcome.run_time_s}
 
 
-def run_sweep_bench(runs=8, duration=2.0):
+def run_sweep_bench(runs=24, duration=4.0):
     """The bench report: throughput with 1 and 2 workers, the ratio."""
     from bearing_formation.diagrams.bench import machine
     results = [bench_sweep(runs, duration, n) for n in (1, 2)]
