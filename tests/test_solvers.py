@@ -233,3 +233,16 @@ def test_osqp_backend_solves_the_closed_loop_with_the_clearance_row():
     assert stats["solves"] == 20
     assert stats["failures"] == 0
     assert stats["clearance"]["slack_steps"] > 0  # the row did bind
+
+
+@pytest.mark.skipif(not IpoptSolver().available(), reason="no IPOPT")
+def test_nlp_backend_steps_a_scenario_with_its_clearance_rows():
+    # The scenario's follower has the leader's clearance row (and the
+    # reference its flags): two closed-loop steps solve.
+    from bearing_formation.diagrams.build import build
+    from bearing_formation.diagrams.library import get_scenario
+    built = build(get_scenario("uav-uav").with_mpc_settings(solver="ipopt"))
+    assert built.mpcs["uav_follower"].clearance is not None
+    run = built.simulate(0.002)
+    assert run.mpc_stats["uav_follower"]["solves"] == 2
+    assert run.mpc_stats["uav_follower"]["failures"] == 0

@@ -219,9 +219,10 @@ class DrakeQpBackend:
 
 
 def _stages(values, k0, k1, N):
-    """Per-stage entries (first axis N) of stages k0..k1-1; held ones
-    whole."""
-    return {key: (value[k0:k1] if value.shape[0] == N else value)
+    """Per-stage entries (first axis N) of stages k0..k1-1; held ones (and
+    flags such as ``clearance_far``) whole."""
+    return {key: (value[k0:k1] if np.ndim(value) and value.shape[0] == N
+                  else value)
             for key, value in values.items()}
 
 
