@@ -195,29 +195,25 @@ class ClearanceModel:
 
     def stage_residuals(self, x, u, ref, jacobians=True):
         r, Jx, Ju = self._model.stage_residuals(x, u, ref, jacobians)
+        K, M = self.rows.count, x.shape[0]
+        active = None
         if ref.get("clearance_far", False):  # no row can bind
-            K, M = self.rows.count, x.shape[0]
-            r = np.concatenate([r, np.zeros((M, K))], axis=1)
-            if not jacobians:
-                return r, Jx, Ju
-            return (r, np.concatenate([Jx, np.zeros((M, K, x.shape[1]))],
-                                      axis=1),
-                    np.concatenate([Ju, np.zeros((M, K, u.shape[1]))],
-                                   axis=1))
-        normals = ref["clearance_normals"]
-        velocity, dx, du = self._point_velocity(x, u)
-        slack = _slack(normals, ref["clearance_bounds"], velocity)
+            slack = np.zeros((M, K))
+        else:
+            normals = ref["clearance_normals"]
+            velocity, dx, du = self._point_velocity(x, u)
+            slack = _slack(normals, ref["clearance_bounds"], velocity)
+            active = slack > 0.0
+        r = np.concatenate([r, slack], axis=1)
         if not jacobians:
-            return np.concatenate([r, slack], axis=1), Jx, Ju
-        active = (slack > 0.0)[:, :, None]
-        if active.any():
-            Jcx = -np.einsum("kj,mjn->mkn", normals[0], dx) * active
-            Jcu = -np.einsum("kj,mjn->mkn", normals[0], du) * active
+            return r, Jx, Ju
+        if active is not None and active.any():
+            Jcx = -np.einsum("kj,mjn->mkn", normals[0], dx) * active[..., None]
+            Jcu = -np.einsum("kj,mjn->mkn", normals[0], du) * active[..., None]
         else:  # no row binds (the usual case): zero rows, no products
-            Jcx = np.zeros((x.shape[0], slack.shape[1], dx.shape[2]))
-            Jcu = np.zeros((x.shape[0], slack.shape[1], du.shape[2]))
-        return (np.concatenate([r, slack], axis=1),
-                np.concatenate([Jx, Jcx], axis=1),
+            Jcx = np.zeros((M, K, x.shape[1]))
+            Jcu = np.zeros((M, K, u.shape[1]))
+        return (r, np.concatenate([Jx, Jcx], axis=1),
                 np.concatenate([Ju, Jcu], axis=1))
 
     def slack(self, X, U, ref):
