@@ -14,6 +14,7 @@ drift of the window medians, final errors < 0.01.
 
 import argparse
 import json
+import pathlib
 import resource
 import subprocess
 import sys
@@ -77,7 +78,6 @@ def main(argv=None):
     short, long = runs[f"{args.reference:g}"], runs[f"{args.duration:g}"]
     result = {"scenario": args.scenario, "runs": runs,
               "peak_memory_ratio": long["peak_rss_mb"] / short["peak_rss_mb"]}
-    import pathlib
     path = pathlib.Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=2))
