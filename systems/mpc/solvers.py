@@ -118,7 +118,17 @@ class DrakeQpBackend:
     325 -> 175 on recorded steps) and agree closer with the exact
     solution."""
 
-    def __init__(self, qp, solver="drake-osqp"):
+    #: OSQP settings (Drake's names): see the class docstring.
+    OSQP_OPTIONS = {"eps_abs": 1e-4, "eps_rel": 1e-4, "max_iter": 20000,
+                    "polishing": 1, "rho": 0.01, "adaptive_rho_interval": 25}
+    #: Iterative refinement costs a third of Clarabel's time here; without
+    #: it the recorded steps stay within 1e-7 of the exact solutions. Steps
+    #: of 0.999 of the way to the boundary (0.99 by default) save about
+    #: one interior-point iteration in 13.
+    CLARABEL_OPTIONS = {"iterative_refinement_enable": False,
+                        "max_step_fraction": 0.999}
+
+    def __init__(self, qp, solver="drake-osqp", options=None):
         self.qp = qp
         self.prog = MathematicalProgram()
         self.z = self.prog.NewContinuousVariables(qp.n, "z")
@@ -127,25 +137,27 @@ class DrakeQpBackend:
         self.costs = [self.prog.AddQuadraticCost(
             np.eye(index.size), np.zeros(index.size), self.z[index],
             is_convex=True) for index in self._block_index]
-        self.constraint = self.prog.AddLinearConstraint(
-            qp.A_layout.csc(), qp.lower, qp.upper, self.z)
+        # The gap and dynamics rows as equalities (Clarabel makes a
+        # `LinearConstraint` row with equal bounds two inequalities), the
+        # input rows as inequalities.
+        A = qp.A_layout.csc()
+        self._n_eq = n_eq = (qp.N + 1) * qp.model.nx
+        self._eq_rows = _RowBlock(A, 0, n_eq)
+        self._in_rows = _RowBlock(A, n_eq, qp.m)
+        self.equality = self.prog.AddLinearEqualityConstraint(
+            self._eq_rows.matrix(A.data), qp.lower[:n_eq], self.z)
+        self.inputs = self.prog.AddLinearConstraint(
+            self._in_rows.matrix(A.data), qp.lower[n_eq:], qp.upper[n_eq:],
+            self.z)
         self._written_P = None  # values of the Hessian's CSC data written
         self._written_A = None
         self.scale = np.ones(qp.n)  # z = scale * (solver's variables)
         self._scaled = solver != "clarabel"
         self.solver = OsqpSolver() if self._scaled else ClarabelSolver()
         self.options = SolverOptions()
-        if self._scaled:
-            for name, value in (("eps_abs", 1e-6), ("eps_rel", 1e-6),
-                                ("max_iter", 20000), ("polishing", 0),
-                                ("adaptive_rho_interval", 25)):
-                self.options.SetOption(OsqpSolver.id(), name, value)
-        else:
-            # Iterative refinement costs a third of Clarabel's time here;
-            # without it the recorded steps stay within 1e-7 of the exact
-            # solutions.
-            self.options.SetOption(ClarabelSolver.id(),
-                                   "iterative_refinement_enable", False)
+        defaults = self.OSQP_OPTIONS if self._scaled else self.CLARABEL_OPTIONS
+        for name, value in dict(defaults, **(options or {})).items():
+            self.options.SetOption(self.solver.solver_id(), name, value)
 
     def _build_blocks(self, upper):
         """Maps the CSC data of the Hessian's upper triangle onto dense
@@ -200,13 +212,20 @@ class DrakeQpBackend:
             self._write_hessian(qp.P_layout.csc())
             self.linear.evaluator().UpdateCoefficients(qp.q, 0.0)
             A = qp.A_layout.csc()
+            n_eq = self._n_eq
             if self._written_A is None or not np.array_equal(
                     A.data, self._written_A):
-                self.constraint.evaluator().UpdateCoefficients(
-                    A, qp.lower, qp.upper)
+                self.equality.evaluator().UpdateCoefficients(
+                    self._eq_rows.matrix(A.data), qp.lower[:n_eq])
+                self.inputs.evaluator().UpdateCoefficients(
+                    self._in_rows.matrix(A.data), qp.lower[n_eq:],
+                    qp.upper[n_eq:])
                 self._written_A = A.data.copy()
             else:
-                self.constraint.evaluator().set_bounds(qp.lower, qp.upper)
+                self.equality.evaluator().set_bounds(qp.lower[:n_eq],
+                                                     qp.upper[:n_eq])
+                self.inputs.evaluator().set_bounds(qp.lower[n_eq:],
+                                                   qp.upper[n_eq:])
             result = self.solver.Solve(
                 self.prog, (z_guess - qp.z_bar) / self.scale, self.options)
         except RuntimeError as error:  # Drake rejects the data or fails
@@ -216,6 +235,25 @@ class DrakeQpBackend:
         return SolveResult(z=z, y=None, success=result.is_success(),
                            iterations=0,
                            status=str(result.get_solution_result()))
+
+
+class _RowBlock:
+    """Rows r0..r1-1 of a CSC matrix of fixed sparsity: its CSC structure
+    and where its entries sit in the whole matrix's data."""
+
+    def __init__(self, A, r0, r1):
+        ids = sparse.csc_matrix((np.arange(1.0, A.nnz + 1), A.indices,
+                                 A.indptr), shape=A.shape)[r0:r1].tocsc()
+        ids.sort_indices()
+        self.positions = ids.data.astype(int) - 1
+        self.indices, self.indptr, self.shape = ids.indices, ids.indptr, \
+            ids.shape
+
+    def matrix(self, data):
+        """The block from the whole matrix's CSC `data`."""
+        return sparse.csc_matrix((data[self.positions], self.indices,
+                                  self.indptr), shape=self.shape)
+
 
 
 def _stages(values, k0, k1, N):
