@@ -248,7 +248,7 @@ def bench_solvers(problems, steps, nlp_steps, budget_s,
             continue
         count = min(nlp_steps if name in NLP_SOLVERS else steps,
                     len(problems))
-        if name not in NLP_SOLVERS:  # (an NLP step is seconds today)
+        if name not in NLP_SOLVERS:  # (an NLP step is 150-250 ms)
             mpc.step(*problems[0], WarmStart())
         mpc.recorder, warm = StepRecorder(), WarmStart()
         solved, deadline = 0, time.perf_counter() + budget_s

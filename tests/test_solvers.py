@@ -113,6 +113,17 @@ def test_drake_qp_backend_rewrites_only_what_changed():
     np.testing.assert_allclose(H, qp.hessian(), atol=1e-12)
     assert first.success and second.success
     assert not np.allclose(first.z, second.z)
+    # The equality and the input rows together are the QP's constraints.
+    equality, inputs = backend.equality.evaluator(), backend.inputs.evaluator()
+    A = np.vstack([equality.GetDenseA(), inputs.GetDenseA()])
+    np.testing.assert_array_equal(A, qp.A_layout.csc().toarray())
+    np.testing.assert_array_equal(
+        np.concatenate([equality.lower_bound(), inputs.lower_bound()]),
+        qp.lower)
+    np.testing.assert_array_equal(
+        np.concatenate([equality.upper_bound(), inputs.upper_bound()]),
+        qp.upper)
+    assert np.array_equal(equality.lower_bound(), equality.upper_bound())
 
 
 @pytest.mark.parametrize("solver", NLP)

@@ -9,9 +9,10 @@
 * ``auto``: the follower's own choice (its ``DEFAULT_SOLVER``).
 * ``drake-osqp``, ``clarabel``: the same QP as one Drake
   `MathematicalProgram`, built once and updated in place
-  (`UpdateCoefficients`: one cost per stage block, the constraint matrix
-  only when it changed), solved by Drake's `OsqpSolver` (scaled
-  variables) or `ClarabelSolver`. The reference path for the QP.
+  (`UpdateCoefficients`: one cost per stage block, the dynamics as one
+  sparse equality, both matrices only when they changed), solved by
+  Drake's `OsqpSolver` (scaled variables, polished) or `ClarabelSolver`.
+  The reference path for the QP.
 * ``ipopt``, ``snopt``: the full nonlinear program (RK4 defects as
   nonlinear constraints, the least-squares cost as written), built once as
   a `MathematicalProgram` in scaled deviations from the shifted plan and
@@ -111,12 +112,20 @@ class DrakeQpBackend:
     only when its values differ from those last written; the bounds and q
     every step.
 
+    The gap and dynamics rows are one sparse `LinearEqualityConstraint`:
+    Drake gives Clarabel a `LinearConstraint` row with equal bounds as two
+    inequalities, which made its KKT matrix a third larger and cost it
+    two more iterations (a step 17.9 -> 8.9 ms CPU).
+
     For OSQP the variables are scaled by 1/sqrt of the Hessian's diagonal
     (`SetVariableScaling`), which Drake's OSQP interface applies: with
     weights spanning six orders of magnitude, that and an adaptive step
-    size updated every 25 iterations halve the ADMM iterations (median
-    325 -> 175 on recorded steps) and agree closer with the exact
-    solution."""
+    size updated every 25 iterations halve the ADMM iterations. Drake
+    sets up a new OSQP workspace every solve and takes no dual warm
+    start, so ADMM is stopped early (eps 1e-4 from rho 0.01: 75-125
+    iterations) and the solution polished on the active set it found:
+    exact in about 99 % of the recorded steps, off by up to 1.5e-3
+    relative in the rest (a step 14.0 -> 9.3 ms CPU)."""
 
     #: OSQP settings (Drake's names): see the class docstring.
     OSQP_OPTIONS = {"eps_abs": 1e-4, "eps_rel": 1e-4, "max_iter": 20000,
