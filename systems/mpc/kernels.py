@@ -15,10 +15,9 @@ contiguous arrays its compiled functions take.
 import numpy as np
 from numba import njit
 
-#: States from which `riccati_factor` calls BLAS for its nx x nx x nx
-#: products (about 0.3 us a call; loops win below).
+#: States from which `riccati_factor` calls BLAS for its products with the
+#: cost-to-go (about 0.3 us a call; loops win below).
 BLAS_SIZE = 8
-
 
 def stage_arrays(x, u, params):
     """(x, u, leader velocity (K, 3), distance (K,)) as contiguous float
@@ -251,12 +250,11 @@ def adjoint_sweep(Ad, Bd, lin_x, lin_u):
 
 
 @njit(cache=True)
-def _spd_inverse(Q, out):
+def _spd_inverse(Q, out, L, Linv):
     """out = Q^-1 for a symmetric positive definite Q (Cholesky, Q = L L^T,
-    then L^-T L^-1); raises LinAlgError if a pivot is not positive (Q
-    singular or indefinite)."""
+    then L^-T L^-1; L and Linv scratch of Q's shape); raises LinAlgError
+    if a pivot is not positive (Q singular or indefinite)."""
     n = Q.shape[0]
-    L = np.zeros((n, n))
     for j in range(n):
         pivot = Q[j, j]
         for m in range(j):
@@ -270,7 +268,6 @@ def _spd_inverse(Q, out):
                 total -= L[i, m] * L[j, m]
             L[i, j] = total / L[j, j]
     # Linv = L^-1 (lower triangular), then out = Linv^T Linv.
-    Linv = np.zeros((n, n))
     for j in range(n):
         Linv[j, j] = 1.0 / L[j, j]
         for i in range(j + 1, n):
@@ -281,10 +278,22 @@ def _spd_inverse(Q, out):
     for i in range(n):
         for j in range(i, n):
             total = 0.0
-            for m in range(j, n):
+            for m in range(max(i, j), n):
                 total += Linv[m, i] * Linv[m, j]
             out[i, j] = total
             out[j, i] = total
+
+
+@njit(cache=True)
+def _add_transposed_product(A, M, out):
+    """out += A^T M over the nonzeros of A (rows of M scaled and added:
+    axpy, the zeros of the dynamics Jacobians skipped)."""
+    for n in range(A.shape[0]):
+        for i in range(A.shape[1]):
+            a = A[n, i]
+            if a != 0.0:
+                for j in range(M.shape[1]):
+                    out[i, j] += a * M[n, j]
 
 
 @njit(cache=True)
@@ -300,89 +309,59 @@ def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
     A fixed input's row of Qux and K is zero and its block of Quu the
     identity. Returns P (N+1, nx, nx), Quu^-1 (N, nu, nu), Qux (N, nu, nx)
     and K = -Quu^-1 Qux (N, nu, nx). Raises LinAlgError if a Quu is
-    singular. Each stage's blocks are copied to local matrices; the two
-    nx x nx x nx products go to BLAS from nx = `BLAS_SIZE` (the
-    quadrotor's 12: 0.3 us a call against 0.5 us of loops), the rest are
-    loops written row by row (axpy) so that they vectorise and no sum is a
-    chain of dependent additions."""
+    singular. The three products with P are the blocks of one congruence
+    W = M^T P M, M = [B_F A] (nx x (nu + nx)): two BLAS calls from
+    nx = `BLAS_SIZE` (the quadrotor's 12 x 16: 0.6 us a stage, against
+    1.4 us of loops over the nonzeros of A and B), loops over M's
+    nonzeros below; the stage's scratch is allocated once."""
     N, nx, nu = Bd.shape
+    nz = nu + nx
     P = np.empty((N + 1, nx, nx))
     Quu_inv = np.empty((N, nu, nu))
     Qux = np.zeros((N, nu, nx))
     K = np.zeros((N, nu, nx))
-    S, A, B = HN.copy(), np.empty((nx, nx)), np.empty((nx, nu))
-    AtS, BtS = np.empty((nx, nx)), np.empty((nu, nx))
-    Quu, Q, G = np.empty((nu, nu)), np.empty((nu, nx)), np.empty((nu, nx))
+    M, SM, W = np.empty((nx, nz)), np.empty((nx, nz)), np.empty((nz, nz))
+    Quu, L, Linv = np.empty((nu, nu)), np.zeros((nu, nu)), np.zeros((nu, nu))
     P[N] = HN
     for k in range(N - 1, -1, -1):
-        A[:] = Ad[k]
-        B[:] = Bd[k]
-        # A^T S and B^T S (S = P_{k+1} symmetric), row by row of S.
-        if nx >= BLAS_SIZE:
-            np.dot(A.T, S, AtS)
-        else:
-            AtS[:] = 0.0
-            for n in range(nx):
-                for i in range(nx):
-                    a = A[n, i]
-                    if a != 0.0:
-                        for j in range(nx):
-                            AtS[i, j] += a * S[n, j]
-        BtS[:] = 0.0
+        S, Q, G, Pk = P[k + 1], Qux[k], K[k], P[k]
         for n in range(nx):
             for m in range(nu):
-                b = B[n, m]
-                if b != 0.0 and free[k, m]:
-                    for j in range(nx):
-                        BtS[m, j] += b * S[n, j]
-        for m in range(nu):
-            for j in range(nu):
-                Quu[m, j] = Huu[k, m, j] if free[k, m] and free[k, j] else (
-                    1.0 if m == j else 0.0)
-            if not free[k, m]:
-                Q[m, :] = 0.0
-                continue
+                M[n, m] = Bd[k, n, m] if free[k, m] else 0.0
             for j in range(nx):
-                Q[m, j] = Hxu[k, j, m]
-            for n in range(nx):
-                c = BtS[m, n]
-                for j in range(nu):
-                    if free[k, j]:
-                        Quu[m, j] += c * B[n, j]
-                for j in range(nx):
-                    Q[m, j] += c * A[n, j]
-        _spd_inverse(Quu, Quu_inv[k])
-        G[:] = 0.0  # K = -Quu^-1 Qux
+                M[n, nu + j] = Ad[k, n, j]
+        if nx >= BLAS_SIZE:
+            np.dot(S, M, SM)
+            np.dot(M.T, SM, W)
+        else:  # S M = S^T M (S symmetric), then M^T (S M)
+            SM[:] = 0.0
+            _add_transposed_product(S, M, SM)
+            W[:] = 0.0
+            _add_transposed_product(M, SM, W)
         for m in range(nu):
+            held = not free[k, m]
+            for j in range(nu):
+                Quu[m, j] = (1.0 if m == j else 0.0) if held or not free[
+                    k, j] else Huu[k, m, j] + W[m, j]
+            if not held:
+                for j in range(nx):
+                    Q[m, j] = Hxu[k, j, m] + W[m, nu + j]
+        _spd_inverse(Quu, Quu_inv[k], L, Linv)
+        for m in range(nu):  # K = -Quu^-1 Qux
             for n in range(nu):
                 c = Quu_inv[k, m, n]
                 for j in range(nx):
                     G[m, j] -= c * Q[n, j]
-        # P_k = Hxx + (A^T S) A + Qux^T K, then exactly symmetric.
-        if nx >= BLAS_SIZE:
-            np.dot(AtS, A, S)
-        else:
-            S[:] = 0.0
-            for i in range(nx):
-                for n in range(nx):
-                    c = AtS[i, n]
-                    for j in range(nx):
-                        S[i, j] += c * A[n, j]
+        # P_k = Hxx + A^T S A + Qux^T K, then exactly symmetric.
         for i in range(nx):
             for j in range(nx):
-                S[i, j] += Hxx[k, i, j]
-            for m in range(nu):
-                c = Q[m, i]
-                for j in range(nx):
-                    S[i, j] += c * G[m, j]
+                Pk[i, j] = Hxx[k, i, j] + W[nu + i, nu + j]
+        _add_transposed_product(Q, G, Pk)
         for i in range(nx):
             for j in range(i + 1, nx):
-                mean = 0.5 * (S[i, j] + S[j, i])
-                S[i, j] = mean
-                S[j, i] = mean
-        P[k] = S
-        Qux[k] = Q
-        K[k] = G
+                mean = 0.5 * (Pk[i, j] + Pk[j, i])
+                Pk[i, j] = mean
+                Pk[j, i] = mean
     return P, Quu_inv, Qux, K
 
 
