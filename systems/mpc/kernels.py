@@ -57,7 +57,7 @@ def rk4_buffers(x, nu, jacobians):
     B (C, nx, nu) there (zero off their structural nonzeros; one unused
     stage without ``jacobians``), the sensitivities [dk/dx | dk/du] of the
     last two evaluations (2, C, nx, nx + nu), their weighted sum, the
-    weighted sum of the k's, a row of scratch."""
+    weighted sum of the k's, the product A J (nx, nx + nu)."""
     M, nx = x.shape
     K = M if jacobians else 0
     C = RK4_CHUNK
@@ -67,7 +67,7 @@ def rk4_buffers(x, nu, jacobians):
             np.empty((C, nx)), np.empty((C, nx)),
             np.zeros((max(CJ, 1), nx, nx)), np.zeros((max(CJ, 1), nx, nu)),
             np.empty((2, CJ, nx, nz)), np.empty((CJ, nx, nz)),
-            np.empty((C, nx)), np.empty(nz))
+            np.empty((C, nx)), np.empty((nx, nz)))
 
 
 @njit(cache=True)
@@ -86,7 +86,7 @@ def rk4_wave(i, h, x, first, count, buffers, starts, columns, jacobians):
     call per stage costs more than its arithmetic). Each model has its own
     few-line driver around it (its `_rk4`): numba caches no kernel that
     takes a function argument."""
-    x_next, Ad, Bd, points, f, A, B, J, J_sum, k_sum, row = buffers
+    x_next, Ad, Bd, points, f, A, B, J, J_sum, k_sum, product = buffers
     nx = x.shape[1]
     nu = B.shape[2]
     nz = nx + nu
@@ -110,18 +110,27 @@ def rk4_wave(i, h, x, first, count, buffers, starts, columns, jacobians):
                 x_next[k, j] = x[k, j] + (h / 6.0) * k_sum[s, j]
         if not jacobians:
             continue
+        if i > 0:  # A_i J_{i-1}
+            if nx >= BLAS_SIZE:
+                np.dot(A[s], J[src, s], product)
+            else:
+                product[:] = 0.0
+                for r in range(nx):
+                    for n in range(starts[r], starts[r + 1]):
+                        a, col = A[s, r, columns[n]], columns[n]
+                        for j in range(nz):
+                            product[r, j] += a * J[src, s, col, j]
         for r in range(nx):
-            for j in range(nz):
-                row[j] = 0.0
-            if i > 0:
-                for n in range(starts[r], starts[r + 1]):
-                    a, col = A[s, r, columns[n]], columns[n]
-                    for j in range(nz):
-                        row[j] += a * J[src, s, col, j]
-            for j in range(nx):
-                J[dst, s, r, j] = A[s, r, j] + c * row[j]
-            for j in range(nu):
-                J[dst, s, r, nx + j] = B[s, r, j] + c * row[nx + j]
+            if i == 0:
+                for j in range(nx):
+                    J[dst, s, r, j] = A[s, r, j]
+                for j in range(nu):
+                    J[dst, s, r, nx + j] = B[s, r, j]
+            else:
+                for j in range(nx):
+                    J[dst, s, r, j] = A[s, r, j] + c * product[r, j]
+                for j in range(nu):
+                    J[dst, s, r, nx + j] = B[s, r, j] + c * product[r, nx + j]
             if i == 0:
                 for j in range(nz):
                     J_sum[s, r, j] = J[dst, s, r, j]
