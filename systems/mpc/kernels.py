@@ -646,6 +646,35 @@ def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut):
 
 
 @njit(cache=True)
+def changed_inputs(T, Bd, Hxu, Huu):
+    """(B T, Hxu T, T^T Huu T) of every stage: the matrices in the inputs
+    w with du = T w (T square)."""
+    N, nx, nu = Bd.shape
+    Bt, Hxut, Huut = np.zeros_like(Bd), np.zeros_like(Hxu), np.zeros_like(
+        Huu)
+    HT = np.empty((nu, nu))
+    for k in range(N):
+        for i in range(nx):
+            for n in range(nu):
+                b, h = Bd[k, i, n], Hxu[k, i, n]
+                for j in range(nu):
+                    Bt[k, i, j] += b * T[n, j]
+                    Hxut[k, i, j] += h * T[n, j]
+        HT[:] = 0.0
+        for i in range(nu):
+            for n in range(nu):
+                c = Huu[k, i, n]
+                for j in range(nu):
+                    HT[i, j] += c * T[n, j]
+        for n in range(nu):
+            for i in range(nu):
+                c = T[n, i]
+                for j in range(nu):
+                    Huut[k, i, j] += c * HT[n, j]
+    return Bt, Hxut, Huut
+
+
+@njit(cache=True)
 def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                               defects, C, lower, upper, mu, max_iterations,
                               free_factor, have_free_factor):
@@ -756,6 +785,7 @@ def load():
     gap, defects, du = np.zeros(2), np.zeros((1, 2)), np.zeros((1, 1))
     free = np.ones((1, 1), dtype=np.bool_)
     adjoint_sweep(Ad, Bd, np.zeros((2, 2)), du)
+    changed_inputs(np.eye(1), Bd, Hxu, Huu)
     factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, np.eye(2), free)
     riccati_solve(Ad, Bd, Hxu, Huu, factor, free, du, np.zeros((2, 2)), du,
                   gap, defects)

@@ -37,6 +37,7 @@ import numpy as np
 
 from bearing_formation.systems.mpc.kernels import (
     active_set_solve,
+    changed_inputs,
     load,
     polytope_active_set_solve,
 )
@@ -79,9 +80,7 @@ class RiccatiBackend:
         jac = self.qp._jacobians
         Bd, Hxu, Huu = jac.Bd, jac.Hxu, jac.Huu
         if self.C_inv is not None:
-            Bd = Bd @ self.C_inv
-            Hxu = Hxu @ self.C_inv
-            Huu = self.C_inv.T @ Huu @ self.C_inv
+            Bd, Hxu, Huu = changed_inputs(self.C_inv, Bd, Hxu, Huu)
         self._blocks = tuple(np.ascontiguousarray(b) for b in (
             jac.Ad, Bd, jac.Hxx, Hxu, Huu, jac.HN))
 
