@@ -5,6 +5,7 @@ import pytest
 
 from bearing_formation.systems.mpc.kernels import (
     adjoint_sweep,
+    changed_inputs,
     polytope_active_set_solve,
     riccati_factor,
     riccati_solve,
@@ -319,3 +320,44 @@ def test_riccati_factor_inverts_the_input_hessian_by_cholesky(lq):
             P[k], lq["Hxx"][k] + A.T @ S @ A - Qux[k].T @ Quu_inv[k] @ Qux[k],
             rtol=1e-10, atol=1e-10)
         np.testing.assert_array_equal(P[k], P[k].T)
+
+
+@pytest.mark.parametrize("nx", [3, 12])  # loops, and BLAS (`BLAS_SIZE`)
+def test_riccati_factor_is_the_recursion_over_the_free_inputs(nx):
+    rng = np.random.default_rng(5)
+    n, nu = 5, 4
+    Ad = np.eye(nx) + 0.3 * rng.normal(size=(n, nx, nx))
+    Ad[:, 0, 1:] = 0.0  # structural zeros, as in the models' Jacobians
+    Bd = rng.normal(size=(n, nx, nu))
+    R = rng.normal(size=(n, nx + nu, nx + nu))
+    H = R @ R.transpose(0, 2, 1) + np.eye(nx + nu)
+    Hxx, Hxu, Huu = H[:, :nx, :nx].copy(), H[:, :nx, nx:].copy(), \
+        H[:, nx:, nx:].copy()
+    HN = np.eye(nx)
+    free = rng.random((n, nu)) > 0.3
+    free[0] = True
+    P, Quu_inv, Qux, K = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free)
+    S = HN
+    for k in range(n - 1, -1, -1):
+        F = free[k]
+        B = Bd[k][:, F]
+        Quu = Huu[k][np.ix_(F, F)] + B.T @ S @ B
+        Q = Hxu[k][:, F].T + B.T @ S @ Ad[k]
+        np.testing.assert_allclose(Quu_inv[k][np.ix_(F, F)],
+                                   np.linalg.inv(Quu), rtol=1e-9)
+        np.testing.assert_allclose(Qux[k][F], Q, rtol=1e-10, atol=1e-10)
+        np.testing.assert_array_equal(Qux[k][~F], 0.0)
+        np.testing.assert_array_equal(K[k][~F], 0.0)
+        S = Hxx[k] + Ad[k].T @ S @ Ad[k] - Q.T @ np.linalg.solve(Quu, Q)
+        np.testing.assert_allclose(P[k], S, rtol=1e-9, atol=1e-9)
+        S = P[k]
+
+
+def test_changed_inputs_are_the_stage_products():
+    rng = np.random.default_rng(8)
+    Bd, Hxu = rng.normal(size=(4, 3, 2)), rng.normal(size=(4, 3, 2))
+    Huu, T = rng.normal(size=(4, 2, 2)), rng.normal(size=(2, 2))
+    Bt, Hxut, Huut = changed_inputs(T, Bd, Hxu, Huu)
+    np.testing.assert_allclose(Bt, Bd @ T, atol=1e-14)
+    np.testing.assert_allclose(Hxut, Hxu @ T, atol=1e-14)
+    np.testing.assert_allclose(Huut, T.T @ Huu @ T, atol=1e-14)

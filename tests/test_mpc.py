@@ -660,9 +660,12 @@ def test_flop_count_adds_up_and_grows_with_the_horizon():
     np.testing.assert_allclose(sum(full[p] for p in parts), full["total"])
     for part in ("sensitivities", "factor", "solve"):
         np.testing.assert_allclose(full[part], 2 * short[part])
-    # The Riccati factor of nx = 12, nu = 4: (A^T S) A alone is 2 nx^3 a
-    # stage, the dense recursion about 11 kFLOP.
-    assert 80 * 2 * 12**3 / 1e6 < full["factor"] < 80 * 11.2e3 / 1e6
+    # The Riccati factor of nx = 12, nu = 4: the congruence [B A]^T S [B A]
+    # by BLAS alone is 2 nx^2 nz + 2 nz^2 nx a stage, the rest (inverse, K,
+    # Qux^T K) about 2 kFLOP.
+    congruence = 2 * 12**2 * 16 + 2 * 16**2 * 12
+    assert 80 * congruence / 1e6 < full["factor"] < 80 * (
+        congruence + 2.5e3) / 1e6
     assert flops_per_step(QuadrotorFollowerMpc().qp) == full["total"]
     unicycle = flops_per_step(UnicycleFollowerMpc(
         desired_bearing=(0.6, 0.6, 0.529)).qp)

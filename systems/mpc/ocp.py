@@ -34,6 +34,7 @@ import numpy as np
 import scipy.sparse as sparse
 
 from bearing_formation.systems.mpc.kernels import (
+    BLAS_SIZE,
     gauss_newton,
     pattern_rows,
     qp_vectors,
@@ -380,20 +381,23 @@ class MultipleShootingQp:
 def flop_counts(qp):
     """Floating-point operations of one full real-time iteration of `qp`
     (Jacobians refreshed, one Riccati factorisation, one solve), in MFLOP,
-    by part: ``sensitivities`` (the RK4 chain rule through the four stages,
-    products over the structural nonzeros of the continuous Jacobian A),
+    by part: ``sensitivities`` (the RK4 chain rule through the four stages:
+    the products A_i J_{i-1} dense by BLAS from nx = `kernels.BLAS_SIZE`,
+    over the structural nonzeros of the continuous Jacobian A below),
     ``gauss_newton`` (J^T W J and J^T W r over the residual rows'
-    nonzeros), ``factor`` (`kernels.riccati_factor`: A^T P and B^T P over
-    the structural nonzeros of Ad and Bd, the rest dense),
-    ``solve`` (`kernels.riccati_solve`: backward and forward sweep) and
-    ``total``. A multiply-add counts two; the model's own evaluations
-    (trigonometry, 4 per stage) and the active set's bookkeeping are not
-    counted, and each further active-set iteration adds a factor and a
-    solve. A 4x4 inverse is counted as 2 nu^3."""
+    nonzeros), ``factor`` (`kernels.riccati_factor`: the congruence
+    [B A]^T P [B A], dense by BLAS from `BLAS_SIZE`, over the nonzeros of
+    Ad and Bd below; Quu^-1, K and Qux^T K), ``solve``
+    (`kernels.riccati_solve`: backward and forward sweep) and ``total``.
+    A multiply-add counts two; the model's own evaluations (trigonometry,
+    4 per stage) and the active set's bookkeeping are not counted, and each
+    further active-set iteration adds a factor and a solve. A 4x4 inverse
+    is counted as 2 nu^3."""
     model, N = qp.model, qp.N
     nx, nu = model.nx, model.nu
     nz = nx + nu
-    nnz_A = int(np.count_nonzero(model.A_pattern))
+    dense = nx >= BLAS_SIZE
+    nnz_A = nx * nx if dense else int(np.count_nonzero(model.A_pattern))
     # J_i = [A_i | B_i] + c h A_i J_{i-1} (3 products, 3 updates) and
     # h/6 (J_1 + 2 J_2 + 2 J_3 + J_4) + I.
     sensitivities = 3 * (2 * nnz_A * nz + 2 * nx * nz) + 8 * nx * nz
@@ -404,13 +408,14 @@ def flop_counts(qp):
     gauss_newton = int(np.sum(2 * per_row**2 + 3 * per_row))
     terminal = model.terminal_x_pattern.sum(axis=1)
     gauss_newton_terminal = int(np.sum(2 * terminal**2 + 3 * terminal))
-    # A^T S and B^T S over the nonzeros of Ad and Bd, Quu, Qux, Quu^-1, K,
-    # then P = Hxx + (A^T S) A + Qux^T K (dense) made symmetric.
-    factor = (2 * nx * int(np.count_nonzero(qp.Ad_pattern))
-              + 2 * nx * int(np.count_nonzero(qp.Bd_pattern))
-              + 2 * nx * nu**2 + 2 * nx**2 * nu
-              + 2 * nu**3 + 2 * nu**2 * nx
-              + 2 * nx**3 + 2 * nx**2 * nu + nx**2)
+    # P M (dense) and M^T (P M), M = [B A] (nx x nz), dense or over M's
+    # nonzeros; then Quu, Qux, the inverse, K and P = Hxx + A^T P A +
+    # Qux^T K made symmetric.
+    nnz_M = nx * nz if dense else int(np.count_nonzero(qp.Ad_pattern)
+                                      + np.count_nonzero(qp.Bd_pattern))
+    factor = (2 * nx * nx * nz + 2 * nz * nnz_M
+              + nu**2 + nu * nx + 2 * nu**3 + 2 * nu**2 * nx
+              + 2 * nx**2 * nu + 2 * nx**2)
     solve = (2 * nx * nu + 2 * nx**2 + 2 * nx * nu + 2 * nu**2  # backward
              + 4 * nx * nu + 2 * nx**2
              + 2 * nu * nx + 2 * nx**2 + 2 * nx * nu)  # forward
