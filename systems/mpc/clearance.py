@@ -35,8 +35,10 @@ of it); its radius then grows by ``look_ahead``.
 """
 
 import dataclasses
+import math
 
 import numpy as np
+from numba import njit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +92,9 @@ class ClearanceRows:
             (leader.name,) if leader is not None else ()) + tuple(
             n.name for n in self.neighbours)
         self.count = len(self.bodies)
+        self._body_radii = np.array([body.radius for body in (
+            (leader,) if leader is not None else ()) + self.neighbours],
+            dtype=float)
 
     def reference(self, horizon, step, point, velocity=None,
                   speed_limit=np.inf, **bodies):
@@ -103,14 +108,11 @@ class ClearanceRows:
         no row can bind at any stage (|n . q'| <= |q'|), and
         ``clearance_far`` lets the model skip the rows (zero residuals and
         Jacobians, exactly what they would be)."""
-        normals, bounds, _ = self.barrier(point, **bodies)
-        far = bool(np.all(bounds < -speed_limit))
-        bounds = np.tile(bounds, (horizon, 1))
-        if self.ramp is not None and velocity is not None:
-            now = normals @ velocity
-            reach = now[None, :] + self.ramp * step * np.arange(
-                1, horizon + 1)[:, None]
-            bounds = np.minimum(bounds, np.maximum(reach, now[None, :]))
+        ramp = self.ramp is not None and velocity is not None
+        normals, bounds, far = _reference(
+            *self._barrier_arguments(point, **bodies),
+            _ZERO3 if velocity is None else _vector(velocity),
+            self.ramp if ramp else -1.0, step, horizon, speed_limit)
         return {"clearance_normals": normals[None],
                 "clearance_bounds": bounds, "clearance_far": far}
 
@@ -120,45 +122,145 @@ class ClearanceRows:
         the norm of `metric` (the weights of its tracking term), until the
         point velocity ``jacobian @ value`` meets each condition n_i . q'
         >= b_i (one pass over the rows; exact for one binding row)."""
-        value = np.array(value, dtype=float)
-        for normal, bound in zip(normals, bounds):
-            a = jacobian.T @ normal
-            scaled = a / metric
-            gap = bound - a @ value
-            if gap > 0.0 and a @ scaled > 1e-12:
-                value = value + scaled * gap / (a @ scaled)
-        return value
+        return _project(np.asarray(normals, dtype=float),
+                        np.asarray(bounds, dtype=float),
+                        np.array(value, dtype=float),
+                        np.asarray(jacobian, dtype=float),
+                        np.asarray(metric, dtype=float))
 
     def barrier(self, point, leader_position=None, leader_velocity=None,
                 neighbour_states=None):
         """(normals (K, 3), bounds (K,), clearances (K,)) at the point q:
         the conditions n_i . q' >= b_i."""
-        normals, bounds, gaps = [], [], []
-        for obstacle in self.obstacles:
-            distance, normal = obstacle.signed_distance_gradient(point)
-            normals.append(normal)
-            gaps.append(distance - self.radius)
-            bounds.append(0.0)
-        moving = []
-        if self.leader is not None:
-            moving.append((self.leader.radius, leader_position,
-                           leader_velocity))
-        states = np.zeros((0, 6)) if neighbour_states is None else \
-            np.reshape(neighbour_states, (-1, 6))
-        for body, state in zip(self.neighbours, states):
-            moving.append((body.radius, state[0:3], state[3:6]))
-        for radius, position, velocity in moving:
-            offset = np.asarray(point, dtype=float) - position
-            distance = np.linalg.norm(offset)
-            normal = offset / distance if distance > 1e-9 else \
-                np.array([0.0, 0.0, 1.0])
-            normals.append(normal)
-            gaps.append(distance - self.radius - radius)
-            bounds.append(float(normal @ velocity))
-        normals = np.reshape(normals, (-1, 3))
-        gaps = np.asarray(gaps, dtype=float)
-        bounds = np.asarray(bounds) - self.rate * (gaps - self.clearance)
-        return normals, bounds, gaps
+        return _barrier(*self._barrier_arguments(point, leader_position,
+                                                 leader_velocity,
+                                                 neighbour_states))
+
+    def _barrier_arguments(self, point, leader_position=None,
+                           leader_velocity=None, neighbour_states=None):
+        point = _vector(point)
+        if self.obstacles:
+            fixed = [obstacle.signed_distance_gradient(point)
+                     for obstacle in self.obstacles]
+            fixed_normals = np.array([n for _, n in fixed], dtype=float)
+            fixed_gaps = np.array([d - self.radius for d, _ in fixed])
+        else:
+            fixed_normals, fixed_gaps = _NO_NORMALS, _NO_VALUES
+        if self.leader is None:
+            leader_position = leader_velocity = _NO_VALUES
+        if not self.neighbours or neighbour_states is None:
+            neighbour_states = _NO_VALUES
+        return (point, fixed_normals, fixed_gaps, _vector(leader_position),
+                _vector(leader_velocity), _vector(neighbour_states).ravel(),
+                self.radius, self._body_radii, self.clearance, self.rate)
+
+
+_ZERO3 = np.zeros(3)
+_NO_VALUES = np.zeros(0)
+_NO_NORMALS = np.zeros((0, 3))
+
+
+def _vector(values):
+    return np.asarray(values, dtype=float)
+
+
+@njit(cache=True)
+def _barrier(point, fixed_normals, fixed_gaps, leader_position,
+             leader_velocity, neighbour_states, radius, radii, clearance,
+             rate):
+    """`ClearanceRows.barrier` compiled: the obstacles' rows (their
+    normals and gaps given), then the leader's (empty position: none) and
+    one per neighbour ([p, v] each in `neighbour_states`); the bodies'
+    radii in `radii`, the follower's `radius`."""
+    F = fixed_normals.shape[0]
+    leaders = 1 if leader_position.shape[0] == 3 else 0
+    M = leaders + min(neighbour_states.shape[0] // 6,
+                      radii.shape[0] - leaders)
+    normals = np.empty((F + M, 3))
+    gaps = np.empty(F + M)
+    bounds = np.zeros(F + M)
+    for i in range(F):
+        normals[i] = fixed_normals[i]
+        gaps[i] = fixed_gaps[i]
+    moving = np.empty((M, 6))
+    if leaders:
+        moving[0, 0:3] = leader_position
+        moving[0, 3:6] = leader_velocity
+    for j in range(leaders, M):
+        moving[j] = neighbour_states[6 * (j - leaders):6 * (j - leaders + 1)]
+    for j in range(M):
+        i = F + j
+        ox = point[0] - moving[j, 0]
+        oy = point[1] - moving[j, 1]
+        oz = point[2] - moving[j, 2]
+        distance = math.sqrt(ox * ox + oy * oy + oz * oz)
+        if distance > 1e-9:
+            normals[i, 0] = ox / distance
+            normals[i, 1] = oy / distance
+            normals[i, 2] = oz / distance
+        else:
+            normals[i, 0], normals[i, 1], normals[i, 2] = 0.0, 0.0, 1.0
+        gaps[i] = distance - radius - radii[j]
+        bounds[i] = normals[i, 0] * moving[j, 3] + \
+            normals[i, 1] * moving[j, 4] + normals[i, 2] * moving[j, 5]
+    for i in range(F + M):
+        bounds[i] -= rate * (gaps[i] - clearance)
+    return normals, bounds, gaps
+
+
+@njit(cache=True)
+def _reference(point, fixed_normals, fixed_gaps, leader_position,
+               leader_velocity, neighbour_states, radius, radii, clearance,
+               rate, velocity, ramp, step, horizon, speed_limit):
+    """`ClearanceRows.reference` compiled: (normals, bounds over the
+    horizon, far)."""
+    normals, bounds, _ = _barrier(
+        point, fixed_normals, fixed_gaps, leader_position, leader_velocity,
+        neighbour_states, radius, radii, clearance, rate)
+    far = True
+    for i in range(bounds.shape[0]):
+        far = far and bounds[i] < -speed_limit
+    return normals, _horizon_bounds(normals, bounds, velocity, ramp, step,
+                                    horizon), far
+
+
+@njit(cache=True)
+def _horizon_bounds(normals, bounds, velocity, ramp, step, horizon):
+    """The bounds held over the horizon (horizon, K); with ``ramp`` >= 0
+    those above n . `velocity` reached at that acceleration."""
+    K = bounds.shape[0]
+    out = np.empty((horizon, K))
+    for i in range(K):
+        now = normals[i, 0] * velocity[0] + normals[i, 1] * velocity[1] + \
+            normals[i, 2] * velocity[2]
+        rise = ramp * step
+        for k in range(horizon):
+            if ramp < 0.0:
+                out[k, i] = bounds[i]
+            else:
+                out[k, i] = min(bounds[i], max(now + rise * (k + 1), now))
+    return out
+
+
+@njit(cache=True)
+def _project(normals, bounds, value, jacobian, metric):
+    """`ClearanceRows.project` compiled (`value` is the caller's copy)."""
+    n = value.shape[0]
+    a, scaled = np.empty(n), np.empty(n)
+    for i in range(normals.shape[0]):
+        along, curvature = 0.0, 0.0
+        for c in range(n):
+            a[c] = jacobian[0, c] * normals[i, 0] + \
+                jacobian[1, c] * normals[i, 1] + \
+                jacobian[2, c] * normals[i, 2]
+            scaled[c] = a[c] / metric[c]
+            along += a[c] * value[c]
+            curvature += a[c] * scaled[c]
+        gap = bounds[i] - along
+        if gap > 0.0 and curvature > 1e-12:
+            for c in range(n):
+                value[c] += scaled[c] * gap / curvature
+    return value
 
 
 def _slack(normals, bounds, velocity):
@@ -171,9 +273,9 @@ class ClearanceModel:
     """A prediction model with the clearance rows appended to its stage
     residuals (the model's other attributes pass through).
 
-    ``point_velocity(x, u) -> (q' (M, 3), dq'/dx (M, 3, nx), dq'/du (M, 3,
-    nu))``, with the structural ``x_columns`` and ``u_columns`` it depends
-    on. The reference carries ``clearance_normals`` (K, 3) and
+    ``point_velocity(x, u, jacobians=True) -> (q' (M, 3), dq'/dx (M, 3,
+    nx), dq'/du (M, 3, nu))`` (None for both without `jacobians`), with
+    the structural ``x_columns`` and ``u_columns`` it depends on. The reference carries ``clearance_normals`` (K, 3) and
     ``clearance_bounds`` (N, K) from `ClearanceRows.reference`.
     """
 
@@ -220,7 +322,7 @@ class ClearanceModel:
         """The largest violation [m/s] over the plan's stages and rows."""
         if ref.get("clearance_far", False):
             return 0.0
-        velocity = self._point_velocity(X[:U.shape[0]], U)[0]
+        velocity = self._point_velocity(X[:U.shape[0]], U, False)[0]
         slack = _slack(ref["clearance_normals"], ref["clearance_bounds"],
                        velocity)
         return float(slack.max()) if slack.size else 0.0
@@ -231,14 +333,16 @@ class ClearanceModel:
         refreshes would have a zero Jacobian)."""
         if ref.get("clearance_far", False):
             return np.zeros(self.rows.count, dtype=bool)
-        velocity = self._point_velocity(X[:U.shape[0]], U)[0]
+        velocity = self._point_velocity(X[:U.shape[0]], U, False)[0]
         return np.any(_slack(ref["clearance_normals"],
                              ref["clearance_bounds"], velocity) > 0.0,
                       axis=0)
 
 
-def quadrotor_point_velocity(x, u):
-    """q' = v, the state's entries 3:6."""
+def quadrotor_point_velocity(x, u, jacobians=True):
+    """q' = v, the state's entries 3:6 (without `jacobians`, q' alone)."""
+    if not jacobians:
+        return x[:, 3:6], None, None
     M, nx = x.shape
     dx = np.zeros((M, 3, nx))
     dx[:, :, 3:6] = np.eye(3)[None]
@@ -248,13 +352,15 @@ def quadrotor_point_velocity(x, u):
 def unicycle_point_velocity(look_ahead):
     """q' = v e_theta + l w e_theta_perp of the point l ahead of the axle
     (state [g (3), theta], input [v, w])."""
-    def point_velocity(x, u):
+    def point_velocity(x, u, jacobians=True):
         M = x.shape[0]
         c, s = np.cos(x[:, 3]), np.sin(x[:, 3])
         v, w = u[:, 0], u[:, 1]
         velocity = np.stack([v * c - look_ahead * w * s,
                              v * s + look_ahead * w * c,
                              np.zeros(M)], axis=1)
+        if not jacobians:
+            return velocity, None, None
         dx = np.zeros((M, 3, 4))
         dx[:, 0, 3] = -v * s - look_ahead * w * c
         dx[:, 1, 3] = v * c - look_ahead * w * s
