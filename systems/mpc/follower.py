@@ -219,6 +219,12 @@ class FollowerMpc(LeafSystem):
         ``bearing_valid`` (1: the bearing input is a measurement),
         ``fault_draw`` (uniform on [0, 1]: forced solver failures) and
         ``message_age`` [s], with the ``fault_handling`` output."""
+        # The subclass' inputs, kept (a port lookup costs a microsecond).
+        self._problem_ports = [self.get_input_port(i)
+                               for i in range(self.num_input_ports())]
+        self._bearing_port = self.GetInputPort("bearing")
+        self._neighbour_port = self.GetInputPort("neighbour_states") \
+            if self.HasInputPort("neighbour_states") else None
         port = self.DeclareStateOutputPort(name, self._command_index)
         self.DeclareStateOutputPort("solver_statistics",
                                     self._statistics_index)
@@ -250,7 +256,7 @@ class FollowerMpc(LeafSystem):
         valid measurement (or with one the gate rejects) the prediction."""
         if self._bearing_override is not None:
             return self._bearing_override
-        return self.GetInputPort("bearing").Eval(context)
+        return self._bearing_port.Eval(context)
 
     _bearing_override = None
 
@@ -273,7 +279,7 @@ class FollowerMpc(LeafSystem):
             faults[3] = max(faults[3], float(self._age_port.Eval(context)[0]))
         if not self._valid_port.HasValue(context):
             return None
-        measured = self.GetInputPort("bearing").Eval(context)
+        measured = self._bearing_port.Eval(context)
         predicted = self._predicted_bearing(plan)
         if self._valid_port.Eval(context)[0] < 0.5:
             faults[0] += 1
@@ -448,9 +454,9 @@ class FollowerMpc(LeafSystem):
 
     def _update(self, context, state):
         discrete = state.get_mutable_discrete_state()
-        plan = context.get_discrete_state(self._plan_index).get_value()
-        faults = context.get_discrete_state(
-            self._fault_index).get_value().copy()
+        values = context.get_discrete_state()
+        plan = values.get_value(self._plan_index)
+        faults = values.get_value(self._fault_index).copy()
         self._bearing_override = self._handled_bearing(context, plan, faults)
         try:
             self.update_extra_state(context, discrete)
@@ -464,10 +470,10 @@ class FollowerMpc(LeafSystem):
             self._draw_port.Eval(context)[0] < self.forced_failure_probability
         command, new_plan, solved, iterations = self.step(
             x0, params, reference, plan, warm, forced)
-        solves, failures, consecutive, _ = context.get_discrete_state(
-            self._statistics_index).get_value()
+        solves, failures, consecutive, _ = values.get_value(
+            self._statistics_index).tolist()
         if solved:
-            consecutive = 0
+            consecutive = 0.0
         else:
             failures, consecutive = failures + 1, consecutive + 1
             faults[4] += forced
@@ -482,15 +488,14 @@ class FollowerMpc(LeafSystem):
         discrete.set_value(self._command_index,
                            self.applied_command(command, discrete))
         discrete.set_value(self._plan_index, new_plan)
-        discrete.set_value(self._statistics_index,
-                           [solves + 1, failures, consecutive, iterations])
+        discrete.set_value(self._statistics_index, np.array(
+            [solves + 1.0, failures, consecutive, iterations]))
         if self.clearance is not None:
             X, U = self.qp.split(new_plan[1:])
             slack = self.model.slack(X, U, reference)
-            _, largest, steps = context.get_discrete_state(
-                self._slack_index).get_value()
-            discrete.set_value(self._slack_index, [
-                slack, max(largest, slack), steps + (slack > 1e-6)])
+            _, largest, steps = values.get_value(self._slack_index).tolist()
+            discrete.set_value(self._slack_index, np.array([
+                slack, max(largest, slack), steps + (slack > 1e-6)]))
 
     def statistics(self, context):
         """The `summary.json` entry from this system's `context` (solves,

@@ -2,10 +2,12 @@
 leader at g* while matching the leader's velocities, attitude and
 actuation, from bearings and communicated leader signals only."""
 
+import math
+
 import numpy as np
 from numba import njit
 
-from bearing_formation.systems.bearing import normalized_desired_bearing, rotation_z
+from bearing_formation.systems.bearing import normalized_desired_bearing
 from bearing_formation.systems.mpc.follower import FollowerMpc, diagonal_weights
 from bearing_formation.systems.mpc.kernels import (
     RK4_CHUNK,
@@ -51,6 +53,8 @@ TUNED_WEIGHTS["T"] = [1.0e6, 1.0e6]
 
 #: Default roll/pitch limit of the follower's plan [rad].
 MAX_TILT = 0.6
+
+_EYE3 = np.eye(3)
 
 
 @njit(cache=True, inline="always")
@@ -414,6 +418,13 @@ class QuadrotorFollowerMpc(FollowerMpc):
             self.DeclareVectorInputPort(
                 "neighbour_states", 6 * len(self.clearance.neighbours))
         self.declare_command_output()
+        self._desired_row = self.desired_bearing[None]
+        self._velocity_weights = self.weights["D"][0:3].copy()
+        self._inertia = np.asarray(self.model.params.inertia, dtype=float)
+        p = self.model.params
+        # What full thrust and gravity add to |v| over the horizon [m/s].
+        self._speed_gain = (4.0 * p.thrust_coefficient * p.max_rotor_speed**2
+                            / p.mass + p.gravity) * self.qp.N * self.qp.h
         #: Offset-free by default (a worn rotor): the wrench the plant
         #: lacks, integrated from the one-step prediction error of the body
         #: rates and the vertical velocity, added to the command. Without
@@ -442,29 +453,32 @@ class QuadrotorFollowerMpc(FollowerMpc):
         plan = context.get_discrete_state(self._plan_index).get_value()
         if plan[0] == 0.0:
             return
-        X, _ = self.qp.split(plan[1:])
-        state = self.get_input_port(0).Eval(context)
-        dw = state[9:12] - X[1, 6:9]
-        dv = state[6:9] - X[1, 3:6]
-        roll, pitch, yaw = state[3:6]
-        z_axis = np.array([
-            np.cos(roll) * np.sin(pitch) * np.cos(yaw)
-            + np.sin(roll) * np.sin(yaw),
-            np.cos(roll) * np.sin(pitch) * np.sin(yaw)
-            - np.sin(roll) * np.cos(yaw),
-            np.cos(roll) * np.cos(pitch)])
-        params = self.model.params
-        deficit = -np.append(np.asarray(params.inertia) * dw,
-                             params.mass * z_axis @ dv) / self.period
-        if not np.all(np.isfinite(deficit)):
+        nx = self.model.nx
+        predicted = plan[1 + nx:1 + 2 * nx]  # X[1]
+        state = self._problem_ports[0].Eval(context)
+        dw = state[9:12] - predicted[6:9]
+        dv = state[6:9] - predicted[3:6]
+        roll, pitch, yaw = state[3:6].tolist()
+        cr, sr = math.cos(roll), math.sin(roll)
+        cp, sp = math.cos(pitch), math.sin(pitch)
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        mass = self.model.params.mass
+        dvx, dvy, dvz = dv.tolist()
+        vertical = mass * (cr * sp * cy + sr * sy) * dvx + \
+            mass * (cr * sp * sy - sr * cy) * dvy + mass * (cr * cp) * dvz
+        deficit = np.empty(4)
+        deficit[0:3] = self._inertia * dw
+        deficit[3] = vertical
+        deficit = -deficit / self.period
+        if not np.isfinite(deficit).all():
             return
         estimate = context.get_discrete_state(
             self._disturbance_index).get_value()
         # Anti-windup: rotors at their limits read as a deficit too; no
         # estimate beyond half of what the rotors can give per component.
-        discrete_state.set_value(self._disturbance_index, np.clip(
-            estimate + self.DISTURBANCE_GAIN * deficit,
-            -self._disturbance_limit, self._disturbance_limit))
+        discrete_state.set_value(self._disturbance_index, np.minimum(
+            np.maximum(estimate + self.DISTURBANCE_GAIN * deficit,
+                       -self._disturbance_limit), self._disturbance_limit))
 
     def applied_command(self, command, discrete_state):
         if not self.disturbance_observer:
@@ -476,31 +490,42 @@ class QuadrotorFollowerMpc(FollowerMpc):
                 neighbour_states=None):
         """(x0, params, reference) from the input values."""
         self.check_distance(distance)
-        x0 = np.concatenate([bearing, state[6:9], state[9:12], state[3:6]])
+        state = np.asarray(state, dtype=float)
+        bearing = np.asarray(bearing, dtype=float)
+        message = np.asarray(message, dtype=float)
+        # x = [g, v, w, rpy] from the plant's [p, rpy, v, w].
+        x0 = np.concatenate((bearing, state[6:12], state[3:6]))
         params = {"leader_velocity": message[None, 0:3],
                   "distance": np.array([[distance]])}
+        # Rz(yaw) in scalars (a 3 x 3 array costs more than the rest).
+        c, s = math.cos(state[5]), math.sin(state[5])
         # The velocity to match: the leader's plus the bearing-only law of
         # Eq. 4.24, k d (g - g*) in the world frame (zero at g = g*).
-        correction = self.bearing_velocity_gain * distance * (
-            rotation_z(state[5]) @ (bearing - self.desired_bearing))
+        ex, ey, ez = (bearing - self.desired_bearing).tolist()
+        k = self.bearing_velocity_gain * distance
+        cx, cy, cz = k * (c * ex - s * ey), k * (s * ex + c * ey), k * ez
         # At most GUIDANCE_SPEED: far from g* (or with a distance estimate
         # still far from the truth) the law asks for metres per second.
-        speed = np.linalg.norm(correction)
+        speed = math.sqrt(cx * cx + cy * cy + cz * cz)
         if speed > self.GUIDANCE_SPEED:
-            correction = correction * (self.GUIDANCE_SPEED / speed)
-        reference = {"bearing": self.desired_bearing[None],
-                     "velocity_reference": (message[0:3] + correction)[None],
+            scale = self.GUIDANCE_SPEED / speed
+            cx, cy, cz = cx * scale, cy * scale, cz * scale
+        velocity_reference = message[0:3] + (cx, cy, cz)
+        reference = {"bearing": self._desired_row,
+                     "velocity_reference": velocity_reference[None],
                      "leader_rates": message[None, 3:6],
                      "leader_rpy": message[None, 6:9],
                      "leader_actuation": message[None, 9:13]}
         if self.clearance is not None:
             # Its own position (odometry); the leader's from the bearing
             # and d; velocities from the message and the broadcasts.
-            position = state[0:3]
-            leader = position + distance * (rotation_z(state[5]) @ bearing)
+            position, velocity = state[0:3], state[6:9]
+            gx, gy, gz = bearing.tolist()
+            leader = position + (distance * (c * gx - s * gy),
+                                 distance * (s * gx + c * gy), distance * gz)
             rows = self.clearance.reference(
-                self.qp.N, self.qp.h, position, state[6:9],
-                speed_limit=self._point_speed_limit(state[6:9]),
+                self.qp.N, self.qp.h, position, velocity,
+                speed_limit=self._point_speed_limit(velocity),
                 leader_position=leader, leader_velocity=message[0:3],
                 neighbour_states=neighbour_states)
             reference.update(rows)
@@ -508,27 +533,24 @@ class QuadrotorFollowerMpc(FollowerMpc):
             # condition (its final bound, not the ramp).
             reference["velocity_reference"] = self.clearance.project(
                 rows["clearance_normals"][0], rows["clearance_bounds"][-1],
-                reference["velocity_reference"][0], np.eye(3),
-                self.weights["D"][0:3])[None]
+                velocity_reference, _EYE3, self._velocity_weights)[None]
         return x0, params, reference
 
     def _point_speed_limit(self, velocity):
         """A bound on |v| over the horizon: the present speed plus what
         full thrust and gravity add in N h, with a margin."""
-        p = self.model.params
-        acceleration = 4.0 * p.thrust_coefficient * p.max_rotor_speed**2 \
-            / p.mass + p.gravity
+        vx, vy, vz = velocity.tolist()
         return self.clearance.SPEED_MARGIN * (
-            np.linalg.norm(velocity) + acceleration * self.qp.N * self.qp.h)
+            math.sqrt(vx * vx + vy * vy + vz * vz) + self._speed_gain)
 
     def read_problem(self, context):
-        neighbours = self.GetInputPort("neighbour_states").Eval(context) \
-            if self.HasInputPort("neighbour_states") else None
-        return self.problem(self.get_input_port(0).Eval(context),
+        neighbours = None if self._neighbour_port is None else \
+            self._neighbour_port.Eval(context)
+        ports = self._problem_ports
+        return self.problem(ports[0].Eval(context),
                             self.bearing_input(context),
-                            self.get_input_port(2).Eval(context),
-                            float(self.get_input_port(3).Eval(context)[0]),
-                            neighbours)
+                            ports[2].Eval(context),
+                            float(ports[3].Eval(context)[0]), neighbours)
 
     def initial_input(self, reference):
         return reference["leader_actuation"][0]

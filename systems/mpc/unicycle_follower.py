@@ -81,6 +81,41 @@ ABEAM_COS2 = 0.1
 APPROACH_RADII = (1.0, 1.5)
 
 
+@njit(cache=True, inline="always")
+def _polar(g, distance, g_star):
+    """(rho, alpha, alpha - alpha* wrapped, height, cot, rho*) of the
+    bearing g at distance d (see `bearing_inversion`)."""
+    rho = max(distance * math.hypot(g[0], g[1]), 1e-3)
+    alpha = math.atan2(g[1], g[0])
+    alpha_error = alpha - math.atan2(g_star[1], g_star[0])
+    alpha_error = math.atan2(math.sin(alpha_error), math.cos(alpha_error))
+    height = distance * g[2]
+    if g_star[2] > 1e-6 and height > 1e-6:
+        cot = math.hypot(g_star[0], g_star[1]) / g_star[2]
+    else:
+        cot = 0.0
+    rho_star = height * cot if cot > 0.0 else rho
+    return rho, alpha, alpha_error, height, cot, rho_star
+
+
+@njit(cache=True, inline="always")
+def _offset(rho, alpha, alpha_error, rho_star, heading, course):
+    """The formation point of the leader's frame: offset = (p_l - p_f) -
+    rho* (cos, sin)(chi + alpha*) (horizontal, world), and its length."""
+    beta = heading + alpha
+    target = course + alpha - alpha_error
+    ox = rho * math.cos(beta) - rho_star * math.cos(target)
+    oy = rho * math.sin(beta) - rho_star * math.sin(target)
+    return ox, oy, math.hypot(ox, oy)
+
+
+@njit(cache=True)
+def approach_offset(g, distance, heading, g_star, course):
+    """The offset of `bearing_inversion` alone (the approach's latch)."""
+    rho, alpha, alpha_error, _, _, rho_star = _polar(g, distance, g_star)
+    return _offset(rho, alpha, alpha_error, rho_star, heading, course)[2]
+
+
 @njit(cache=True)
 def bearing_inversion(g, distance, heading, leader_velocity, g_star, gain,
                       horizon, step, max_speed, half_track, course, holding):
@@ -113,17 +148,9 @@ def bearing_inversion(g, distance, heading, leader_velocity, g_star, gain,
     c, s = math.cos(heading), math.sin(heading)
     ax = c * leader_velocity[0] + s * leader_velocity[1]
     ay = -s * leader_velocity[0] + c * leader_velocity[1]
-    rho = max(distance * math.hypot(g[0], g[1]), 1e-3)
-    alpha = math.atan2(g[1], g[0])
-    alpha_error = alpha - math.atan2(g_star[1], g_star[0])
-    alpha_error = math.atan2(math.sin(alpha_error), math.cos(alpha_error))
+    rho, alpha, alpha_error, height, cot, rho_star = _polar(g, distance,
+                                                            g_star)
     ca, sa = math.cos(alpha), math.sin(alpha)
-    height = distance * g[2]
-    if g_star[2] > 1e-6 and height > 1e-6:
-        cot = math.hypot(g_star[0], g_star[1]) / g_star[2]
-    else:
-        cot = 0.0
-    rho_star = height * cot if cot > 0.0 else rho
     rho_star_rate = leader_velocity[2] * cot
     closing = ax * ca + ay * sa - rho_star_rate + gain * (rho - rho_star)
     v = closing * ca / max(ca * ca, ABEAM_COS2)
@@ -136,13 +163,8 @@ def bearing_inversion(g, distance, heading, leader_velocity, g_star, gain,
     w = min(max(turn + v * sa / rho, -top_rate), top_rate)
     budget = max_speed - abs(w) * half_track
     v = min(max(v, -budget), budget)
-    # The formation point of the leader's frame: offset = (p_l - p_f) -
-    # rho* (cos, sin)(chi + alpha*) (horizontal, world).
-    beta = heading + alpha
-    target = course + alpha - alpha_error
-    ox = rho * math.cos(beta) - rho_star * math.cos(target)
-    oy = rho * math.sin(beta) - rho_star * math.sin(target)
-    offset = math.hypot(ox, oy)
+    ox, oy, offset = _offset(rho, alpha, alpha_error, rho_star, heading,
+                             course)
     lam = 0.0 if holding else min(max(
         (offset - APPROACH_RADII[0]) / (APPROACH_RADII[1] - APPROACH_RADII[0]),
         0.0), 1.0)
@@ -454,6 +476,15 @@ class UnicycleFollowerMpc(FollowerMpc):
             self.DeclareVectorInputPort(
                 "neighbour_states", 6 * len(self.clearance.neighbours))
         self.declare_command_output()
+        self._stages = np.arange(self.qp.N + 1)
+        self._reverse_row = self.leader_frame_bearing[None]
+        if self.clearance is not None:
+            # |q'| <= v + l |w| <= r w_max (1 + 2 l / d) within the wheel
+            # limits, which bound the plan's inputs.
+            p = self.model.params
+            self._point_speed_limit = self.clearance.SPEED_MARGIN * \
+                p.wheel_radius * p.wheel_speed_limit * (
+                    1.0 + 2.0 * self.clearance.look_ahead / p.wheel_distance)
 
     def problem(self, pose, bearing, message, distance, course_rate=0.0,
                 holding=False, neighbour_states=None):
@@ -461,17 +492,22 @@ class UnicycleFollowerMpc(FollowerMpc):
         the leader's course, `holding` the latch of the approach (see
         `update_extra_state`)."""
         self.check_distance(distance)
-        N, h = self.qp.N, self.qp.h
-        x0 = np.append(bearing, pose[3])
+        N = self.qp.N
+        pose = np.asarray(pose, dtype=float)
+        bearing = np.ascontiguousarray(bearing, dtype=float)
+        x0 = np.concatenate((bearing, pose[3:4]))
         velocity = np.ascontiguousarray(message[0:3], dtype=float)
         params = {"leader_velocity": velocity[None],
                   "distance": np.array([[distance]])}
         # The leader's frame: its course when it moves, else its heading,
         # turning at the estimated course rate over the horizon (K terms).
         course = leader_course(message)
-        v, w, g_ref, _, blend = self._inversion(pose, bearing, velocity,
-                                                distance, course, holding, N)
-        headings = course + course_rate * h * np.arange(N + 1)
+        theta = float(pose[3])
+        v, w, g_ref, _, blend = bearing_inversion(
+            bearing, distance, theta, velocity, self.desired_bearing,
+            self.bearing_velocity_gain, N, self.qp.h, self._max_speed,
+            self._half_track, course, holding)
+        headings = course + course_rate * self.qp.h * self._stages
         reference = {"bearing": g_ref[:N], "bearing_terminal": g_ref[N],
                      "input_reference": np.array([[v, w]]),
                      # A tenth of the bearing terms stays through the
@@ -479,56 +515,47 @@ class UnicycleFollowerMpc(FollowerMpc):
                      "bearing_scale": np.array([[1.0 - 0.9 * blend]]),
                      "leader_heading": headings[:N, None],
                      "leader_heading_terminal": headings[N:],
-                     "reverse_bearing": self.leader_frame_bearing[None]}
+                     "reverse_bearing": self._reverse_row}
         if self.clearance is not None:
             # The point look_ahead ahead of the axle (its own odometry);
             # the leader from the bearing and d.
-            heading = np.array([np.cos(pose[3]), np.sin(pose[3]), 0.0])
-            point = pose[0:3] + self.clearance.look_ahead * heading
-            leader = pose[0:3] + distance * (rotation_z(pose[3]) @ bearing)
-            # |q'| <= v + l |w| <= r w_max (1 + 2 l / d) within the wheel
-            # limits, which bound the plan's inputs.
-            p = self.model.params
-            speed_limit = self.clearance.SPEED_MARGIN * p.wheel_radius * \
-                p.wheel_speed_limit * (1.0 + 2.0 * self.clearance.look_ahead
-                                       / p.wheel_distance)
+            c, s = math.cos(theta), math.sin(theta)
+            look_ahead = self.clearance.look_ahead
+            px, py, pz = pose[0:3].tolist()
+            gx, gy, gz = bearing.tolist()
+            point = np.array([px + look_ahead * c, py + look_ahead * s,
+                              pz + look_ahead * 0.0])
+            leader = np.array([px + distance * (c * gx - s * gy),
+                               py + distance * (s * gx + c * gy),
+                               pz + distance * gz])
             rows = self.clearance.reference(
-                N, h, point, speed_limit=speed_limit, leader_position=leader,
-                leader_velocity=velocity, neighbour_states=neighbour_states)
+                N, self.qp.h, point, speed_limit=self._point_speed_limit,
+                leader_position=leader, leader_velocity=velocity,
+                neighbour_states=neighbour_states)
             reference.update(rows)
             # The guidance (v, w) moved onto the safe side of every
-            # condition, in the metric of its weights M.
-            lateral = np.array([-heading[1], heading[0], 0.0])
-            jacobian = np.stack([heading,
-                                 self.clearance.look_ahead * lateral], axis=1)
+            # condition, in the metric of its weights M: q' = J (v, w).
+            jacobian = np.array([[c, -look_ahead * s],
+                                 [s, look_ahead * c], [0.0, 0.0]])
             reference["input_reference"] = self.clearance.project(
                 rows["clearance_normals"][0], rows["clearance_bounds"][-1],
                 reference["input_reference"][0], jacobian,
                 self.weights["M"])[None]
         return x0, params, reference
 
-    def _inversion(self, pose, bearing, velocity, distance, course,
-                   holding, horizon):
-        return bearing_inversion(
-            np.ascontiguousarray(bearing, dtype=float), distance,
-            float(pose[3]), velocity, self.desired_bearing,
-            self.bearing_velocity_gain, horizon, self.qp.h, self._max_speed,
-            self._half_track, course, holding)
-
     def read_problem(self, context):
-        _, vx, vy, vz, _, course_rate = context.get_discrete_state(
-            self._leader_index).get_value()[:6]
-        message = self.get_input_port(2).Eval(context).copy()
-        message[0:3] = [vx, vy, vz]  # the filtered leader velocity
-        return self.problem(self.get_input_port(0).Eval(context),
+        values = context.get_discrete_state()
+        _, vx, vy, vz, _, course_rate = values.get_value(
+            self._leader_index)[:6].tolist()
+        ports = self._problem_ports
+        message = ports[2].Eval(context).copy()
+        message[0:3] = vx, vy, vz  # the filtered leader velocity
+        return self.problem(ports[0].Eval(context),
                             self.bearing_input(context), message,
-                            float(self.get_input_port(3).Eval(context)[0]),
-                            course_rate, bool(context.get_discrete_state(
-                                self._holding_index).get_value()[0]),
-                            self.GetInputPort("neighbour_states").Eval(
-                                context)
-                            if self.HasInputPort("neighbour_states")
-                            else None)
+                            float(ports[3].Eval(context)[0]), course_rate,
+                            bool(values.get_value(self._holding_index)[0]),
+                            None if self._neighbour_port is None else
+                            self._neighbour_port.Eval(context))
 
     def update_extra_state(self, context, discrete_state):
         """Estimates the leader's velocity and the rate of its course (a
@@ -542,15 +569,17 @@ class UnicycleFollowerMpc(FollowerMpc):
         communicated velocity of that noise. The course rate is the
         filtered rate of change of the estimated course either way.
         """
-        message = self.get_input_port(2).Eval(context)
-        state = context.get_discrete_state(self._leader_index).get_value()
+        ports = self._problem_ports
+        message = ports[2].Eval(context)
+        values = context.get_discrete_state()
+        state = values.get_value(self._leader_index)
         initialised, velocity, course, rate, position = \
-            state[0], state[1:4], state[4], state[5], state[6:9]
+            state[0], state[1:4], float(state[4]), float(state[5]), state[6:9]
         tau, h = self.leader_velocity_filter, self.period
         seen = None
         if self.fusion is not None:
-            pose = self.get_input_port(0).Eval(context)
-            distance = float(self.get_input_port(3).Eval(context)[0])
+            pose = ports[0].Eval(context)
+            distance = float(ports[3].Eval(context)[0])
             self.check_distance(distance)
             seen = pose[0:3] + distance * (
                 rotation_z(pose[3]) @ self.bearing_input(context))
@@ -564,25 +593,29 @@ class UnicycleFollowerMpc(FollowerMpc):
                                                     message[0:3])
         else:
             velocity = velocity + h / (tau + h) * (message[0:3] - velocity)
-        if np.hypot(velocity[0], velocity[1]) > 1e-3:
-            new_course = np.arctan2(velocity[1], velocity[0])
+        vx, vy, vz = velocity.tolist()
+        if math.hypot(vx, vy) > 1e-3:
+            new_course = math.atan2(vy, vx)
             if initialised:
                 raw = wrap_angle(new_course - course) / h
                 rate = rate + h / (tau + h) * (raw - rate)
             course = new_course
         else:
             rate = 0.0
-        discrete_state.set_value(self._leader_index,
-                                 np.concatenate([[1.0], velocity,
-                                                 [course, rate], position]))
+        leader = np.empty(9)
+        leader[0], leader[1:4], leader[4], leader[5] = 1.0, velocity, \
+            course, rate
+        leader[6:9] = position
+        discrete_state.set_value(self._leader_index, leader)
         # The approach ends (for good) once the follower is within
         # APPROACH_RADII[0] of the formation point of the leader's frame.
-        if not context.get_discrete_state(self._holding_index).get_value()[0]:
-            offset = self._inversion(
-                self.get_input_port(0).Eval(context),
-                self.bearing_input(context), velocity,
-                float(self.get_input_port(3).Eval(context)[0]), course,
-                False, 0)[3]
+        if not values.get_value(self._holding_index)[0]:
+            offset = approach_offset(
+                np.ascontiguousarray(self.bearing_input(context),
+                                     dtype=float),
+                float(ports[3].Eval(context)[0]),
+                float(ports[0].Eval(context)[3]), self.desired_bearing,
+                course)
             if offset < APPROACH_RADII[0]:
                 discrete_state.set_value(self._holding_index, [1.0])
 
