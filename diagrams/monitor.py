@@ -8,6 +8,8 @@ quadrotor's |pitch| passes `PITCH_LIMIT` or any plant state is not finite;
 nothing downstream ever sees a NaN.
 """
 
+import math
+
 import numpy as np
 from pydrake.systems.framework import EventStatus
 
@@ -52,9 +54,8 @@ def attitude_monitor(built):
     # Every step, the analytic plants at once from the root's continuous
     # state (one copy; a port evaluation per agent cost 5x more); the
     # agents' ports only when that finds something, and for the others.
-    pitches = np.array([offsets[name] + 4 for name, _, _, quadrotor
-                        in states if quadrotor and offsets[name] is not None],
-                       dtype=int)
+    pitches = [offsets[name] + 4 for name, _, _, quadrotor in states
+               if quadrotor and offsets[name] is not None]
     others = [entry for entry in states if offsets[entry[0]] is None]
 
     def check(root_context, agents):
@@ -73,10 +74,11 @@ def attitude_monitor(built):
 
     def monitor(root_context):
         x = root_context.get_continuous_state_vector().CopyToVector()
-        # Non-finite anywhere (a filter's state too) or a steep pitch: the
-        # per-agent check says whose, if a plant's.
-        if not np.isfinite(x).all() or (
-                pitches.size and np.abs(x[pitches]).max() > PITCH_LIMIT):
+        # Non-finite anywhere (a filter's state too: then so is the sum, or
+        # it overflowed, which the check below clears) or a steep pitch:
+        # the per-agent check says whose, if a plant's.
+        if not math.isfinite(x.sum()) or any(
+                abs(x[i]) > PITCH_LIMIT for i in pitches):
             failed = check(root_context, states)
         else:
             failed = check(root_context, others) if others else None

@@ -135,10 +135,16 @@ class ReferenceTrajectory(LeafSystem):
             self._calc, prerequisites_of_calc={self.time_ticket()})
 
     def _calc(self, context, output):
-        position, velocity, acceleration, theta, v, w = \
-            self.reference.evaluate(context.get_time())
-        output.SetFromVector(np.concatenate(
-            [position, velocity, acceleration, position, [theta, v, w]]))
+        # Floats (the layout of `evaluate`): one list, no arrays.
+        reference = self.reference
+        t = max(context.get_time(), 0.0)
+        k, t0, w = reference._segment(t)
+        x, y, theta = reference._advance(reference._knots[k], w, t - t0)
+        v = reference.speed
+        c, s = math.cos(theta), math.sin(theta)
+        z = reference.altitude
+        output.SetFromVector([x, y, z, v * c, v * s, 0.0, -v * w * s,
+                              v * w * c, 0.0, x, y, z, theta, v, w])
 
 
 class ReferenceSource(Diagram):

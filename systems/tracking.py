@@ -5,6 +5,7 @@ import dataclasses
 import math
 
 import numpy as np
+from numba import njit
 from pydrake.systems.controllers import PidController
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import MatrixGain, Multiplexer
@@ -147,34 +148,52 @@ class QuadrotorAttitudeThrustController(LeafSystem):
             self.DeclareVectorInputPort("acceleration_command", 3),
             self.DeclareVectorInputPort("feedforward_acceleration", 3))
         self.DeclareVectorOutputPort("wrench", 4, self._calc_wrench)
-        # Floats for the scalar arithmetic below (numpy scalars cost 10x).
+        # The law is compiled (`attitude_thrust`): Python scalars cost more
+        # than the three input evaluations.
         g = self.gains
-        self._attitude_gains = tuple(zip(
-            np.asarray(self.params.inertia, dtype=float).tolist(),
-            np.asarray(g.attitude_kp, dtype=float).tolist(),
-            np.asarray(g.attitude_kd, dtype=float).tolist()))
+        self._constants = np.concatenate([
+            [self.params.mass, self.params.gravity, self.desired_yaw,
+             g.max_tilt], np.asarray(self.params.inertia, dtype=float),
+            np.asarray(g.attitude_kp, dtype=float),
+            np.asarray(g.attitude_kd, dtype=float)])
 
     def _calc_wrench(self, context, output):
         state, command, feedforward = self._inputs
-        x = state.Eval(context).tolist()
-        ax, ay, az = (command.Eval(context)
-                      + feedforward.Eval(context)).tolist()
-        p, g = self.params, self.params.gravity
-        psi_d = self.desired_yaw
-        s, c = math.sin(psi_d), math.cos(psi_d)
-        tilt = self.gains.max_tilt
-        roll_d = min(max((s * ax - c * ay) / g, -tilt), tilt)
-        pitch_d = min(max((c * ax + s * ay) / g, -tilt), tilt)
-        roll, pitch, yaw = x[3:6]
-        rpy_dot = euler_rates_of_floats(roll, pitch, *x[9:12])
-        error = (roll_d - roll, pitch_d - pitch, wrap_angle(psi_d - yaw))
-        torques = [inertia * (kp * e - kd * rate) for (inertia, kp, kd), e, rate
-                   in zip(self._attitude_gains, error, rpy_dot)]
-        # Tilt compensation saturated at max_tilt: never 1/0 near the
-        # Euler singularity, never negative.
-        level = max(math.cos(roll) * math.cos(pitch), math.cos(tilt))
-        thrust = max(0.0, p.mass * (g + az) / level)
-        output.SetFromVector([*torques, thrust])
+        output.SetFromVector(attitude_thrust(
+            state.Eval(context), command.Eval(context),
+            feedforward.Eval(context), self._constants))
+
+
+_euler_rates = njit(cache=True, inline="always")(euler_rates_of_floats)
+
+
+@njit(cache=True)
+def attitude_thrust(x, command, feedforward, constants):
+    """`QuadrotorAttitudeThrustController`'s law, compiled: the wrench
+    [tau, T] from the 12-state `x` and the accelerations; `constants` =
+    [m, g, psi_d, max_tilt, J (3), Kp (3), Kd (3)]."""
+    mass, g, psi_d, tilt = constants[0], constants[1], constants[2], \
+        constants[3]
+    ax = command[0] + feedforward[0]
+    ay = command[1] + feedforward[1]
+    az = command[2] + feedforward[2]
+    s, c = math.sin(psi_d), math.cos(psi_d)
+    roll_d = min(max((s * ax - c * ay) / g, -tilt), tilt)
+    pitch_d = min(max((c * ax + s * ay) / g, -tilt), tilt)
+    roll, pitch, yaw = x[3], x[4], x[5]
+    rates = _euler_rates(roll, pitch, x[9], x[10], x[11])
+    # `wrap_angle`
+    yaw_error = math.pi - (math.pi - (psi_d - yaw)) % (2.0 * math.pi)
+    errors = (roll_d - roll, pitch_d - pitch, yaw_error)
+    wrench = np.empty(4)
+    for i in range(3):
+        wrench[i] = constants[4 + i] * (constants[7 + i] * errors[i]
+                                        - constants[10 + i] * rates[i])
+    # Tilt compensation saturated at max_tilt: never 1/0 near the Euler
+    # singularity, never negative.
+    level = max(math.cos(roll) * math.cos(pitch), math.cos(tilt))
+    wrench[3] = max(0.0, mass * (g + az) / level)
+    return wrench
 
 
 def position_velocity_selector():

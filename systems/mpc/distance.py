@@ -4,6 +4,8 @@ value (a `ConstantVectorSource`), or `DistanceEstimator`, which uses only
 the bearing, the follower's own velocity and heading and the leader's
 communicated velocity."""
 
+import math
+
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
@@ -29,14 +31,16 @@ class RelativeDistance(LeafSystem):
 
     def __init__(self):
         super().__init__()
-        self.DeclareVectorInputPort("pose_a", 4)
-        self.DeclareVectorInputPort("pose_b", 4)
+        # Ports kept (a lookup costs a microsecond); scalars through math.
+        self._poses = (self.DeclareVectorInputPort("pose_a", 4),
+                       self.DeclareVectorInputPort("pose_b", 4))
         self.DeclareVectorOutputPort("distance", 1, self._calc)
 
     def _calc(self, context, output):
-        a = self.get_input_port(0).Eval(context)
-        b = self.get_input_port(1).Eval(context)
-        output.SetFromVector([np.linalg.norm(b[:3] - a[:3])])
+        ax, ay, az, _ = self._poses[0].Eval(context).tolist()
+        bx, by, bz, _ = self._poses[1].Eval(context).tolist()
+        dx, dy, dz = bx - ax, by - ay, bz - az
+        output.SetAtIndex(0, math.sqrt(dx * dx + dy * dy + dz * dz))
 
 
 class DistanceEstimator(LeafSystem):
