@@ -334,9 +334,8 @@ class ClearanceModel:
         if ref.get("clearance_far", False):
             return np.zeros(self.rows.count, dtype=bool)
         velocity = self._point_velocity(X[:U.shape[0]], U, False)[0]
-        return np.any(_slack(ref["clearance_normals"],
-                             ref["clearance_bounds"], velocity) > 0.0,
-                      axis=0)
+        return (_slack(ref["clearance_normals"], ref["clearance_bounds"],
+                       velocity) > 0.0).any(axis=0)
 
 
 def quadrotor_point_velocity(x, u, jacobians=True):

@@ -387,7 +387,7 @@ class FollowerMpc(LeafSystem):
             result = self.backend.solve(z_guess, y_guess, warm)
         if not result.success:
             raise SolverFailure(f"solver reported {result.status}")
-        if not np.all(np.isfinite(result.z)):
+        if not np.isfinite(result.z).all():
             raise SolverFailure("non-finite solution")
         _, U = self.qp.split(result.z)
         if not self._within_bounds(U):
@@ -412,7 +412,7 @@ class FollowerMpc(LeafSystem):
             # A clearance row switching on or off: new Jacobians now.
             active = self.model.active_rows(X, U, reference)
             refresh = refresh or warm.clearance_active is None or \
-                bool(np.any(active != warm.clearance_active))
+                bool((active != warm.clearance_active).any())
             if refresh:
                 warm.clearance_active = active
         self.qp.linearize(x0, X, U, params, reference, refresh, warm)
@@ -425,13 +425,13 @@ class FollowerMpc(LeafSystem):
             result = self._solve(z_guess, warm, x0, params, reference)
         except SolverFailure:  # counted: the shifted plan is applied
             warm.duals = None
-            command = np.clip(U[0], *self._input_box)
+            command = self._clip(U[0])
             new_plan = np.concatenate([[1.0], self.qp.stack(X, U)])
             solved, iterations = False, 0
         else:
             warm.duals = result.y
             _, U_new = self.qp.split(result.z)
-            command = np.clip(U_new[0], *self._input_box)
+            command = self._clip(U_new[0])
             new_plan = np.concatenate([[1.0], result.z])
             solved, iterations = True, int(result.iterations)
         if recorder is not None:
@@ -443,6 +443,11 @@ class FollowerMpc(LeafSystem):
                 if solved:
                     recorder.iterations.append(iterations)
         return command, new_plan, solved, iterations
+
+    def _clip(self, command):
+        # np.clip's dispatch costs twice these two ufuncs.
+        lower, upper = self._input_box
+        return np.minimum(np.maximum(command, lower), upper)
 
     @staticmethod
     def _command_box(model):
