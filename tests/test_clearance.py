@@ -295,6 +295,49 @@ def test_projected_reference_meets_the_condition():
         normals, np.array([0.0]), value, np.eye(3), np.ones(3)), value)
 
 
+def test_compiled_rows_match_their_definition():
+    """`ClearanceRows.reference` (compiled) against the docstring's
+    formulas: an obstacle, the leader and two neighbours, with the ramp."""
+    from bearing_formation.diagrams.scenario import ObstacleSpec
+    from bearing_formation.systems.mpc.clearance import (
+        ClearanceRows, KnownBody)
+    pillar = ObstacleSpec(name="pillar", shape="cylinder",
+                          center=(1.0, 0.5, 1.5), radius=0.1, height=3.0)
+    rows = ClearanceRows([pillar], radius=0.3, clearance=0.1, rate=2.0,
+                         leader=KnownBody("leader", 0.25),
+                         neighbours=(KnownBody("a", 0.2), KnownBody("b", 0.15)),
+                         ramp=2.0)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        point, leader, leader_v, velocity = rng.normal(size=(4, 3))
+        neighbours = rng.normal(size=12)
+        ref = rows.reference(5, 0.01, point, velocity, speed_limit=2.0,
+                             leader_position=leader, leader_velocity=leader_v,
+                             neighbour_states=neighbours)
+        distance, normal = pillar.signed_distance_gradient(point)
+        normals, gaps, speeds = [normal], [distance - 0.3], [0.0]
+        for position, body_v, radius in (
+                (leader, leader_v, 0.25), (neighbours[0:3], neighbours[3:6],
+                                           0.2),
+                (neighbours[6:9], neighbours[9:12], 0.15)):
+            offset = point - position
+            normals.append(offset / np.linalg.norm(offset))
+            gaps.append(np.linalg.norm(offset) - 0.3 - radius)
+            speeds.append(normals[-1] @ body_v)
+        normals = np.array(normals)
+        bounds = np.array(speeds) - 2.0 * (np.array(gaps) - 0.1)
+        now = normals @ velocity
+        reach = now + 2.0 * 0.01 * np.arange(1, 6)[:, None]
+        expected = np.minimum(bounds, np.maximum(reach, now))
+        np.testing.assert_allclose(ref["clearance_normals"][0], normals,
+                                   atol=1e-12)
+        np.testing.assert_allclose(ref["clearance_bounds"], expected,
+                                   atol=1e-12)
+        assert ref["clearance_far"] == bool(np.all(bounds < -2.0))
+        np.testing.assert_allclose(rows.barrier(
+            point, leader, leader_v, neighbours)[2], gaps, atol=1e-12)
+
+
 def test_obstacle_at_the_formation_point_uses_slack_and_runs_on():
     from bearing_formation.diagrams.build import build
     from bearing_formation.diagrams.metrics import summarize

@@ -474,6 +474,24 @@ def test_bearing_inversion_moves_the_bearing_along_its_error_dynamics():
     np.testing.assert_allclose(rate, (g_ref[1] - g_ref[0]) / h, atol=1e-4)
 
 
+def test_approach_offset_is_the_inversions():
+    """The approach latch's offset alone (`approach_offset`) is the one
+    `bearing_inversion` computes, to the last bit."""
+    from bearing_formation.systems.mpc.unicycle_follower import (
+        approach_offset,
+        bearing_inversion,
+    )
+    rng = np.random.default_rng(2)
+    g_star = np.array([0.6, 0.6, 0.52]) / np.linalg.norm([0.6, 0.6, 0.52])
+    for _ in range(50):
+        g = rng.normal(size=3)
+        g /= np.linalg.norm(g)
+        d, theta, course = rng.uniform(0.5, 5.0), *rng.uniform(-3, 3, 2)
+        offset = bearing_inversion(g, d, theta, rng.normal(size=3), g_star,
+                                   1.0, 0, 1e-3, 0.4, 0.1, course, False)[3]
+        assert approach_offset(g, d, theta, g_star, course) == offset
+
+
 # ---- the rotor limits as input constraints (SPEC 4.1) ------------------
 def _linearized_quadrotor_problem(message, horizon=30):
     """A quadrotor follower at rest with the leader's `message`, its QP
