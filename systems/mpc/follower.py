@@ -219,6 +219,12 @@ class FollowerMpc(LeafSystem):
         ``bearing_valid`` (1: the bearing input is a measurement),
         ``fault_draw`` (uniform on [0, 1]: forced solver failures) and
         ``message_age`` [s], with the ``fault_handling`` output."""
+        # The subclass' inputs, kept (a port lookup costs a microsecond).
+        self._problem_ports = [self.get_input_port(i)
+                               for i in range(self.num_input_ports())]
+        self._bearing_port = self.GetInputPort("bearing")
+        self._neighbour_port = self.GetInputPort("neighbour_states") \
+            if self.HasInputPort("neighbour_states") else None
         port = self.DeclareStateOutputPort(name, self._command_index)
         self.DeclareStateOutputPort("solver_statistics",
                                     self._statistics_index)
@@ -250,7 +256,7 @@ class FollowerMpc(LeafSystem):
         valid measurement (or with one the gate rejects) the prediction."""
         if self._bearing_override is not None:
             return self._bearing_override
-        return self.GetInputPort("bearing").Eval(context)
+        return self._bearing_port.Eval(context)
 
     _bearing_override = None
 
@@ -273,7 +279,7 @@ class FollowerMpc(LeafSystem):
             faults[3] = max(faults[3], float(self._age_port.Eval(context)[0]))
         if not self._valid_port.HasValue(context):
             return None
-        measured = self.GetInputPort("bearing").Eval(context)
+        measured = self._bearing_port.Eval(context)
         predicted = self._predicted_bearing(plan)
         if self._valid_port.Eval(context)[0] < 0.5:
             faults[0] += 1
@@ -381,7 +387,7 @@ class FollowerMpc(LeafSystem):
             result = self.backend.solve(z_guess, y_guess, warm)
         if not result.success:
             raise SolverFailure(f"solver reported {result.status}")
-        if not np.all(np.isfinite(result.z)):
+        if not np.isfinite(result.z).all():
             raise SolverFailure("non-finite solution")
         _, U = self.qp.split(result.z)
         if not self._within_bounds(U):
@@ -406,7 +412,7 @@ class FollowerMpc(LeafSystem):
             # A clearance row switching on or off: new Jacobians now.
             active = self.model.active_rows(X, U, reference)
             refresh = refresh or warm.clearance_active is None or \
-                bool(np.any(active != warm.clearance_active))
+                bool((active != warm.clearance_active).any())
             if refresh:
                 warm.clearance_active = active
         self.qp.linearize(x0, X, U, params, reference, refresh, warm)
@@ -419,13 +425,13 @@ class FollowerMpc(LeafSystem):
             result = self._solve(z_guess, warm, x0, params, reference)
         except SolverFailure:  # counted: the shifted plan is applied
             warm.duals = None
-            command = np.clip(U[0], *self._input_box)
+            command = self._clip(U[0])
             new_plan = np.concatenate([[1.0], self.qp.stack(X, U)])
             solved, iterations = False, 0
         else:
             warm.duals = result.y
             _, U_new = self.qp.split(result.z)
-            command = np.clip(U_new[0], *self._input_box)
+            command = self._clip(U_new[0])
             new_plan = np.concatenate([[1.0], result.z])
             solved, iterations = True, int(result.iterations)
         if recorder is not None:
@@ -438,6 +444,11 @@ class FollowerMpc(LeafSystem):
                     recorder.iterations.append(iterations)
         return command, new_plan, solved, iterations
 
+    def _clip(self, command):
+        # np.clip's dispatch costs twice these two ufuncs.
+        lower, upper = self._input_box
+        return np.minimum(np.maximum(command, lower), upper)
+
     @staticmethod
     def _command_box(model):
         """Per-input box implied by the input constraints (for clipping)."""
@@ -448,9 +459,9 @@ class FollowerMpc(LeafSystem):
 
     def _update(self, context, state):
         discrete = state.get_mutable_discrete_state()
-        plan = context.get_discrete_state(self._plan_index).get_value()
-        faults = context.get_discrete_state(
-            self._fault_index).get_value().copy()
+        values = context.get_discrete_state()
+        plan = values.get_value(self._plan_index)
+        faults = values.get_value(self._fault_index).copy()
         self._bearing_override = self._handled_bearing(context, plan, faults)
         try:
             self.update_extra_state(context, discrete)
@@ -464,10 +475,10 @@ class FollowerMpc(LeafSystem):
             self._draw_port.Eval(context)[0] < self.forced_failure_probability
         command, new_plan, solved, iterations = self.step(
             x0, params, reference, plan, warm, forced)
-        solves, failures, consecutive, _ = context.get_discrete_state(
-            self._statistics_index).get_value()
+        solves, failures, consecutive, _ = values.get_value(
+            self._statistics_index).tolist()
         if solved:
-            consecutive = 0
+            consecutive = 0.0
         else:
             failures, consecutive = failures + 1, consecutive + 1
             faults[4] += forced
@@ -482,15 +493,14 @@ class FollowerMpc(LeafSystem):
         discrete.set_value(self._command_index,
                            self.applied_command(command, discrete))
         discrete.set_value(self._plan_index, new_plan)
-        discrete.set_value(self._statistics_index,
-                           [solves + 1, failures, consecutive, iterations])
+        discrete.set_value(self._statistics_index, np.array(
+            [solves + 1.0, failures, consecutive, iterations]))
         if self.clearance is not None:
             X, U = self.qp.split(new_plan[1:])
             slack = self.model.slack(X, U, reference)
-            _, largest, steps = context.get_discrete_state(
-                self._slack_index).get_value()
-            discrete.set_value(self._slack_index, [
-                slack, max(largest, slack), steps + (slack > 1e-6)])
+            _, largest, steps = values.get_value(self._slack_index).tolist()
+            discrete.set_value(self._slack_index, np.array([
+                slack, max(largest, slack), steps + (slack > 1e-6)]))
 
     def statistics(self, context):
         """The `summary.json` entry from this system's `context` (solves,
