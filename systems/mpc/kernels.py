@@ -657,6 +657,10 @@ def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut):
             Huut[k, i, j] = total
 
 
+#: Guesses of the polytope active set remembered to detect a cycle.
+CYCLE_MEMORY = 4
+
+
 @njit(cache=True)
 def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                               defects, C, lower, upper, mu, max_iterations,
@@ -674,12 +678,17 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     multipliers, read off the gradient, are the rows' multipliers. Held
     rows that depend on others of their stage are released. While no row
     binds no variables change and ``free_factor`` (the factor of the
-    unconstrained problem) is reused. Returns (dx, du, mu, iterations,
-    converged, free_factor, have_free_factor)."""
+    unconstrained problem) is reused. The guess of an iteration depends
+    only on the guess before it, so a guess met again within the last
+    ``CYCLE_MEMORY`` iterations means a cycle: it returns unconverged at
+    once (the caller hands the QP on) instead of running to
+    ``max_iterations``. Returns (dx, du, mu, iterations, converged,
+    free_factor, have_free_factor)."""
     N, nx, nu = Bd.shape
     nc = C.shape[0]
     du = np.zeros((N, nu))
     state = np.zeros((N, nc), dtype=np.int8)  # +1 upper, -1 lower, 0 free
+    seen = np.zeros((CYCLE_MEMORY, N, nc), dtype=np.int8)
     rows = np.zeros((N, nu), dtype=np.int64)
     counts = np.zeros(N, dtype=np.int64)
     Minv = np.zeros((N, nu, nu))
@@ -696,6 +705,11 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                 state[k, i] = _row_state(C, du, mu, lower, upper, k, i)
             counts[k] = _independent_rows(C, state, k, rows[k])
             all_free = all_free and counts[k] == 0
+        for back in range(min(iteration - 1, CYCLE_MEMORY)):
+            if np.array_equal(seen[back], state):
+                return (dx, du, mu, iteration - 1, False, free_factor,
+                        have_free_factor)
+        seen[(iteration - 1) % CYCLE_MEMORY] = state
         if all_free:
             if not have_free_factor:
                 free[:] = True

@@ -158,47 +158,101 @@ class RiccatiBackend:
         qp = self.qp
         N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
         saved, lam, factor = self._warm_start(warm, nc)
-        have_factor = factor is not None
-        if factor is None:  # typed placeholders; have_factor=False
-            factor = self._no_factor()
         try:
-            dX, du, lam, iterations, success, factor, have_factor = \
-                polytope_active_set_solve(
-                    *self._blocks, qp.q[:(N + 1) * nx].reshape(N + 1, nx),
-                    qp.q[(N + 1) * nx:].reshape(N, nu), qp.lower[:nx],
-                    qp.lower[nx:(N + 1) * nx].reshape(N, nx), self.C,
-                    qp.lower[(N + 1) * nx:].reshape(N, nc),
-                    qp.upper[(N + 1) * nx:].reshape(N, nc), lam,
-                    self.max_iterations, factor, have_factor)
+            dX, du, lam, iterations, settled, factor = self._polytope(
+                lam, factor, self.max_iterations)
         except np.linalg.LinAlgError:  # a singular Quu: no solution here
             saved.clear()
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=0, status="singular Riccati step")
-        dz = np.concatenate([dX.ravel(), du.ravel()])
-        settled = success and bool(np.all(np.isfinite(dz)))
-        if warm is not None:
-            warm.solver = {"generation": warm.generation,
-                           "factor": factor if have_factor else None,
-                           "multipliers": lam if settled else None}
         if not settled:
-            return self._solve_by_interior_point(z_guess, iterations)
-        self.path["active" if np.any(lam != 0.0) else "free"] += 1
-        return SolveResult(z=qp.z_bar + dz, y=None, success=True,
-                           iterations=int(iterations), status="solved")
+            result, dX, du, lam = self._solve_by_interior_point(
+                z_guess, iterations, factor)
+            settled = lam is not None
+            if not settled:  # Clarabel's own solution, no multipliers
+                return result
+        else:
+            self.path["active" if np.any(lam != 0.0) else "free"] += 1
+        if warm is not None:
+            warm.solver = {"generation": warm.generation, "factor": factor,
+                           "multipliers": lam}
+        return SolveResult(z=qp.z_bar + np.concatenate([dX.ravel(),
+                                                        du.ravel()]),
+                           y=None, success=True, iterations=int(iterations),
+                           status="solved")
 
-    def _solve_by_interior_point(self, z_guess, iterations):
+    def _polytope(self, mu, factor, max_iterations):
+        """`kernels.polytope_active_set_solve` on the QP from the
+        multipliers `mu` (N, nc) and the unconstrained factor (or None):
+        (dX, du, mu, iterations, settled, factor or None)."""
+        qp = self.qp
+        N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
+        have_factor = factor is not None
+        if factor is None:  # typed placeholders; have_factor=False
+            factor = self._no_factor()
+        dX, du, mu, iterations, success, factor, have_factor = \
+            polytope_active_set_solve(
+                *self._blocks, qp.q[:(N + 1) * nx].reshape(N + 1, nx),
+                qp.q[(N + 1) * nx:].reshape(N, nu), qp.lower[:nx],
+                qp.lower[nx:(N + 1) * nx].reshape(N, nx), self.C,
+                qp.lower[(N + 1) * nx:].reshape(N, nc),
+                qp.upper[(N + 1) * nx:].reshape(N, nc), mu,
+                max_iterations, factor, have_factor)
+        settled = success and bool(np.all(np.isfinite(dX))) and bool(
+            np.all(np.isfinite(du)))
+        return (dX, du, mu, iterations, settled,
+                factor if have_factor else None)
+
+    #: Relative distance (1 + |bound|) within which a row of the fallback's
+    #: solution counts as held, for the active set's polish.
+    HELD_TOLERANCE = 1e-7
+    #: Iterations of the polish (from the right guess it settles in one).
+    POLISH_ITERATIONS = 5
+
+    def _solve_by_interior_point(self, z_guess, iterations, factor):
         """The same QP by the ``fallback`` backend (Clarabel through a
         `MathematicalProgram`, built at the first call): the primal-dual
         active set is fast but, for limits that are no box, not guaranteed
-        to settle (seen only on problems built to be hard; counted in
-        ``path["interior_point"]``). Without a fallback: a failed solve."""
+        to settle: at the thesis' overlapping start (rotors at their
+        limits over most of the horizon) a guess a few rows off can swing
+        over hundreds of rows and cycle between two guesses (counted in
+        ``path["interior_point"]``). The rows the fallback's solution holds
+        then start the active set again (polish): settled, it gives the
+        exact solution and the multipliers that warm-start the next step,
+        which without them started cold and cycled again (208 of the
+        first 2000 steps of `team` were handed on in a row, 40 with the
+        polish). Returns (result, dX, du, multipliers), the last three
+        None when the polish did not settle (then `result` is the
+        fallback's; without a fallback a failed solve)."""
         if self._fallback is None:
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=int(iterations),
-                               status="active set did not settle")
+                               status="active set did not settle"), \
+                None, None, None
         if self._interior_point is None:
             self._interior_point = self._fallback(self.qp)
         self.path["interior_point"] += 1
         result = self._interior_point.solve(z_guess, None)
         result.iterations += int(iterations)
-        return result
+        qp = self.qp
+        N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
+        if not result.success or not np.all(np.isfinite(result.z)):
+            return result, None, None, None
+        rows = (result.z - qp.z_bar)[(N + 1) * nx:].reshape(N, nu) @ \
+            self.C.T
+        lower = qp.lower[(N + 1) * nx:].reshape(N, nc)
+        upper = qp.upper[(N + 1) * nx:].reshape(N, nc)
+        # A held row's multiplier has the sign of its limit; one this
+        # large holds it in the first guess whatever the inputs.
+        guess = np.where(
+            rows > upper - self.HELD_TOLERANCE * (1.0 + np.abs(upper)),
+            1e300, np.where(rows < lower + self.HELD_TOLERANCE * (
+                1.0 + np.abs(lower)), -1e300, 0.0))
+        try:
+            dX, du, lam, _, settled, _ = self._polytope(
+                guess, factor, self.POLISH_ITERATIONS)
+        except np.linalg.LinAlgError:
+            settled = False
+        if not settled:
+            return result, None, None, None
+        return result, dX, du, lam
