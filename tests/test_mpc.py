@@ -583,7 +583,7 @@ def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
     from bearing_formation.systems.mpc.riccati import RiccatiBackend
     from bearing_formation.systems.mpc.solvers import make_backend
     # The leader climbs at 3 m/s: the rotors bind at 20 of 30 stages and
-    # the active set does not settle in 30 iterations.
+    # the active set cycles (it returns as soon as a guess comes back).
     mpc, _, _, _ = _linearized_quadrotor_problem(np.concatenate([
         [2.0, -1.0, 3.0], np.zeros(6), [0, 0, 0, 14.715]]))
     qp = mpc.qp
@@ -593,9 +593,20 @@ def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
     backend = make_backend(qp, "riccati")
     result = backend.solve(qp.z_bar, None)
     assert backend.path["interior_point"] == 1 and result.success
-    assert result.iterations >= backend.max_iterations
+    assert 0 < result.iterations < backend.max_iterations
+    # Polished: the active set from the rows Clarabel's solution holds
+    # settles, so the result is the active set's (exact).
+    assert result.status == "solved"
     clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
-    np.testing.assert_allclose(result.z, clarabel.z, atol=1e-9)
+    np.testing.assert_allclose(result.z, clarabel.z, atol=1e-5)
+
+    def objective(z):  # P holds the upper triangle
+        dz, upper = z - qp.z_bar, qp.P_layout.csc()
+        return dz @ (upper @ dz) - 0.5 * dz @ (upper.diagonal() * dz) + \
+            qp.q @ dz
+    # Exact: no worse than Clarabel's (within its own accuracy).
+    assert objective(result.z) <= objective(clarabel.z) + 1e-9 * abs(
+        objective(clarabel.z))
     values = qp.split(result.z)[1] @ qp.model.input_matrix.T
     assert np.all(values >= qp.model.input_lower - 1e-8)
     assert np.all(values <= qp.model.input_upper + 1e-8)

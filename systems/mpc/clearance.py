@@ -1,6 +1,7 @@
 """Clearance rows of a follower MPC: keep away from obstacles and from the
 agents the follower knows of, as soft constraints in the least-squares
-cost (no change to the QP backends).
+cost, exact through an augmented Lagrangian (no change to the QP
+backends).
 
 Each body i (an obstacle, the leader, an agent that broadcasts its
 position) gives one condition on the velocity of the follower's point q,
@@ -17,15 +18,27 @@ c_min), so it stays above c_min or comes back to it (at alpha = 2/s a gap
 of 0.6 m below c_min shrinks to 0.1 m in 0.9 s). The condition is linear
 in q', which is linear in the MPC's state or input, at every stage.
 
-Softened with a slack: each stage adds the residual s_i = max(0, b_i - n_i
-. q') (b_i = n_i . v_i - alpha (c_i - c_min)), weighted by ``weight``: a
-squared hinge, zero while the condition holds, with the Gauss-Newton
-Jacobian -n_i dq'/d(x, u) where it binds and zero where it does not. The
-QP always has a solution; the slack left at the solution (m/s of barrier
-violation) is what `slack` returns and the follower reports. A quadratic
-penalty is not exact: against a cost pulling with weight W_v on the
-velocity, a fraction about W_v / (W_v + weight) of the demanded velocity
-change is given up (1.6 % for the quadrotor's 16500 at 1e6).
+Softened by an augmented Lagrangian: each stage adds the residual s_i =
+max(0, b_i + o_i - n_i . q'), weighted by ``weight`` w, with o_i = mu_i / w
+the stage's multiplier estimate mu_i in m/s (``clearance_offsets`` of the
+reference; zero: the plain squared hinge), and the Gauss-Newton Jacobian
+-n_i dq'/d(x, u) where it binds, zero where it does not. The QP stays an
+unconstrained least squares in these rows (no change to the QP
+backends), so it always has a solution. After each real-time iteration
+the estimate takes the residual at the new plan, o <- min(o_max, max(0,
+b + o - n . q')) (mu <- max(0, mu + w (b - n . q')), the method of
+multipliers), and shifts by one stage with the plan (`FollowerMpc.step`).
+Where the condition can hold, the estimate converges to the condition's
+multiplier and the violation to zero: the penalty is exact (a squared
+hinge alone, o = 0, gives up a fraction about W_v / (W_v + w) of the
+demanded velocity change against a tracking weight W_v: 1.6 % for the
+quadrotor's 16500 at 1e6; the estimate takes that back at the same rate
+per step). Where it cannot (an obstacle on the formation point, two
+bodies pushing from both sides), the estimate stops at o_max = mu_max / w
+(``max_multiplier`` mu_max): then the rows act as an exact L1 penalty of
+weight mu_max plus the hinge, the violation stays bounded and is used, and
+the run goes on. The violation left at the plan, max(0, b - n . q') (m/s),
+is what `slack` returns and the follower reports.
 
 q is the follower's own position (its own state estimate: odometry) for a
 quadrotor and, for a unicycle, the point ``look_ahead`` ahead of its axle
@@ -53,10 +66,12 @@ class ClearanceRows:
 
     ``obstacles``: `ObstacleSpec`s (exact signed distances); ``radius``:
     the follower's own; ``clearance``: c_min [m]; ``rate``: alpha [1/s];
-    ``weight``: of the squared slack; ``leader``: a `KnownBody` (positions
-    from the bearing and d, velocity from the message) or None;
-    ``neighbours``: `KnownBody`s whose position and velocity arrive on the
-    follower's ``neighbour_states`` input.
+    ``weight``: of the squared residual; ``max_multiplier``: mu_max, the
+    cap of the multiplier estimates (0: the plain squared hinge, not
+    exact); ``leader``: a `KnownBody` (positions from the bearing and d,
+    velocity from the message) or None; ``neighbours``: `KnownBody`s whose
+    position and velocity arrive on the follower's ``neighbour_states``
+    input.
     """
 
     #: Margin on a follower's speed bound for `clearance_far`: the plan's
@@ -65,7 +80,7 @@ class ClearanceRows:
 
     def __init__(self, obstacles=(), radius=0.3, clearance=0.1, rate=2.0,
                  weight=1.0e6, leader=None, neighbours=(), look_ahead=0.0,
-                 ramp=None):
+                 ramp=None, max_multiplier=1.0e6):
         for name, value in (("radius", radius), ("rate", rate),
                             ("weight", weight)):
             if not np.isfinite(value) or value <= 0:
@@ -74,9 +89,11 @@ class ClearanceRows:
         if not np.isfinite(clearance) or clearance < 0:
             raise ValueError(f"clearance must be non-negative, got "
                              f"{clearance!r}")
-        if not np.isfinite(look_ahead) or look_ahead < 0:
-            raise ValueError(f"look_ahead must be non-negative, got "
-                             f"{look_ahead!r}")
+        for name, value in (("look_ahead", look_ahead),
+                            ("max_multiplier", max_multiplier)):
+            if not np.isfinite(value) or value < 0:
+                raise ValueError(f"clearance {name} must be non-negative "
+                                 f"and finite, got {value!r}")
         self.obstacles = tuple(obstacles)
         self.radius = float(radius) + float(look_ahead)
         self.clearance = float(clearance)
@@ -85,6 +102,8 @@ class ClearanceRows:
         self.leader = leader
         self.neighbours = tuple(neighbours)
         self.look_ahead = float(look_ahead)
+        #: Cap o_max [m/s] of the multiplier estimates over the weight.
+        self.max_offset = float(max_multiplier) / self.weight
         self.ramp = None if ramp is None else float(ramp)
         self.bodies = tuple(o.name for o in self.obstacles) + (
             (leader.name,) if leader is not None else ()) + tuple(
@@ -161,10 +180,11 @@ class ClearanceRows:
         return normals, bounds, gaps
 
 
-def _slack(normals, bounds, velocity):
-    """The violation max(0, b - n . q') (M, K) of each row at each stage
-    (normals (1, K, 3); bounds (M, K), or (1, K) held)."""
-    return np.maximum(bounds - velocity @ normals[0].T, 0.0)
+def _slack(normals, bounds, velocity, offsets=0.0):
+    """The violation max(0, b + o - n . q') (M, K) of each row at each
+    stage (normals (1, K, 3); bounds (M, K), or (1, K) held; offsets o
+    (M, K) the multiplier estimates, 0 for the violation itself)."""
+    return np.maximum(bounds + offsets - velocity @ normals[0].T, 0.0)
 
 
 class ClearanceModel:
@@ -174,7 +194,8 @@ class ClearanceModel:
     ``point_velocity(x, u) -> (q' (M, 3), dq'/dx (M, 3, nx), dq'/du (M, 3,
     nu))``, with the structural ``x_columns`` and ``u_columns`` it depends
     on. The reference carries ``clearance_normals`` (K, 3) and
-    ``clearance_bounds`` (N, K) from `ClearanceRows.reference`.
+    ``clearance_bounds`` (N, K) from `ClearanceRows.reference`, and
+    ``clearance_offsets`` (N, K) from `with_offsets` (absent: zeros).
     """
 
     def __init__(self, model, rows, point_velocity, x_columns, u_columns):
@@ -202,7 +223,8 @@ class ClearanceModel:
         else:
             normals = ref["clearance_normals"]
             velocity, dx, du = self._point_velocity(x, u)
-            slack = _slack(normals, ref["clearance_bounds"], velocity)
+            slack = _slack(normals, ref["clearance_bounds"], velocity,
+                           ref.get("clearance_offsets", 0.0))
             active = slack > 0.0
         r = np.concatenate([r, slack], axis=1)
         if not jacobians:
@@ -226,15 +248,35 @@ class ClearanceModel:
         return float(slack.max()) if slack.size else 0.0
 
     def active_rows(self, X, U, ref):
-        """Which rows bind at some stage of the plan (K,): the Jacobians
-        are refreshed when this set changes (a row switching on between
+        """Which rows bind at some stage of the plan (K,) (their residual,
+        with the multiplier estimates, is positive): the Jacobians are
+        refreshed when this set changes (a row switching on between
         refreshes would have a zero Jacobian)."""
+        return np.any(self.offsets(X, U, ref) > 0.0, axis=0)
+
+    def offsets(self, X, U, ref):
+        """The multiplier estimates (N, K) [m/s] after an iteration that
+        planned (X, U): the residuals max(0, b + o - n . q') at the plan,
+        capped at ``rows.max_offset`` (zero where no row can bind)."""
         if ref.get("clearance_far", False):
-            return np.zeros(self.rows.count, dtype=bool)
+            return np.zeros((U.shape[0], self.rows.count))
         velocity = self._point_velocity(X[:U.shape[0]], U)[0]
-        return np.any(_slack(ref["clearance_normals"],
-                             ref["clearance_bounds"], velocity) > 0.0,
-                      axis=0)
+        return np.minimum(_slack(
+            ref["clearance_normals"], ref["clearance_bounds"], velocity,
+            ref.get("clearance_offsets", 0.0)), self.rows.max_offset)
+
+    def with_offsets(self, reference, offsets):
+        """`reference` with the estimates `offsets` (N, K) of the last
+        iteration shifted by one stage, the last repeated, as
+        ``clearance_offsets`` (zeros for None, a cold start, and where no
+        row can bind: their multipliers are zero, and the skip stays
+        exact)."""
+        if offsets is None or reference.get("clearance_far", False):
+            shifted = np.zeros((len(reference["clearance_bounds"]),
+                                self.rows.count))
+        else:
+            shifted = np.concatenate([offsets[1:], offsets[-1:]])
+        return dict(reference, clearance_offsets=shifted)
 
 
 def quadrotor_point_velocity(x, u):

@@ -91,6 +91,9 @@ class WarmStart:
         self.steps_since_refresh = 0
         self.solver = {}  # the backend's own: multipliers, factor, rho
         self.clearance_active = None  # rows binding at the last refresh
+        # The clearance rows' multiplier estimates (N, K) [m/s] of the
+        # last plan, unshifted (`ClearanceModel.offsets`).
+        self.clearance_offsets = None
 
     def __deepcopy__(self, memo):
         other = WarmStart.__new__(WarmStart)
@@ -403,6 +406,8 @@ class FollowerMpc(LeafSystem):
         refresh = warm.jacobians is None or \
             warm.steps_since_refresh >= self.jacobian_interval
         if self.clearance is not None:
+            reference = self.model.with_offsets(reference,
+                                                warm.clearance_offsets)
             # A clearance row switching on or off: new Jacobians now.
             active = self.model.active_rows(X, U, reference)
             refresh = refresh or warm.clearance_active is None or \
@@ -428,6 +433,11 @@ class FollowerMpc(LeafSystem):
             command = np.clip(U_new[0], *self._input_box)
             new_plan = np.concatenate([[1.0], result.z])
             solved, iterations = True, int(result.iterations)
+        if self.clearance is not None:  # the multiplier update
+            X_new, U_new = self.qp.split(new_plan[1:])
+            warm.clearance_offsets = self.model.offsets(X_new, U_new,
+                                                        reference) \
+                if solved else reference["clearance_offsets"]
         if recorder is not None:
             done = time.perf_counter()
             recorder.step_times.append(done - start)

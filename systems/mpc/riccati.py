@@ -205,7 +205,7 @@ class RiccatiBackend:
 
     #: Relative distance (1 + |bound|) within which a row of the fallback's
     #: solution counts as held, for the active set's polish.
-    HELD_TOLERANCE = 1e-7
+    HELD_TOLERANCE = 1e-6
     #: Iterations of the polish (from the right guess it settles in one).
     POLISH_ITERATIONS = 5
 
