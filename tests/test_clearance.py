@@ -295,6 +295,61 @@ def test_projected_reference_meets_the_condition():
         normals, np.array([0.0]), value, np.eye(3), np.ones(3)), value)
 
 
+def _pushed_at_a_wall(max_multiplier, steps=400):
+    """A quadrotor follower at rest 0.1 m (its c_min) from a wall, its
+    velocity reference pushing it in at 0.5 m/s, in closed loop with its
+    own prediction model: (largest slack [m/s] of the last 100 plans,
+    clearance [m] at the end)."""
+    from bearing_formation.systems.mpc.clearance import ClearanceRows
+    from bearing_formation.systems.mpc.follower import WarmStart
+    from bearing_formation.systems.mpc.quadrotor_follower import (
+        QuadrotorFollowerMpc)
+    wall = ObstacleSpec("wall", "box", (1.0, 0.0, 1.0), size=(0.2, 4, 4))
+    rows = ClearanceRows([wall], radius=0.3, ramp=2.0,
+                         max_multiplier=max_multiplier)
+    mpc = QuadrotorFollowerMpc(clearance=rows, jacobian_interval=10)
+    params = mpc.model.params
+    state = np.zeros(12)
+    state[0:3] = (0.5, 0.0, 1.0)
+    bearing = mpc.desired_bearing.copy()
+    message = np.zeros(13)
+    message[12] = params.mass * params.gravity
+    plan, warm, slack = np.zeros(mpc.qp.n + 1), WarmStart(), []
+    for _ in range(steps):
+        x0, p, reference = mpc.problem(state, bearing, message, 1.0)
+        reference["velocity_reference"] = np.array([[0.5, 0.0, 0.0]])
+        command, plan, solved, _ = mpc.step(x0, p, reference, plan, warm)
+        assert solved
+        slack.append(mpc.model.slack(*mpc.qp.split(plan[1:]), reference))
+        x1 = mpc.model.rk4(x0[None], command[None], p, mpc.qp.h, False)[0][0]
+        state[0:3] += mpc.qp.h * 0.5 * (x0[3:6] + x1[3:6])
+        state[3:6], state[6:9], state[9:12] = x1[9:12], x1[3:6], x1[6:9]
+        bearing = x1[0:3] / np.linalg.norm(x1[0:3])
+    return max(slack[-100:]), wall.signed_distance(state[0:3]) - 0.3
+
+
+def test_the_clearance_penalty_is_exact():
+    # The multiplier estimates take back what the squared hinge gives up:
+    # no violation left at the plan, and the follower holds its c_min.
+    slack, clearance = _pushed_at_a_wall(1.0e6)
+    assert slack < 1e-6
+    assert clearance > 0.1 - 1e-5
+    # The squared hinge alone (no multipliers) gives up about 1.6 % of the
+    # 0.5 m/s push (16500 / (16500 + 1e6)) and creeps into its c_min.
+    slack, clearance = _pushed_at_a_wall(0.0)
+    assert 0.6 * 0.0082 < slack < 1.5 * 0.0082
+    assert clearance < 0.1 - 1e-3
+
+
+def test_bad_clearance_settings_raise_naming_the_value():
+    from bearing_formation.systems.mpc.clearance import ClearanceRows
+    with pytest.raises(ValueError, match=r"max_multiplier must be "
+                       r"non-negative and finite, got -1"):
+        ClearanceRows(max_multiplier=-1)
+    with pytest.raises(ValueError, match=r"weight must be positive"):
+        ClearanceRows(weight=0.0)
+
+
 def test_obstacle_at_the_formation_point_uses_slack_and_runs_on():
     from bearing_formation.diagrams.build import build
     from bearing_formation.diagrams.metrics import summarize
