@@ -112,6 +112,12 @@ DEFAULT_CLEARANCE = 0.1
 QUADROTOR_RAMP = 2.0
 #: Look-ahead of a unicycle's clearance point [m] (see `clearance.py`).
 UNICYCLE_LOOK_AHEAD = 0.1
+#: Cap of a unicycle's clearance multipliers: ten times its largest stage
+#: weight (in `team-obstacles` its rows' peak at 3.3e3 round a pillar,
+#: and reach the cap in one transient of ugv_2). At 1e5 and above, in `ugv-ugv` (the follower cannot back off its leader
+#: as fast as the rows ask) the estimates grew to 7e4 and the box active
+#: set stopped settling (370 failed steps in 5 s).
+UNICYCLE_MAX_MULTIPLIER = 1.0e4
 
 
 def clearance_rows(scenario, follower, leader):
@@ -134,7 +140,9 @@ def clearance_rows(scenario, follower, leader):
         neighbours=neighbours,
         look_ahead=UNICYCLE_LOOK_AHEAD if follower.kind == "unicycle"
         else 0.0,
-        ramp=QUADROTOR_RAMP if follower.kind == "quadrotor" else None)
+        ramp=QUADROTOR_RAMP if follower.kind == "quadrotor" else None,
+        **({"max_multiplier": UNICYCLE_MAX_MULTIPLIER}
+           if follower.kind == "unicycle" else {}))
 
 
 def _neighbour_states(builder, built, follower, neighbours):
