@@ -456,11 +456,10 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
 
 
 @njit(cache=True)
-def _held_multipliers(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, dx, w, free):
-    """Multipliers of the held inputs: minus the gradient of the cost in
-    them at (dx, w), through the dynamics (one adjoint sweep); zero for
-    the free ones."""
-    N, nx, nu = Bd.shape
+def _cost_gradients(Hxx, Hxu, Huu, HN, gx, gu, dx, w):
+    """The gradients of the cost at (dx, w) in the states (N+1, nx) and the
+    inputs (N, nu), the dynamics ignored."""
+    N, nx, nu = Hxu.shape
     lin_x = np.empty((N + 1, nx))
     lin_u = np.empty((N, nu))
     for k in range(N):
@@ -483,7 +482,17 @@ def _held_multipliers(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, dx, w, free):
         for j in range(nx):
             total += HN[i, j] * dx[N, j]
         lin_x[N, i] = total
-    lam = -adjoint_sweep(Ad, Bd, lin_x, lin_u)
+    return lin_x, lin_u
+
+
+@njit(cache=True)
+def _held_multipliers(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, dx, w, free):
+    """Multipliers of the held inputs: minus the gradient of the cost in
+    them at (dx, w), through the dynamics (one adjoint sweep); zero for
+    the free ones."""
+    N, nu = w.shape
+    lam = -adjoint_sweep(Ad, Bd, *_cost_gradients(Hxx, Hxu, Huu, HN, gx, gu,
+                                                   dx, w))
     for k in range(N):
         for i in range(nu):
             if free[k, i]:
@@ -783,6 +792,271 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     return dx, du, mu, max_iterations, False, free_factor, have_free_factor
 
 
+
+@njit(cache=True)
+def _rollout(Ad, Bd, gap, defects, du):
+    """The states of the linearised dynamics from dx_0 = gap under du."""
+    N, nx, nu = Bd.shape
+    dx = np.empty((N + 1, nx))
+    dx[0] = gap
+    for k in range(N):
+        for i in range(nx):
+            total = defects[k, i]
+            for j in range(nx):
+                total += Ad[k, i, j] * dx[k, j]
+            for j in range(nu):
+                total += Bd[k, i, j] * du[k, j]
+            dx[k + 1, i] = total
+    return dx
+
+
+@njit(cache=True)
+def _newton_gradient(C, lin_u, side, residual, slack, dual, target, out):
+    """lin_u + sum over the finite sides j of the rows of g_j^T (D_j r_j +
+    target_j / s_j) (g_j = +-C_i, D_j = z_j / s_j, r_j the limit's
+    residual): the input gradient of the Newton step of
+    `interior_point_solve` as a linear-quadratic problem."""
+    N, nu = lin_u.shape
+    nc = C.shape[0]
+    for k in range(N):
+        for j in range(nu):
+            out[k, j] = lin_u[k, j]
+        for i in range(nc):
+            for e in range(2):
+                if not side[k, i, e]:
+                    continue
+                s = slack[k, i, e]
+                c = (dual[k, i, e] * residual[k, i, e] + target[k, i, e]) / s
+                if e == 1:
+                    c = -c
+                for j in range(nu):
+                    out[k, j] += c * C[i, j]
+
+
+#: Fraction of the way to the boundary an interior point step goes at most.
+TO_BOUNDARY = 0.995
+#: The interior point's start, relative to the limits' and the gradients'
+#: sizes (on the hand-offs of `team`: 6 iterations median, 8 at most;
+#: 28 and 41 from unit multipliers, far below the solution's).
+START = 0.1
+
+
+@njit(cache=True)
+def interior_point_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, C,
+                         lower, upper, max_iterations, tolerance,
+                         polish_tolerance, polish_iterations):
+    """Mehrotra predictor-corrector interior point on the linear-quadratic
+    problem with input limits lower <= C du_k <= upper (lower, upper
+    (N, nc), infinite for none), in Riccati form: each finite side j of a
+    row (g_j du <= h_j with g = C_i, h = upper or g = -C_i, h = -lower)
+    has a slack s_j and multiplier z_j; eliminating them leaves a
+    linear-quadratic problem in the step with the input Hessians
+    Huu_k + C^T D_k C, D_k = diag(z / s), so that each iteration is one
+    `riccati_factor` and two `riccati_solve` (predictor and corrector).
+    The step is solved for, not the new point: its rounding errors are
+    relative to the step, which the slacks of held rows (near zero) need.
+    The dynamics hold at every iterate (the start is a rollout), one step
+    length for primal and dual (`TO_BOUNDARY`).
+
+    The error is the largest of the limits' residual, the gradient of the
+    Lagrangian in the inputs (through the dynamics, one adjoint sweep) and
+    the largest s_j z_j, relative to the limits', the gradients' and both
+    sizes. Below ``polish_tolerance`` the rows whose multiplier exceeds
+    their slack (both relative) start `polytope_active_set_solve`
+    (``polish_iterations``) whenever they changed: settled, its exact
+    solution is returned. Near the solution the barrier's Hessian is so
+    ill-conditioned that the residuals stop falling (the limits' residual
+    times z / s is rounding noise) and then grow: the polish is what
+    makes the solution exact. Below ``tolerance`` (or a Riccati step
+    failing, or ``max_iterations``) the interior point's own iterate is
+    returned. Returns (dx, du, multipliers (N, nc) signed as the active
+    set's: z_upper - z_lower, iterations, converged, polished)."""
+    N, nx, nu = Bd.shape
+    nc = C.shape[0]
+    side = np.zeros((N, nc, 2), dtype=np.bool_)  # (upper, lower) finite
+    h = np.zeros((N, nc, 2))
+    limit_scale = 1.0
+    count = 0
+    for k in range(N):
+        for i in range(nc):
+            for e in range(2):
+                bound = upper[k, i] if e == 0 else -lower[k, i]
+                if np.isfinite(bound):
+                    side[k, i, e] = True
+                    h[k, i, e] = bound
+                    count += 1
+                    limit_scale = max(limit_scale, abs(bound))
+    count = max(count, 1)
+    du = np.zeros((N, nu))
+    dx = _rollout(Ad, Bd, gap, defects, du)
+    lin_x, lin_u = _cost_gradients(Hxx, Hxu, Huu, HN, gx, gu, dx, du)
+    gradient_scale = max(1.0, np.max(np.abs(lin_x)), np.max(np.abs(lin_u)))
+    # Start: the slacks the limits' distances from du = 0 (at least
+    # `START` of their size), the multipliers `START` of the gradients.
+    s = np.ones((N, nc, 2))
+    z = np.ones((N, nc, 2))
+    for k in range(N):
+        for i in range(nc):
+            for e in range(2):
+                if side[k, i, e]:
+                    s[k, i, e] = max(h[k, i, e], START * (1.0 + abs(
+                        h[k, i, e])))
+                    z[k, i, e] = START * gradient_scale
+                else:
+                    z[k, i, e] = 0.0
+    residual = np.zeros((N, nc, 2))  # g du + s - h
+    ds, dz = np.zeros((N, nc, 2)), np.zeros((N, nc, 2))
+    target = np.zeros((N, nc, 2))
+    multipliers = np.zeros((N, nc))
+    Hb = np.empty_like(Huu)
+    gb = np.empty_like(gu)
+    free = np.ones((N, nu), dtype=np.bool_)
+    fixed = np.zeros((N, nu))
+    no_gap, no_defects = np.zeros(nx), np.zeros((N, nx))
+    held = np.zeros((N, nc))  # the last polish's guess
+    free_factor = (np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
+                   np.zeros((N, nu, nx)), np.zeros((N, nu, nx)))
+    best = np.inf  # the smallest error met, and its iterate
+    best_dx, best_du = dx.copy(), du.copy()
+    best_multipliers = np.zeros((N, nc))
+    iteration = 0
+    for iteration in range(max_iterations + 1):
+        mu = 0.0
+        primal = 0.0
+        worst = 0.0  # the largest s_j z_j
+        largest = 1.0  # the largest multiplier
+        for k in range(N):
+            for i in range(nc):
+                value = 0.0
+                for j in range(nu):
+                    value += C[i, j] * du[k, j]
+                for e in range(2):
+                    if side[k, i, e]:
+                        r = (value if e == 0 else -value) + s[k, i, e] - \
+                            h[k, i, e]
+                        residual[k, i, e] = r
+                        primal = max(primal, abs(r))
+                        mu += s[k, i, e] * z[k, i, e]
+                        worst = max(worst, s[k, i, e] * z[k, i, e])
+                        largest = max(largest, z[k, i, e])
+                multipliers[k, i] = z[k, i, 0] - z[k, i, 1]
+        mu /= count
+        lin_x, lin_u = _cost_gradients(Hxx, Hxu, Huu, HN, gx, gu, dx, du)
+        reduced = adjoint_sweep(Ad, Bd, lin_x, lin_u)
+        dual, dual_scale = 0.0, 1.0
+        for k in range(N):
+            for j in range(nu):
+                total = 0.0
+                for i in range(nc):
+                    total += C[i, j] * multipliers[k, i]
+                dual_scale = max(dual_scale, abs(total), abs(reduced[k, j]))
+                dual = max(dual, abs(reduced[k, j] + total))
+        error = max(primal / limit_scale, dual / dual_scale,
+                    worst / (limit_scale * largest))
+        if error <= polish_tolerance:
+            # Held: a multiplier larger than its slack, both relative.
+            changed = False
+            for k in range(N):
+                for i in range(nc):
+                    state = 0.0
+                    if side[k, i, 0] and z[k, i, 0] * limit_scale > s[
+                            k, i, 0] * largest:
+                        state = 1e300  # held whatever the inputs
+                    elif side[k, i, 1] and z[k, i, 1] * limit_scale > s[
+                            k, i, 1] * largest:
+                        state = -1e300
+                    changed = changed or state != held[k, i]
+                    held[k, i] = state
+            settled = False
+            if changed:
+                try:
+                    pdx, pdu, pmu, _, settled, _, _ = \
+                        polytope_active_set_solve(
+                            Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects,
+                            C, lower, upper, held, polish_iterations,
+                            free_factor, False)
+                except Exception:  # a singular Riccati step
+                    settled = False
+                if settled:
+                    return pdx, pdu, pmu, iteration, True, True
+        if error < best:  # kept: the residuals grow again near the end
+            best = error
+            best_dx[:], best_du[:] = dx, du
+            best_multipliers[:] = multipliers
+        if error <= tolerance or error > 1e3 * best:
+            break
+        if iteration == max_iterations:
+            break
+        for k in range(N):  # Huu + C^T D C
+            for a in range(nu):
+                for b in range(nu):
+                    Hb[k, a, b] = Huu[k, a, b]
+            for i in range(nc):
+                d = z[k, i, 0] / s[k, i, 0] + z[k, i, 1] / s[k, i, 1]
+                for a in range(nu):
+                    ca = d * C[i, a]
+                    for b in range(nu):
+                        Hb[k, a, b] += ca * C[i, b]
+        try:
+            factor = riccati_factor(Ad, Bd, Hxx, Hxu, Hb, HN, free)
+        except Exception:  # the barrier's Hessian lost its definiteness
+            break
+        # Predictor (affine scaling: target 0), then the corrector with
+        # the centring target sigma mu - ds_aff dz_aff.
+        target[:] = 0.0
+        for phase in range(2):
+            _newton_gradient(C, lin_u, side, residual, s, z, target, gb)
+            ddx, ddu = riccati_solve(Ad, Bd, Hxu, Hb, factor, free, fixed,
+                                     lin_x, gb, no_gap, no_defects)
+            alpha = 1.0
+            for k in range(N):
+                for i in range(nc):
+                    value = 0.0
+                    for j in range(nu):
+                        value += C[i, j] * ddu[k, j]
+                    for e in range(2):
+                        if not side[k, i, e]:
+                            continue
+                        # ds = -r - g ddu; S dz + Z ds = target - s z.
+                        step = -residual[k, i, e] - (
+                            value if e == 0 else -value)
+                        ds[k, i, e] = step
+                        dz[k, i, e] = (target[k, i, e] - s[k, i, e] * z[
+                            k, i, e] - z[k, i, e] * step) / s[k, i, e]
+                        if step < 0.0:
+                            alpha = min(alpha, -s[k, i, e] / step)
+                        if dz[k, i, e] < 0.0:
+                            alpha = min(alpha, -z[k, i, e] / dz[k, i, e])
+            if phase == 1:
+                break
+            mu_affine = 0.0
+            for k in range(N):
+                for i in range(nc):
+                    for e in range(2):
+                        mu_affine += (s[k, i, e] + alpha * ds[k, i, e]) * (
+                            z[k, i, e] + alpha * dz[k, i, e])
+            sigma = min(1.0, (mu_affine / count / mu) ** 3)
+            for k in range(N):
+                for i in range(nc):
+                    for e in range(2):
+                        target[k, i, e] = sigma * mu - ds[k, i, e] * dz[
+                            k, i, e] if side[k, i, e] else 0.0
+        alpha = min(1.0, TO_BOUNDARY * alpha)
+        for k in range(N):
+            for j in range(nu):
+                du[k, j] += alpha * ddu[k, j]
+            for i in range(nc):
+                for e in range(2):
+                    if side[k, i, e]:
+                        s[k, i, e] += alpha * ds[k, i, e]
+                        z[k, i, e] += alpha * dz[k, i, e]
+        for k in range(N + 1):
+            for j in range(nx):
+                dx[k, j] += alpha * ddx[k, j]
+    return (best_dx, best_du, best_multipliers, iteration, best <= tolerance,
+            False)
+
+
 _LOADED = False
 
 
@@ -812,4 +1086,8 @@ def load():
             Ad, Bd, Hxx, Hxu, Huu, np.eye(2), np.zeros((2, 2)), du, gap,
             defects, C, np.full((1, 2), -1.0), np.full((1, 2), np.inf),
             np.zeros((1, 2)), 3, factor, have_factor)
+    interior_point_solve(Ad, Bd, Hxx, Hxu, Huu, np.eye(2), np.zeros((2, 2)),
+                         du, gap, defects, np.array([[1.0], [2.0]]),
+                         np.full((1, 2), -1.0), np.full((1, 2), np.inf), 3,
+                         1e-8, 1e-6, 3)
     _LOADED = True

@@ -38,6 +38,7 @@ import numpy as np
 from bearing_formation.systems.mpc.kernels import (
     active_set_solve,
     changed_inputs,
+    interior_point_solve,
     load,
     polytope_active_set_solve,
 )
@@ -49,8 +50,9 @@ class RiccatiBackend:
 
     ``path`` counts the solves by the number of limits binding: "free"
     (none) and "active" (some), and those handed to an interior point
-    method ("interior_point", general limits only, see
-    `_solve_by_interior_point`)."""
+    method (general limits only, see `_solve_by_interior_point`):
+    "interior_point" (the compiled one) and, of those, "clarabel" (its
+    solution not polished: the fallback's)."""
 
     def __init__(self, qp, max_iterations=30, fallback=None):
         self.qp = qp
@@ -72,8 +74,9 @@ class RiccatiBackend:
         # For general limits: makes the backend that takes a QP whose
         # active set did not settle (`make_backend` gives Clarabel's).
         self._fallback = fallback
-        self._interior_point = None  # scratch: built at its first use
-        self.path = {"free": 0, "active": 0, "interior_point": 0}
+        self._fallback_backend = None  # built at its first use
+        self.path = {"free": 0, "active": 0, "interior_point": 0,
+                     "clarabel": 0}
 
     def _prepare(self):
         """Stage blocks of the new matrices, in w = C u."""
@@ -170,6 +173,7 @@ class RiccatiBackend:
             settled = lam is not None
             if not settled:  # Clarabel's own solution, no multipliers
                 return result
+            iterations = result.iterations
         else:
             self.path["active" if np.any(lam != 0.0) else "free"] += 1
         if warm is not None:
@@ -207,51 +211,86 @@ class RiccatiBackend:
     HELD_TOLERANCE = 1e-6
     #: Iterations of the polish (from the right guess it settles in one).
     POLISH_ITERATIONS = 5
+    #: Iterations and relative tolerance of the compiled interior point,
+    #: and its error from which its held rows start the polish.
+    INTERIOR_POINT_ITERATIONS = 25
+    INTERIOR_POINT_TOLERANCE = 1e-9
+    POLISH_TOLERANCE = 1e-6
 
     def _solve_by_interior_point(self, z_guess, iterations, factor):
-        """The same QP by the ``fallback`` backend (Clarabel through a
-        `MathematicalProgram`, built at the first call): the primal-dual
-        active set is fast but, for limits that are no box, not guaranteed
-        to settle: at the thesis' overlapping start (rotors at their
-        limits over most of the horizon) a guess a few rows off can swing
-        over hundreds of rows and cycle between two guesses (counted in
-        ``path["interior_point"]``). The rows the fallback's solution holds
-        then start the active set again (polish): settled, it gives the
-        exact solution and the multipliers that warm-start the next step,
-        which without them started cold and cycled again (208 of the
-        first 2000 steps of `team` were handed on in a row, 40 with the
-        polish). Returns (result, dX, du, multipliers), the last three
-        None when the polish did not settle (then `result` is the
-        fallback's; without a fallback a failed solve)."""
+        """The same QP by an interior point method: the primal-dual active
+        set is fast but, for limits that are no box, not guaranteed to
+        settle: at the thesis' overlapping start (rotors at their limits
+        over most of the horizon) a guess a few rows off can swing over
+        hundreds of rows and cycle between two guesses. The rows an
+        interior point's solution holds then start the active set again
+        (polish): settled, it gives the exact solution and the multipliers
+        that warm-start the next step, which without them started cold and
+        cycled again (208 of the first 2000 steps of `team` were handed on
+        in a row, 40 with the polish).
+
+        First the compiled interior point in Riccati form
+        (`kernels.interior_point_solve`, ``path["interior_point"]``): 7
+        iterations (median) of one Riccati factor each, polished inside
+        (about 2 ms). Its own iterate is not used: near the solution its
+        residuals stall at an objective up to 1e-3 relative above the
+        optimum (the barrier's Hessian, ill-conditioned, times the limits'
+        rounding noise), so a QP whose polish does not settle goes to the
+        ``fallback`` backend (Clarabel through a `MathematicalProgram`,
+        built at its first use, 20-30 ms; ``path["clarabel"]``), whose
+        held rows (within `HELD_TOLERANCE`) are polished in turn. Returns
+        (result, dX, du, multipliers), the last three None when neither
+        polish settled (then `result` is the fallback's; without a
+        fallback a failed solve)."""
+        qp = self.qp
+        N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
+        self.path["interior_point"] += 1
+        lower = qp.lower[(N + 1) * nx:].reshape(N, nc)
+        upper = qp.upper[(N + 1) * nx:].reshape(N, nc)
+        dX, du, lam, steps, _, polished = interior_point_solve(
+            *self._blocks, qp.q[:(N + 1) * nx].reshape(N + 1, nx),
+            qp.q[(N + 1) * nx:].reshape(N, nu), qp.lower[:nx],
+            qp.lower[nx:(N + 1) * nx].reshape(N, nx), self.C, lower, upper,
+            self.INTERIOR_POINT_ITERATIONS, self.INTERIOR_POINT_TOLERANCE,
+            self.POLISH_TOLERANCE, self.POLISH_ITERATIONS)
+        iterations += int(steps)
+        if polished:
+            return SolveResult(
+                z=qp.z_bar + np.concatenate([dX.ravel(), du.ravel()]),
+                y=None, success=True, iterations=int(iterations),
+                status="solved"), dX, du, lam
         if self._fallback is None:
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=int(iterations),
-                               status="active set did not settle"), \
+                               status="interior point not polished"), \
                 None, None, None
-        if self._interior_point is None:
-            self._interior_point = self._fallback(self.qp)
-        self.path["interior_point"] += 1
-        result = self._interior_point.solve(z_guess, None)
+        if self._fallback_backend is None:
+            self._fallback_backend = self._fallback(self.qp)
+        self.path["clarabel"] += 1
+        result = self._fallback_backend.solve(z_guess, None)
         result.iterations += int(iterations)
-        qp = self.qp
-        N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
         if not result.success or not np.all(np.isfinite(result.z)):
             return result, None, None, None
         rows = (result.z - qp.z_bar)[(N + 1) * nx:].reshape(N, nu) @ \
             self.C.T
-        lower = qp.lower[(N + 1) * nx:].reshape(N, nc)
-        upper = qp.upper[(N + 1) * nx:].reshape(N, nc)
+        held = np.where(
+            rows > upper - self.HELD_TOLERANCE * (1.0 + np.abs(upper)),
+            1.0, np.where(rows < lower + self.HELD_TOLERANCE * (
+                1.0 + np.abs(lower)), -1.0, 0.0))
+        polished = self._polish(held, factor)
+        if polished is None:
+            return result, None, None, None
+        return (result, *polished)
+
+    def _polish(self, held, factor):
+        """The active set from the rows ``held`` (N, nc: +1 at the upper
+        limit, -1 at the lower one, 0 free): (dX, du, multipliers) when it
+        settles, else None."""
         # A held row's multiplier has the sign of its limit; one this
         # large holds it in the first guess whatever the inputs.
-        guess = np.where(
-            rows > upper - self.HELD_TOLERANCE * (1.0 + np.abs(upper)),
-            1e300, np.where(rows < lower + self.HELD_TOLERANCE * (
-                1.0 + np.abs(lower)), -1e300, 0.0))
         try:
             dX, du, lam, _, settled, _ = self._polytope(
-                guess, factor, self.POLISH_ITERATIONS)
+                1e300 * held, factor, self.POLISH_ITERATIONS)
         except np.linalg.LinAlgError:
-            settled = False
-        if not settled:
-            return result, None, None, None
-        return result, dX, du, lam
+            return None
+        return (dX, du, lam) if settled else None
