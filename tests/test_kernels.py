@@ -6,6 +6,7 @@ import pytest
 from bearing_formation.systems.mpc.kernels import (
     adjoint_sweep,
     changed_inputs,
+    interior_point_solve,
     polytope_active_set_solve,
     riccati_factor,
     riccati_solve,
@@ -221,6 +222,67 @@ def test_polytope_active_set_without_binding_rows_reuses_the_factor(lq):
     np.testing.assert_allclose(du, _riccati(lq, free, np.zeros((N, NU)))[1],
                                atol=1e-12)
     assert np.all(mu == 0.0)
+
+
+
+def _interior_point(lq, C, lower, upper, polish_tolerance=1e-6):
+    return interior_point_solve(
+        lq["Ad"], lq["Bd"], lq["Hxx"], lq["Hxu"], lq["Huu"], lq["HN"],
+        lq["gx"], lq["gu"], lq["gap"], lq["defects"], C, lower, upper, 25,
+        1e-9, polish_tolerance, 5)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("limits", ["box", "polytope"])
+def test_interior_point_solves_random_constrained_problems(seed, limits, lq):
+    """On random LQ problems (strongly coupled ones too, where the active
+    set alone need not settle) the interior point's polished solution is
+    the QP's: Clarabel's to its accuracy, no worse in cost, feasible."""
+    problem = lq if seed % 2 else _weakly_coupled_lq(100 + seed)
+    rng = np.random.default_rng(seed)
+    if limits == "box":
+        C = np.eye(NU)
+    else:  # three rows on two inputs, one side open
+        C = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, rng.uniform(-1, 1)]])
+    _, unconstrained = _riccati(problem, np.ones((N, NU), dtype=bool),
+                                np.zeros((N, NU)))
+    scale = np.abs(unconstrained).max()
+    upper = rng.uniform(0.1, 0.6, size=(N, C.shape[0])) * scale
+    lower = -rng.uniform(0.1, 0.6, size=(N, C.shape[0])) * scale
+    if limits == "polytope":
+        lower[:, 1] = -np.inf
+    expected, H, f = _dense_polytope_qp(problem, C, lower, upper)
+    dx, du, mu, iterations, _, polished = _interior_point(problem, C, lower,
+                                                          upper)
+    assert polished and 1 <= iterations <= 25
+    values = du @ C.T
+    held = np.isclose(values, upper, atol=1e-9) | np.isclose(
+        values, lower, atol=1e-9)
+    assert held.any()
+    assert np.all(values <= upper + 1e-9) and np.all(values >= lower - 1e-9)
+    # (Clarabel's own accuracy here: about 1e-6; exactness is the KKT
+    # check below.)
+    np.testing.assert_allclose(du, expected, atol=1e-5)
+    np.testing.assert_allclose(dx, _rollout(problem, du), atol=1e-10)
+
+    def objective(u):
+        return 0.5 * u.ravel() @ H @ u.ravel() + f @ u.ravel()
+    assert objective(du) <= objective(expected) + 1e-9 * abs(
+        objective(expected))
+    # Exact: the cost gradient is -C^T mu (the active set's multipliers).
+    gradient = (H @ du.ravel() + f).reshape(N, NU)
+    np.testing.assert_allclose(gradient, -mu @ C, atol=1e-8)
+    # Without the polish, its own iterate: near the solution, strictly
+    # inside the limits, with multipliers of the right signs.
+    dx, du, mu, _, converged, polished = _interior_point(
+        problem, C, lower, upper, polish_tolerance=0.0)
+    assert not polished
+    np.testing.assert_allclose(du, expected, atol=1e-4)
+    values = du @ C.T
+    assert np.all(values < upper) and np.all(values > lower)
+    np.testing.assert_allclose(dx, _rollout(problem, du), atol=1e-10)
+    assert np.all(mu[np.isclose(values, upper, atol=1e-5)] > 0)
+    assert np.all(mu[np.isclose(values, lower, atol=1e-5)] < 0)
 
 
 # ---- the linearisation kernels ---------------------------------------

@@ -811,6 +811,30 @@ def _rollout(Ad, Bd, gap, defects, du):
 
 
 @njit(cache=True)
+def held_guess(held, lower, upper):
+    """Multipliers (N, nc) from which `polytope_active_set_solve` (which
+    starts from du = 0) guesses exactly the rows ``held`` (+1 upper, -1
+    lower, 0 free): +-1e300 for the held ones, whatever the inputs; a
+    value within the limits for the free ones (zero would hold a row whose
+    limit the linearisation point's inputs pass: upper < 0 or lower > 0)."""
+    N, nc = held.shape
+    guess = np.empty((N, nc))
+    for k in range(N):
+        for i in range(nc):
+            if held[k, i] != 0:
+                guess[k, i] = 1e300 * held[k, i]
+            elif np.isfinite(lower[k, i]) and np.isfinite(upper[k, i]):
+                guess[k, i] = 0.5 * (lower[k, i] + upper[k, i])
+            elif np.isfinite(upper[k, i]):
+                guess[k, i] = min(0.0, upper[k, i])
+            elif np.isfinite(lower[k, i]):
+                guess[k, i] = max(0.0, lower[k, i])
+            else:
+                guess[k, i] = 0.0
+    return guess
+
+
+@njit(cache=True)
 def _newton_gradient(C, lin_u, side, residual, slack, dual, target, out):
     """lin_u + sum over the finite sides j of the rows of g_j^T (D_j r_j +
     target_j / s_j) (g_j = +-C_i, D_j = z_j / s_j, r_j the limit's
@@ -839,6 +863,9 @@ TO_BOUNDARY = 0.995
 #: sizes (on the hand-offs of `team`: 6 iterations median, 8 at most;
 #: 28 and 41 from unit multipliers, far below the solution's).
 START = 0.1
+#: Residuals of the limits within which they are rounding noise.
+ROUNDING = 1e-14
+DEBUG = False
 
 
 @njit(cache=True)
@@ -913,7 +940,7 @@ def interior_point_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, C,
     free = np.ones((N, nu), dtype=np.bool_)
     fixed = np.zeros((N, nu))
     no_gap, no_defects = np.zeros(nx), np.zeros((N, nx))
-    held = np.zeros((N, nc))  # the last polish's guess
+    held = np.zeros((N, nc), dtype=np.int8)  # the last polish's rows
     free_factor = (np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
                    np.zeros((N, nu, nx)), np.zeros((N, nu, nx)))
     best = np.inf  # the smallest error met, and its iterate
@@ -934,6 +961,9 @@ def interior_point_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, C,
                     if side[k, i, e]:
                         r = (value if e == 0 else -value) + s[k, i, e] - \
                             h[k, i, e]
+                        if abs(r) <= ROUNDING * (abs(h[k, i, e]) + s[
+                                k, i, e] + abs(value)):
+                            r = 0.0  # noise that z / s would amplify
                         residual[k, i, e] = r
                         primal = max(primal, abs(r))
                         mu += s[k, i, e] * z[k, i, e]
@@ -958,13 +988,13 @@ def interior_point_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, C,
             changed = False
             for k in range(N):
                 for i in range(nc):
-                    state = 0.0
+                    state = 0
                     if side[k, i, 0] and z[k, i, 0] * limit_scale > s[
                             k, i, 0] * largest:
-                        state = 1e300  # held whatever the inputs
+                        state = 1
                     elif side[k, i, 1] and z[k, i, 1] * limit_scale > s[
                             k, i, 1] * largest:
-                        state = -1e300
+                        state = -1
                     changed = changed or state != held[k, i]
                     held[k, i] = state
             settled = False
@@ -973,12 +1003,15 @@ def interior_point_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, C,
                     pdx, pdu, pmu, _, settled, _, _ = \
                         polytope_active_set_solve(
                             Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects,
-                            C, lower, upper, held, polish_iterations,
+                            C, lower, upper, held_guess(held, lower, upper),
+                            polish_iterations,
                             free_factor, False)
                 except Exception:  # a singular Riccati step
                     settled = False
                 if settled:
                     return pdx, pdu, pmu, iteration, True, True
+        if DEBUG:
+            print(iteration, primal / limit_scale, dual / dual_scale, worst / (limit_scale * largest), largest, dual_scale, mu)
         if error < best:  # kept: the residuals grow again near the end
             best = error
             best_dx[:], best_du[:] = dx, du

@@ -38,6 +38,7 @@ import numpy as np
 from bearing_formation.systems.mpc.kernels import (
     active_set_solve,
     changed_inputs,
+    held_guess,
     interior_point_solve,
     load,
     polytope_active_set_solve,
@@ -275,8 +276,8 @@ class RiccatiBackend:
             self.C.T
         held = np.where(
             rows > upper - self.HELD_TOLERANCE * (1.0 + np.abs(upper)),
-            1.0, np.where(rows < lower + self.HELD_TOLERANCE * (
-                1.0 + np.abs(lower)), -1.0, 0.0))
+            1, np.where(rows < lower + self.HELD_TOLERANCE * (
+                1.0 + np.abs(lower)), -1, 0)).astype(np.int8)
         polished = self._polish(held, factor)
         if polished is None:
             return result, None, None, None
@@ -286,11 +287,13 @@ class RiccatiBackend:
         """The active set from the rows ``held`` (N, nc: +1 at the upper
         limit, -1 at the lower one, 0 free): (dX, du, multipliers) when it
         settles, else None."""
-        # A held row's multiplier has the sign of its limit; one this
-        # large holds it in the first guess whatever the inputs.
+        qp = self.qp
+        N, nx, nc = qp.N, qp.model.nx, qp.nc
         try:
-            dX, du, lam, _, settled, _ = self._polytope(
-                1e300 * held, factor, self.POLISH_ITERATIONS)
+            dX, du, lam, _, settled, _ = self._polytope(held_guess(
+                held, qp.lower[(N + 1) * nx:].reshape(N, nc),
+                qp.upper[(N + 1) * nx:].reshape(N, nc)), factor,
+                self.POLISH_ITERATIONS)
         except np.linalg.LinAlgError:
             return None
         return (dX, du, lam) if settled else None
