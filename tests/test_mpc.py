@@ -250,7 +250,8 @@ def test_in_formation_one_riccati_solve_is_the_qp_solution(make):
     backend = RiccatiBackend(qp)
     result = backend.solve(qp.z_bar, None)
     assert result.success and result.iterations == 1
-    assert backend.path == {"free": 1, "active": 0, "interior_point": 0}
+    assert backend.path == {"free": 1, "active": 0, "interior_point": 0,
+                            "clarabel": 0}
     clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
     np.testing.assert_allclose(result.z, clarabel.z, atol=1e-5)
 
@@ -593,41 +594,84 @@ def test_planned_wrench_maps_to_rotor_speeds_within_the_limits(solver):
     np.testing.assert_allclose(qp.split(result.z)[1],
                                qp.split(clarabel.z)[1], atol=atol)
     if solver == "riccati":
-        assert backend.path == {"free": 0, "active": 1, "interior_point": 0}
+        assert backend.path == {"free": 0, "active": 1, "interior_point": 0,
+                                "clarabel": 0}
         _assert_at_least_as_good_as(qp, result, clarabel)
+
+
+def _qp_objective(qp):
+    def objective(z):  # P holds the upper triangle
+        dz, upper = z - qp.z_bar, qp.P_layout.csc()
+        return dz @ (upper @ dz) - 0.5 * dz @ (upper.diagonal() * dz) + \
+            qp.q @ dz
+    return objective
+
+
+def _cycling_quadrotor_qp():
+    # The leader climbs at 3 m/s: the rotors bind at 20 of 30 stages and
+    # the active set cycles (it returns as soon as a guess comes back).
+    mpc, _, _, _ = _linearized_quadrotor_problem(np.concatenate([
+        [2.0, -1.0, 3.0], np.zeros(6), [0, 0, 0, 14.715]]))
+    return mpc.qp
 
 
 def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
     from bearing_formation.systems.mpc.riccati import RiccatiBackend
     from bearing_formation.systems.mpc.solvers import make_backend
-    # The leader climbs at 3 m/s: the rotors bind at 20 of 30 stages and
-    # the active set cycles (it returns as soon as a guess comes back).
-    mpc, _, _, _ = _linearized_quadrotor_problem(np.concatenate([
-        [2.0, -1.0, 3.0], np.zeros(6), [0, 0, 0, 14.715]]))
-    qp = mpc.qp
-    # Without a fallback that is a failed solve; make_backend's hands it
-    # to Clarabel.
-    assert not RiccatiBackend(qp).solve(qp.z_bar, None).success
+    qp = _cycling_quadrotor_qp()
+    clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
+    objective = _qp_objective(qp)
+    # The compiled interior point takes it (no fallback needed), and so
+    # does make_backend's backend (Clarabel stays unused).
+    for backend in (RiccatiBackend(qp), make_backend(qp, "riccati")):
+        warm = WarmStart()
+        result = backend.solve(qp.z_bar, None, warm)
+        assert backend.path == {"free": 0, "active": 0, "interior_point": 1,
+                                "clarabel": 0}
+        assert result.success and result.status == "solved"
+        assert result.iterations > 0
+        # Polished: the active set from the rows the interior point holds
+        # settles, so the result is the active set's (exact) and its
+        # multipliers warm-start the next step (Clarabel's accuracy here:
+        # about 3e-6).
+        np.testing.assert_allclose(result.z, clarabel.z, atol=1e-5)
+        # Exact: no worse than Clarabel's (within its own accuracy).
+        assert objective(result.z) <= objective(clarabel.z) + 1e-9 * abs(
+            objective(clarabel.z))
+        values = qp.split(result.z)[1] @ qp.model.input_matrix.T
+        assert np.all(values >= qp.model.input_lower - 1e-8)
+        assert np.all(values <= qp.model.input_upper + 1e-8)
+        multipliers = warm.solver["multipliers"]
+        at_upper = np.isclose(values, qp.model.input_upper, atol=1e-9)
+        at_lower = np.isclose(values, qp.model.input_lower, atol=1e-9)
+        assert np.all(multipliers[~(at_upper | at_lower)] == 0.0)
+        assert np.all(multipliers[at_upper] >= 0.0)
+        assert np.all(multipliers[at_lower] <= 0.0)
+        assert np.count_nonzero(multipliers) > 0
+
+
+def test_riccati_hands_an_unpolished_interior_point_to_clarabel():
+    from bearing_formation.systems.mpc.solvers import make_backend
+    qp = _cycling_quadrotor_qp()
     backend = make_backend(qp, "riccati")
+    # An interior point that never polishes (its error never below 0):
+    # the QP goes on to Clarabel, whose held rows are polished in turn.
+    backend.POLISH_TOLERANCE = 0.0
     result = backend.solve(qp.z_bar, None)
-    assert backend.path["interior_point"] == 1 and result.success
-    assert 0 < result.iterations < backend.max_iterations
-    # Polished: the active set from the rows Clarabel's solution holds
-    # settles, so the result is the active set's (exact).
-    assert result.status == "solved"
+    assert backend.path == {"free": 0, "active": 0, "interior_point": 1,
+                            "clarabel": 1}
+    assert result.success and result.status == "solved"
     clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
     np.testing.assert_allclose(result.z, clarabel.z, atol=1e-5)
-
-    def objective(z):  # P holds the upper triangle
-        dz, upper = z - qp.z_bar, qp.P_layout.csc()
-        return dz @ (upper @ dz) - 0.5 * dz @ (upper.diagonal() * dz) + \
-            qp.q @ dz
-    # Exact: no worse than Clarabel's (within its own accuracy).
-    assert objective(result.z) <= objective(clarabel.z) + 1e-9 * abs(
-        objective(clarabel.z))
-    values = qp.split(result.z)[1] @ qp.model.input_matrix.T
-    assert np.all(values >= qp.model.input_lower - 1e-8)
-    assert np.all(values <= qp.model.input_upper + 1e-8)
+    # The same exact solution as the interior point's polish.
+    again = make_backend(qp, "riccati").solve(qp.z_bar, None)
+    np.testing.assert_allclose(result.z, again.z, atol=1e-12)
+    # Without a fallback it is a failed solve.
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
+    alone = RiccatiBackend(qp)
+    alone.POLISH_TOLERANCE = 0.0
+    failed = alone.solve(qp.z_bar, None)
+    assert not failed.success and alone.path["clarabel"] == 0
 
 
 # ---- the fallback catches solver failures only --------------------------
