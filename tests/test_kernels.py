@@ -285,6 +285,17 @@ def test_interior_point_solves_random_constrained_problems(seed, limits, lq):
     assert np.all(mu[np.isclose(values, lower, atol=1e-5)] < 0)
 
 
+
+def test_interior_point_with_no_row_binding_is_the_unconstrained_solution(lq):
+    C = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, -1.0]])
+    lower, upper = np.full((N, 3), -1e3), np.full((N, 3), np.inf)
+    dx, du, mu, _, _, polished = _interior_point(lq, C, lower, upper)
+    free = np.ones((N, NU), dtype=bool)
+    assert polished and np.all(mu == 0.0)
+    np.testing.assert_allclose(du, _riccati(lq, free, np.zeros((N, NU)))[1],
+                               atol=1e-10)
+
+
 # ---- the linearisation kernels ---------------------------------------
 
 def _rk4_by_numpy(model, x, u, p, h):

@@ -863,9 +863,6 @@ TO_BOUNDARY = 0.995
 #: sizes (on the hand-offs of `team`: 6 iterations median, 8 at most;
 #: 28 and 41 from unit multipliers, far below the solution's).
 START = 0.1
-#: Residuals of the limits within which they are rounding noise.
-ROUNDING = 1e-14
-DEBUG = False
 
 
 @njit(cache=True)
@@ -892,11 +889,11 @@ def interior_point_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, C,
     their slack (both relative) start `polytope_active_set_solve`
     (``polish_iterations``) whenever they changed: settled, its exact
     solution is returned. Near the solution the barrier's Hessian is so
-    ill-conditioned that the residuals stop falling (the limits' residual
-    times z / s is rounding noise) and then grow: the polish is what
-    makes the solution exact. Below ``tolerance`` (or a Riccati step
-    failing, or ``max_iterations``) the interior point's own iterate is
-    returned. Returns (dx, du, multipliers (N, nc) signed as the active
+    ill-conditioned that the residuals stop falling (on the hand-offs of
+    `team`, near 1e-8) and then grow: the polish is what makes the
+    solution exact. Otherwise, at an error below ``tolerance``, growing
+    a thousandfold from its least, a Riccati step failing or
+    ``max_iterations``, the iterate of the least error is returned. Returns (dx, du, multipliers (N, nc) signed as the active
     set's: z_upper - z_lower, iterations, converged, polished)."""
     N, nx, nu = Bd.shape
     nc = C.shape[0]
@@ -940,7 +937,8 @@ def interior_point_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, C,
     free = np.ones((N, nu), dtype=np.bool_)
     fixed = np.zeros((N, nu))
     no_gap, no_defects = np.zeros(nx), np.zeros((N, nx))
-    held = np.zeros((N, nc), dtype=np.int8)  # the last polish's rows
+    # The rows of the last polish (2: none yet).
+    held = np.full((N, nc), 2, dtype=np.int8)
     free_factor = (np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)),
                    np.zeros((N, nu, nx)), np.zeros((N, nu, nx)))
     best = np.inf  # the smallest error met, and its iterate
@@ -961,9 +959,6 @@ def interior_point_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, C,
                     if side[k, i, e]:
                         r = (value if e == 0 else -value) + s[k, i, e] - \
                             h[k, i, e]
-                        if abs(r) <= ROUNDING * (abs(h[k, i, e]) + s[
-                                k, i, e] + abs(value)):
-                            r = 0.0  # noise that z / s would amplify
                         residual[k, i, e] = r
                         primal = max(primal, abs(r))
                         mu += s[k, i, e] * z[k, i, e]
@@ -1004,14 +999,11 @@ def interior_point_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, C,
                         polytope_active_set_solve(
                             Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects,
                             C, lower, upper, held_guess(held, lower, upper),
-                            polish_iterations,
-                            free_factor, False)
+                            polish_iterations, free_factor, False)
                 except Exception:  # a singular Riccati step
                     settled = False
                 if settled:
                     return pdx, pdu, pmu, iteration, True, True
-        if DEBUG:
-            print(iteration, primal / limit_scale, dual / dual_scale, worst / (limit_scale * largest), largest, dual_scale, mu)
         if error < best:  # kept: the residuals grow again near the end
             best = error
             best_dx[:], best_du[:] = dx, du
@@ -1068,7 +1060,8 @@ def interior_point_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, C,
                     for e in range(2):
                         mu_affine += (s[k, i, e] + alpha * ds[k, i, e]) * (
                             z[k, i, e] + alpha * dz[k, i, e])
-            sigma = min(1.0, (mu_affine / count / mu) ** 3)
+            sigma = min(1.0, (mu_affine / count / mu) ** 3) if mu > 0.0 \
+                else 0.0
             for k in range(N):
                 for i in range(nc):
                     for e in range(2):

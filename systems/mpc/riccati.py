@@ -212,11 +212,15 @@ class RiccatiBackend:
     HELD_TOLERANCE = 1e-6
     #: Iterations of the polish (from the right guess it settles in one).
     POLISH_ITERATIONS = 5
-    #: Iterations and relative tolerance of the compiled interior point,
-    #: and its error from which its held rows start the polish.
+    #: Iterations and relative tolerance of the compiled interior point;
+    #: its error from which its held rows start the polish, and the
+    #: polish's iterations there (on the hand-offs of `team`: 116 of 117
+    #: polished with 1e-7 and 3, as with 1e-6 and 5, at 2.8 against 5.0
+    #: ms p95; 73 with 1e-8).
     INTERIOR_POINT_ITERATIONS = 25
     INTERIOR_POINT_TOLERANCE = 1e-9
-    POLISH_TOLERANCE = 1e-6
+    POLISH_TOLERANCE = 1e-7
+    INTERIOR_POINT_POLISH_ITERATIONS = 3
 
     def _solve_by_interior_point(self, z_guess, iterations, factor):
         """The same QP by an interior point method: the primal-dual active
@@ -253,7 +257,7 @@ class RiccatiBackend:
             qp.q[(N + 1) * nx:].reshape(N, nu), qp.lower[:nx],
             qp.lower[nx:(N + 1) * nx].reshape(N, nx), self.C, lower, upper,
             self.INTERIOR_POINT_ITERATIONS, self.INTERIOR_POINT_TOLERANCE,
-            self.POLISH_TOLERANCE, self.POLISH_ITERATIONS)
+            self.POLISH_TOLERANCE, self.INTERIOR_POINT_POLISH_ITERATIONS)
         iterations += int(steps)
         if polished:
             return SolveResult(
