@@ -16,8 +16,10 @@ that the rows held at their limits are inputs of their own
 hundreds of iterations on it (the inputs act on the bearing only through
 h = 1 ms steps, the weights span six orders of magnitude); it is solved
 exactly instead. The primal-dual active set is not globally convergent:
-for general limits a QP whose guess does not settle goes to the backend's
-``fallback`` (Clarabel, from `solvers.make_backend`).
+for general limits a QP whose guess does not settle goes to a compiled
+interior point in Riccati form (`kernels.interior_point_solve`), whose
+held rows start the active set again, and only if that does not settle
+to the backend's ``fallback`` (Clarabel, from `solvers.make_backend`).
 
 Primal-dual active set (warm-started from the previous multipliers shifted
 by one stage): guess which limits bind, hold those inputs at their limits,
@@ -163,7 +165,8 @@ class RiccatiBackend:
         saved, lam, factor = self._warm_start(warm, nc)
         try:
             dX, du, lam, iterations, settled, factor = self._polytope(
-                lam, factor, self.max_iterations)
+                lam, factor, min(self.max_iterations,
+                                 self.POLYTOPE_ITERATIONS))
         except np.linalg.LinAlgError:  # a singular Quu: no solution here
             saved.clear()
             return SolveResult(z=z_guess, y=None, success=False,
@@ -206,6 +209,15 @@ class RiccatiBackend:
             np.all(np.isfinite(du)))
         return (dX, du, mu, iterations, settled,
                 factor if have_factor else None)
+
+    #: Iterations of the active set on general limits before the QP goes
+    #: to the interior point: there an iteration (a change of variables
+    #: per stage and a Riccati factor) costs about 0.35 ms, the interior
+    #: point with its polish about 2; on the first 2000 steps of `team`
+    #: every settled solve took at most 4, the unsettled ones ran 3-30
+    #: iterations before the hand-off (3.6 ms median, 11 at most; with
+    #: 5: 1.6 and 2.0, the same QPs handed off).
+    POLYTOPE_ITERATIONS = 5
 
     #: Relative distance (1 + |bound|) within which a row of the fallback's
     #: solution counts as held, for the active set's polish.
