@@ -250,9 +250,9 @@ class RiccatiBackend:
         (`kernels.interior_point_solve`, ``path["interior_point"]``): 7
         iterations (median) of one Riccati factor each, polished inside
         (about 2 ms). Its own iterate is not used: near the solution its
-        residuals stall at an objective up to 1e-3 relative above the
-        optimum (the barrier's Hessian, ill-conditioned, times the limits'
-        rounding noise), so a QP whose polish does not settle goes to the
+        residuals stall (the barrier's Hessian grows ill-conditioned) at a
+        cost up to 1e-3 relative above the optimum on the hand-offs of
+        `team`, so a QP whose polish does not settle goes to the
         ``fallback`` backend (Clarabel through a `MathematicalProgram`,
         built at its first use, 20-30 ms; ``path["clarabel"]``), whose
         held rows (within `HELD_TOLERANCE`) are polished in turn. Returns
