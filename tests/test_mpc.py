@@ -230,6 +230,41 @@ def test_riccati_active_set_matches_clarabel_with_saturated_wheels():
     _assert_at_least_as_good_as(qp, result, clarabel)
 
 
+
+def test_riccati_hands_an_unsettled_box_active_set_to_the_interior_point():
+    """The wheels' box: an active set stopped before it settles (here one
+    iteration; in `six-agents` a unicycle whose clearance rows bind for
+    seconds cycled) hands the QP to the compiled interior point, whose
+    polish gives the exact solution and the multipliers the next step
+    starts from."""
+    from bearing_formation.systems.mpc.follower import WarmStart
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
+    mpc = UnicycleFollowerMpc(horizon=30, weights={"L": 1e6, "N": 1e6})
+    g = np.array([0.9, 0.4, 0.1])
+    x0, params, reference = mpc.problem(
+        np.array([0, 0, 0, 0.0]), g / np.linalg.norm(g),
+        np.array([1.0, 0.0, 0.0, 0.0, 0.0]), 0.5, holding=True)
+    qp = mpc.qp
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    qp.linearize(x0, X, U, params, reference)
+    exact_warm = WarmStart()
+    exact = RiccatiBackend(qp).solve(qp.z_bar, None, exact_warm)
+    assert exact.success and exact.iterations > 1
+    stopped = RiccatiBackend(qp, max_iterations=1)
+    warm = WarmStart()
+    result = stopped.solve(qp.z_bar, None, warm)
+    assert result.success, result.status
+    assert stopped.path["interior_point"] == 1
+    np.testing.assert_allclose(result.z, exact.z, rtol=0, atol=1e-9 * (
+        1.0 + np.abs(exact.z).max()))
+    held = warm.solver["multipliers"]
+    assert held.shape == (qp.N, qp.model.nu) and np.any(held != 0.0)
+    assert "factor" not in warm.solver
+    # The active set's own multipliers (sign and scale: its warm start).
+    reference_multipliers = exact_warm.solver["multipliers"]
+    np.testing.assert_allclose(held, reference_multipliers, rtol=1e-6,
+                               atol=1e-9 * np.abs(reference_multipliers).max())
+
 def _unicycle_in_formation(horizon=10):
     """A unicycle follower near its formation: no wheel at its limit."""
     mpc = UnicycleFollowerMpc(horizon=horizon)

@@ -53,7 +53,7 @@ class RiccatiBackend:
 
     ``path`` counts the solves by the number of limits binding: "free"
     (none) and "active" (some), and those handed to an interior point
-    method (general limits only, see `_solve_by_interior_point`):
+    method (see `_solve_by_interior_point`, `_box_by_interior_point`):
     "interior_point" (the compiled one) and, of those, "clarabel" (its
     solution not polished: the fallback's)."""
 
@@ -70,6 +70,7 @@ class RiccatiBackend:
         self.C = np.ascontiguousarray(C)
         self.C_inv = None if not self.box or np.array_equal(
             C, np.eye(nu)) else np.linalg.inv(C)
+        self._box_rows = np.eye(nu)  # the box's rows in w
         self.max_iterations = max_iterations
         load()
         self._blocks = None  # scratch: the QP's matrices in stage blocks
@@ -145,10 +146,17 @@ class RiccatiBackend:
             saved.clear()
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=0, status="singular Riccati step")
+        if not success:
+            settled = self._box_by_interior_point(gx, gu)
+            if settled is not None:
+                dX, w, lam, steps = settled
+                iterations, success, factor = iterations + steps, True, None
         if warm is not None:
-            warm.solver = {"factor": (free, factor), "multipliers": lam,
-                           "generation": warm.generation}
-        self.path["free" if free.all() else "active"] += 1
+            warm.solver = {"multipliers": lam, "generation": warm.generation}
+            if factor is not None:
+                warm.solver["factor"] = (free, factor)
+        if factor is not None:
+            self.path["free" if free.all() else "active"] += 1
         du = w if self.C_inv is None else w @ self.C_inv.T
         dz = np.concatenate([dX.ravel(), du.ravel()])
         success = success and bool(np.all(np.isfinite(dz)))
@@ -156,6 +164,27 @@ class RiccatiBackend:
                            iterations=int(iterations),
                            status="solved" if success else
                            "active set did not settle")
+
+    def _box_by_interior_point(self, gx, gu):
+        """The box QP whose active set did not settle (seen in
+        `six-agents`, a unicycle whose clearance rows bind for seconds), by
+        the compiled interior point in the box's variables w (limits rows
+        the identity) and its polish: (dX, w, multipliers, iterations) when
+        the polish settles (exact), else None (a failed step). No Clarabel
+        here: its polish works in the inputs, not in w."""
+        qp = self.qp
+        N, nx, nu = qp.N, qp.model.nx, qp.model.nu
+        self.path["interior_point"] += 1
+        dX, w, lam, steps, _, polished = interior_point_solve(
+            *self._blocks, gx, gu, qp.lower[:nx],
+            qp.lower[nx:(N + 1) * nx].reshape(N, nx), self._box_rows,
+            qp.lower[(N + 1) * nx:].reshape(N, nu),
+            qp.upper[(N + 1) * nx:].reshape(N, nu),
+            self.INTERIOR_POINT_ITERATIONS, self.INTERIOR_POINT_TOLERANCE,
+            self.POLISH_TOLERANCE, self.INTERIOR_POINT_POLISH_ITERATIONS)
+        ok = polished and bool(np.all(np.isfinite(dX))) and bool(
+            np.all(np.isfinite(w)))
+        return (dX, w, lam, int(steps)) if ok else None
 
     def _solve_polytope(self, z_guess, warm):
         """`solve` for general limits (the factor kept is the one of the
