@@ -257,6 +257,7 @@ def test_uav_uav_meets_its_targets_over_50_s():
     assert follower["actuator_peak"] <= 1100.0 + 1e-9
     assert summary["mpc"]["uav_follower"]["failures"] == 0
     _assert_quadrotor_holds_its_bearing(summary, "uav_follower")
+    _assert_no_collision_after_2_s(summary)
 
 
 def _assert_quadrotor_holds_its_bearing(summary, follower):
@@ -295,6 +296,16 @@ def test_team_meets_the_reachable_targets_over_50_s(distance):
     # No two robots meet (the unicycles' relative headings are free).
     assert summary["min_separation_m"] > 0.1
     _assert_quadrotor_holds_its_bearing(summary, "uav_follower")
+    if distance == "true":  # estimated: the rows see the overlap late
+        _assert_no_collision_after_2_s(summary)
+
+
+@pytest.mark.slow
+def test_team_faults_keeps_every_robot_clear_after_2_s():
+    """Issue 15: every built-in MPC scenario, the faults' too (dropouts,
+    outliers, lost and late messages, failed solves, a worn rotor)."""
+    _, summary = _run("team-faults")
+    _assert_no_collision_after_2_s(summary)
 
 
 @pytest.mark.slow
