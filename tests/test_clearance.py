@@ -391,6 +391,29 @@ def test_bad_clearance_settings_raise_naming_the_value():
         ClearanceRows(max_multiplier=-1)
     with pytest.raises(ValueError, match=r"weight must be positive"):
         ClearanceRows(weight=0.0)
+    for ramp in (-0.5, float("nan")):
+        with pytest.raises(ValueError, match=r"ramp must be non-negative "
+                           r"and finite, got"):
+            ClearanceRows(ramp=ramp)
+    from bearing_formation.systems.mpc.clearance import KnownBody
+    rows = ClearanceRows(leader=KnownBody("leader", 0.3))
+    with pytest.raises(ValueError, match=r"position and velocity \(3 "
+                       r"entries each\), got None"):
+        rows.reference(10, 0.001, np.zeros(3))
+
+
+def test_projection_with_a_zero_weight_moves_the_free_entry():
+    """A zero tracking weight leaves its entry free: the reference is
+    moved along it alone, finite (no division by zero)."""
+    from bearing_formation.systems.mpc.clearance import ClearanceRows
+    normal = np.array([[1.0, 1.0, 0.0]]) / np.sqrt(2.0)
+    value = ClearanceRows.project(normal, np.array([0.5]), np.zeros(3),
+                                  np.eye(3), np.array([1.0, 0.0, 1.0]))
+    assert np.all(np.isfinite(value))
+    # The bound n . v >= 0.5 is met by the free entry y alone.
+    assert normal[0] @ value == pytest.approx(0.5, abs=1e-9)
+    assert value[1] == pytest.approx(0.5 * np.sqrt(2.0), abs=1e-6)
+    np.testing.assert_allclose(value[[0, 2]], 0.0, atol=1e-6)
 
 
 def test_obstacle_at_the_formation_point_uses_slack_and_runs_on():

@@ -92,7 +92,8 @@ class ClearanceRows:
             raise ValueError(f"clearance must be non-negative, got "
                              f"{clearance!r}")
         for name, value in (("look_ahead", look_ahead),
-                            ("max_multiplier", max_multiplier)):
+                            ("max_multiplier", max_multiplier),
+                            ("ramp", 0.0 if ramp is None else ramp)):
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"clearance {name} must be non-negative "
                                  f"and finite, got {value!r}")
@@ -141,11 +142,15 @@ class ClearanceRows:
         the norm of `metric` (the weights of its tracking term), until the
         point velocity ``jacobian @ value`` meets each condition n_i . q'
         >= b_i (one pass over the rows; exact for one binding row)."""
+        metric = np.asarray(metric, dtype=float)
+        # A zero weight leaves its entry free: the move goes along it (the
+        # limit of a vanishing weight), not a division by zero.
+        metric = np.maximum(metric, 1e-9 * max(float(metric.max(initial=0.0)),
+                                               1.0))
         return _project(np.asarray(normals, dtype=float),
                         np.asarray(bounds, dtype=float),
                         np.array(value, dtype=float),
-                        np.asarray(jacobian, dtype=float),
-                        np.asarray(metric, dtype=float))
+                        np.asarray(jacobian, dtype=float), metric)
 
     def barrier(self, point, leader_position=None, leader_velocity=None,
                 neighbour_states=None):
@@ -167,6 +172,12 @@ class ClearanceRows:
             fixed_normals, fixed_gaps = _NO_NORMALS, _NO_VALUES
         if self.leader is None:
             leader_position = leader_velocity = _NO_VALUES
+        elif np.shape(leader_position) != (3,) or \
+                np.shape(leader_velocity) != (3,):
+            raise ValueError(
+                f"clearance rows of a follower with a leader need its "
+                f"position and velocity (3 entries each), got "
+                f"{leader_position!r} and {leader_velocity!r}")
         if not self.neighbours or neighbour_states is None:
             neighbour_states = _NO_VALUES
         return (point, fixed_normals, fixed_gaps, _vector(leader_position),

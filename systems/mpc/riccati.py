@@ -189,9 +189,7 @@ class RiccatiBackend:
     def _solve_polytope(self, z_guess, warm):
         """`solve` for general limits (the factor kept is the one of the
         unconstrained problem, used while no row binds)."""
-        qp = self.qp
-        N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
-        saved, lam, factor = self._warm_start(warm, nc)
+        saved, lam, factor = self._warm_start(warm, self.qp.nc)
         try:
             dX, du, lam, iterations, settled, factor = self._polytope(
                 lam, factor, min(self.max_iterations,
@@ -205,6 +203,9 @@ class RiccatiBackend:
                 z_guess, iterations, factor)
             settled = lam is not None
             if not settled:  # Clarabel's own solution, no multipliers
+                if warm is not None:  # none to shift into the next step
+                    warm.solver = {"generation": warm.generation,
+                                   "factor": factor, "multipliers": None}
                 return result
             iterations = result.iterations
         else:
@@ -212,8 +213,8 @@ class RiccatiBackend:
         if warm is not None:
             warm.solver = {"generation": warm.generation, "factor": factor,
                            "multipliers": lam}
-        return SolveResult(z=qp.z_bar + np.concatenate([dX.ravel(),
-                                                        du.ravel()]),
+        return SolveResult(z=self.qp.z_bar + np.concatenate([dX.ravel(),
+                                                             du.ravel()]),
                            y=None, success=True, iterations=int(iterations),
                            status="solved")
 
