@@ -209,10 +209,10 @@ def _assert_at_least_as_good_as(qp, result, clarabel):
     np.testing.assert_allclose(result.z, clarabel.z, atol=5e-3)
 
 
-def test_riccati_active_set_matches_clarabel_with_saturated_wheels():
-    from bearing_formation.systems.mpc.riccati import RiccatiBackend
-    # Heavy bearing terms and the leader ahead and to the left, driving
-    # away faster than a unicycle can: they ask more than the wheels give.
+def _saturated_wheels_qp():
+    """A unicycle's QP whose wheels sit at their limits: heavy bearing
+    terms and the leader ahead and to the left, driving away faster than
+    a unicycle can."""
     mpc = UnicycleFollowerMpc(horizon=30, weights={"L": 1e6, "N": 1e6})
     g = np.array([0.9, 0.4, 0.1])
     x0, params, reference = mpc.problem(
@@ -221,6 +221,12 @@ def test_riccati_active_set_matches_clarabel_with_saturated_wheels():
     qp = mpc.qp
     X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
     qp.linearize(x0, X, U, params, reference)
+    return qp
+
+
+def test_riccati_active_set_matches_clarabel_with_saturated_wheels():
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
+    qp = _saturated_wheels_qp()
     result = RiccatiBackend(qp).solve(qp.z_bar, None)
     clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
     assert result.success and clarabel.success
@@ -228,7 +234,6 @@ def test_riccati_active_set_matches_clarabel_with_saturated_wheels():
     wheels = U_new @ qp.model.input_matrix.T
     assert np.max(np.abs(wheels)) == pytest.approx(20.0, abs=1e-9)
     _assert_at_least_as_good_as(qp, result, clarabel)
-
 
 
 def test_riccati_hands_an_unsettled_box_active_set_to_the_interior_point():
@@ -239,14 +244,7 @@ def test_riccati_hands_an_unsettled_box_active_set_to_the_interior_point():
     starts from."""
     from bearing_formation.systems.mpc.follower import WarmStart
     from bearing_formation.systems.mpc.riccati import RiccatiBackend
-    mpc = UnicycleFollowerMpc(horizon=30, weights={"L": 1e6, "N": 1e6})
-    g = np.array([0.9, 0.4, 0.1])
-    x0, params, reference = mpc.problem(
-        np.array([0, 0, 0, 0.0]), g / np.linalg.norm(g),
-        np.array([1.0, 0.0, 0.0, 0.0, 0.0]), 0.5, holding=True)
-    qp = mpc.qp
-    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
-    qp.linearize(x0, X, U, params, reference)
+    qp = _saturated_wheels_qp()
     exact_warm = WarmStart()
     exact = RiccatiBackend(qp).solve(qp.z_bar, None, exact_warm)
     assert exact.success and exact.iterations > 1
