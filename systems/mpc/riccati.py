@@ -120,14 +120,13 @@ class RiccatiBackend:
         solve) holds the previous multipliers and the last Riccati factor
         with the Jacobian generation it belongs to; both are replaced,
         never written into."""
-        qp, model = self.qp, self.qp.model
-        N, nx, nu = qp.N, model.nx, model.nu
+        qp = self.qp
+        N, nu = qp.N, qp.model.nu
         if qp.matrices_changed or self._blocks is None:
             self._prepare()
         if not self.box:
             return self._solve_polytope(z_guess, warm)
-        gx = qp.q[:(N + 1) * nx].reshape(N + 1, nx)
-        gu = qp.q[(N + 1) * nx:].reshape(N, nu)
+        gx, gu, gap, defects, lower, upper = self._stage_vectors()
         if self.C_inv is not None:  # d/dw = C^-T d/du per stage
             gu = gu @ self.C_inv
         saved, lam, cached = self._warm_start(warm, nu)
@@ -137,17 +136,14 @@ class RiccatiBackend:
         try:
             # (Views of the QP's contiguous vectors: no copies.)
             dX, w, lam, iterations, success, free, factor = active_set_solve(
-                *self._blocks, gx, gu, qp.lower[:nx],
-                qp.lower[nx:(N + 1) * nx].reshape(N, nx),
-                qp.lower[(N + 1) * nx:].reshape(N, nu),
-                qp.upper[(N + 1) * nx:].reshape(N, nu), lam,
+                *self._blocks, gx, gu, gap, defects, lower, upper, lam,
                 self.max_iterations, cached[0], cached[1], have_factor)
         except np.linalg.LinAlgError:  # a singular Quu: no solution here
             saved.clear()
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=0, status="singular Riccati step")
         if not success:
-            settled = self._box_by_interior_point(gx, gu)
+            settled = self._box_by_interior_point(gu)
             if settled is not None:
                 dX, w, lam, steps = settled
                 iterations, success, factor = iterations + steps, True, None
@@ -165,23 +161,42 @@ class RiccatiBackend:
                            status="solved" if success else
                            "active set did not settle")
 
-    def _box_by_interior_point(self, gx, gu):
+    def _stage_vectors(self):
+        """Views (no copies) of the QP's vectors in stage blocks: the cost
+        gradients gx (N+1, nx) and gu (N, nu, in u), the initial gap and
+        the defects (N, nx), the limits' lower and upper (N, nc)."""
+        qp = self.qp
+        N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
+        inputs = (N + 1) * nx
+        return (qp.q[:inputs].reshape(N + 1, nx),
+                qp.q[inputs:].reshape(N, nu), qp.lower[:nx],
+                qp.lower[nx:inputs].reshape(N, nx),
+                qp.lower[inputs:].reshape(N, nc),
+                qp.upper[inputs:].reshape(N, nc))
+
+    def _interior_point(self, gu, C):
+        """`kernels.interior_point_solve` on the QP with the input
+        gradient `gu` and the limits' rows `C` (counted in
+        ``path["interior_point"]``): (dX, du, multipliers, iterations,
+        polished)."""
+        gx, _, gap, defects, lower, upper = self._stage_vectors()
+        self.path["interior_point"] += 1
+        dX, du, lam, steps, _, polished = interior_point_solve(
+            *self._blocks, gx, gu, gap, defects, C, lower, upper,
+            self.INTERIOR_POINT_ITERATIONS, self.INTERIOR_POINT_TOLERANCE,
+            self.POLISH_TOLERANCE, self.INTERIOR_POINT_POLISH_ITERATIONS)
+        return dX, du, lam, steps, polished
+
+    def _box_by_interior_point(self, gu):
         """The box QP whose active set did not settle (seen in
         `six-agents`, a unicycle whose clearance rows bind for seconds), by
         the compiled interior point in the box's variables w (limits rows
         the identity) and its polish: (dX, w, multipliers, iterations) when
         the polish settles (exact), else None (a failed step). No Clarabel
-        here: its polish works in the inputs, not in w."""
-        qp = self.qp
-        N, nx, nu = qp.N, qp.model.nx, qp.model.nu
-        self.path["interior_point"] += 1
-        dX, w, lam, steps, _, polished = interior_point_solve(
-            *self._blocks, gx, gu, qp.lower[:nx],
-            qp.lower[nx:(N + 1) * nx].reshape(N, nx), self._box_rows,
-            qp.lower[(N + 1) * nx:].reshape(N, nu),
-            qp.upper[(N + 1) * nx:].reshape(N, nu),
-            self.INTERIOR_POINT_ITERATIONS, self.INTERIOR_POINT_TOLERANCE,
-            self.POLISH_TOLERANCE, self.INTERIOR_POINT_POLISH_ITERATIONS)
+        here: its polish works in the inputs, not in w (`gu`: the input
+        gradient in w)."""
+        dX, w, lam, steps, polished = self._interior_point(gu,
+                                                           self._box_rows)
         ok = polished and bool(np.all(np.isfinite(dX))) and bool(
             np.all(np.isfinite(w)))
         return (dX, w, lam, int(steps)) if ok else None
@@ -222,19 +237,14 @@ class RiccatiBackend:
         """`kernels.polytope_active_set_solve` on the QP from the
         multipliers `mu` (N, nc) and the unconstrained factor (or None):
         (dX, du, mu, iterations, settled, factor or None)."""
-        qp = self.qp
-        N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
+        gx, gu, gap, defects, lower, upper = self._stage_vectors()
         have_factor = factor is not None
         if factor is None:  # typed placeholders; have_factor=False
             factor = self._no_factor()
         dX, du, mu, iterations, success, factor, have_factor = \
             polytope_active_set_solve(
-                *self._blocks, qp.q[:(N + 1) * nx].reshape(N + 1, nx),
-                qp.q[(N + 1) * nx:].reshape(N, nu), qp.lower[:nx],
-                qp.lower[nx:(N + 1) * nx].reshape(N, nx), self.C,
-                qp.lower[(N + 1) * nx:].reshape(N, nc),
-                qp.upper[(N + 1) * nx:].reshape(N, nc), mu,
-                max_iterations, factor, have_factor)
+                *self._blocks, gx, gu, gap, defects, self.C, lower, upper,
+                mu, max_iterations, factor, have_factor)
         settled = success and bool(np.all(np.isfinite(dX))) and bool(
             np.all(np.isfinite(du)))
         return (dX, du, mu, iterations, settled,
@@ -290,16 +300,9 @@ class RiccatiBackend:
         polish settled (then `result` is the fallback's; without a
         fallback a failed solve)."""
         qp = self.qp
-        N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
-        self.path["interior_point"] += 1
-        lower = qp.lower[(N + 1) * nx:].reshape(N, nc)
-        upper = qp.upper[(N + 1) * nx:].reshape(N, nc)
-        dX, du, lam, steps, _, polished = interior_point_solve(
-            *self._blocks, qp.q[:(N + 1) * nx].reshape(N + 1, nx),
-            qp.q[(N + 1) * nx:].reshape(N, nu), qp.lower[:nx],
-            qp.lower[nx:(N + 1) * nx].reshape(N, nx), self.C, lower, upper,
-            self.INTERIOR_POINT_ITERATIONS, self.INTERIOR_POINT_TOLERANCE,
-            self.POLISH_TOLERANCE, self.INTERIOR_POINT_POLISH_ITERATIONS)
+        N, nx, nu = qp.N, qp.model.nx, qp.model.nu
+        _, gu, _, _, lower, upper = self._stage_vectors()
+        dX, du, lam, steps, polished = self._interior_point(gu, self.C)
         iterations += int(steps)
         if polished:
             return SolveResult(
@@ -333,12 +336,10 @@ class RiccatiBackend:
         """The active set from the rows ``held`` (N, nc: +1 at the upper
         limit, -1 at the lower one, 0 free): (dX, du, multipliers) when it
         settles, else None."""
-        qp = self.qp
-        N, nx, nc = qp.N, qp.model.nx, qp.nc
+        *_, lower, upper = self._stage_vectors()
         try:
-            dX, du, lam, _, settled, _ = self._polytope(held_guess(
-                held, qp.lower[(N + 1) * nx:].reshape(N, nc),
-                qp.upper[(N + 1) * nx:].reshape(N, nc)), factor,
+            dX, du, lam, _, settled, _ = self._polytope(
+                held_guess(held, lower, upper), factor,
                 self.POLISH_ITERATIONS)
         except np.linalg.LinAlgError:
             return None
