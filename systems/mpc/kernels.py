@@ -792,7 +792,6 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     return dx, du, mu, max_iterations, False, free_factor, have_free_factor
 
 
-
 @njit(cache=True)
 def _rollout(Ad, Bd, gap, defects, du):
     """The states of the linearised dynamics from dx_0 = gap under du."""

@@ -264,7 +264,6 @@ class _RowBlock:
                                   self.indptr), shape=self.shape)
 
 
-
 def _stages(values, k0, k1, N):
     """Per-stage entries (first axis N) of stages k0..k1-1; held ones (and
     flags such as ``clearance_far``) whole."""
