@@ -133,9 +133,13 @@ class DrakeQpBackend:
     #: Iterative refinement costs a third of Clarabel's time here; without
     #: it the recorded steps stay within 1e-7 of the exact solutions. Steps
     #: of 0.999 of the way to the boundary (0.99 by default) save about
-    #: one interior-point iteration in 13.
+    #: one interior-point iteration in 13. One pass of Clarabel's Ruiz
+    #: equilibration instead of 10 (its default) leaves the cost's scale
+    #: alone: 8 iterations instead of 11 on the recorded uav-uav steps,
+    #: as close to the exact solutions.
     CLARABEL_OPTIONS = {"iterative_refinement_enable": False,
-                        "max_step_fraction": 0.999}
+                        "max_step_fraction": 0.999,
+                        "equilibrate_max_iter": 1}
 
     def __init__(self, qp, solver="drake-osqp", options=None):
         self.qp = qp
