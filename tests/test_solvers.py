@@ -92,38 +92,43 @@ def test_drake_qp_backends_follow_the_default_over_the_first_steps(
     np.testing.assert_allclose(plans, fast_plans, atol=10 * atol)
 
 
-def test_drake_qp_backend_rewrites_only_what_changed():
+@pytest.mark.parametrize("stages_per_block", [1, 3, 4])
+def test_condensed_program_is_the_qp_and_follows_its_changes(
+        stages_per_block):
+    # N = 10: blocks of 3 stages leave a shorter last one.
     mpc, (x0, params, reference) = _quadrotor(horizon=10)
     qp = mpc.qp
-    backend = DrakeQpBackend(qp, "clarabel")
+    backend = DrakeQpBackend(qp, "clarabel",
+                             stages_per_block=stages_per_block)
+    exact = make_backend(qp, "riccati")
     X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
-    qp.linearize(x0, X, U, params, reference)
-    first = backend.solve(qp.stack(X, U), None)
-    # The stage blocks hold the QP's Hessian.
-    H = np.zeros((qp.n, qp.n))
-    for cost, index in zip(backend.costs, backend._block_index):
-        H[np.ix_(index, index)] = cost.evaluator().Q()
-    np.testing.assert_allclose(H, qp.hessian(), atol=1e-12)
-    # A new Hessian (other weights) reaches the program.
-    qp.W = 2.0 * qp.W
-    qp.linearize(x0, X, U, params, reference)
-    second = backend.solve(qp.stack(X, U), None)
-    for cost, index in zip(backend.costs, backend._block_index):
-        H[np.ix_(index, index)] = cost.evaluator().Q()
-    np.testing.assert_allclose(H, qp.hessian(), atol=1e-12)
-    assert first.success and second.success
-    assert not np.allclose(first.z, second.z)
-    # The equality and the input rows together are the QP's constraints.
-    equality, inputs = backend.equality.evaluator(), backend.inputs.evaluator()
-    A = np.vstack([equality.GetDenseA(), inputs.GetDenseA()])
-    np.testing.assert_array_equal(A, qp.A_layout.csc().toarray())
-    np.testing.assert_array_equal(
-        np.concatenate([equality.lower_bound(), inputs.lower_bound()]),
-        qp.lower)
-    np.testing.assert_array_equal(
-        np.concatenate([equality.upper_bound(), inputs.upper_bound()]),
-        qp.upper)
-    assert np.array_equal(equality.lower_bound(), equality.upper_bound())
+    results = []
+    for _ in range(2):
+        qp.linearize(x0, X, U, params, reference)
+        result = backend.solve(qp.stack(X, U), None)
+        assert result.success
+        # The rolled-out states satisfy the QP's gap and dynamics rows.
+        dz = result.z - qp.z_bar
+        A = qp.A_layout.csc()
+        n_eq = (qp.N + 1) * qp.model.nx
+        np.testing.assert_allclose((A @ dz)[:n_eq], qp.lower[:n_eq],
+                                   atol=1e-9)
+        reference_z = exact.solve(qp.stack(X, U), None, WarmStart()).z
+        np.testing.assert_allclose(result.z, reference_z, atol=1e-6)
+        results.append(result.z)
+        qp.W = 2.0 * qp.W  # a new Hessian reaches the program
+    assert not np.allclose(*results)
+    # The eliminated states are gone from the program's unknowns.
+    M = min(stages_per_block, qp.N)
+    blocks = -(-qp.N // M)
+    assert backend.y.size == (blocks + 1) * qp.model.nx + qp.N * qp.model.nu
+
+
+@pytest.mark.parametrize("stages_per_block", [0, 2.0, True])
+def test_bad_condensing_raises(stages_per_block):
+    mpc, _ = _quadrotor(horizon=4)
+    with pytest.raises(ValueError, match="stages_per_block"):
+        DrakeQpBackend(mpc.qp, "clarabel", stages_per_block=stages_per_block)
 
 
 @pytest.mark.parametrize("solver", NLP)

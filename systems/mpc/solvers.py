@@ -102,69 +102,119 @@ class OsqpBackend:
 
 
 class DrakeQpBackend:
-    """The QP as one MathematicalProgram, built once, updated in place.
+    """The QP, partially condensed, as one MathematicalProgram built once
+    and updated in place.
 
-    The Hessian is block diagonal by stage (stage k couples x_k and u_k):
-    one `QuadraticCost` per stage block and one `LinearCost` for q, so that
-    Drake hands the solver a sparse Hessian (one dense n x n cost made
-    every step cost tens of milliseconds in copies and conversions). A
-    block or the constraint matrix is rewritten (`UpdateCoefficients`)
-    only when its values differ from those last written; the bounds and q
-    every step.
+    Condensing: the horizon is cut into blocks of ``stages_per_block``
+    stages and the states inside a block are eliminated through its
+    dynamics (x_{s+i} = E_i [x_s, u_s..u_{s+M-1}] + phi_i), so that the
+    unknowns are the blocks' first states, x_N and every input; each block
+    has one dense cost over (x_s, its inputs) and one dynamics equality to
+    the next block's first state. The KKT matrices the solvers factorise
+    shrink (quadrotor, N = 80: about 3400 rows to 1900 for Clarabel) and
+    stay banded. The matrices of the condensed blocks (E_i, the block
+    Hessians) are rebuilt when the QP's matrices change (every refresh of
+    its Jacobians); the offsets phi_i, the linear cost and the bounds every
+    step, vectorised over the blocks. The eliminated states of the
+    solution are rolled out again from the blocks' first states and inputs.
 
-    The gap and dynamics rows are one sparse `LinearEqualityConstraint`:
     Drake gives Clarabel a `LinearConstraint` row with equal bounds as two
-    inequalities, which made its KKT matrix a third larger and cost it
-    two more iterations (a step 17.9 -> 8.9 ms CPU).
+    inequalities, so the gap and dynamics rows are one sparse
+    `LinearEqualityConstraint` (before condensing that made its KKT matrix
+    a third smaller, a step 17.9 -> 8.9 ms).
 
-    For OSQP the variables are scaled by 1/sqrt of the Hessian's diagonal
-    (`SetVariableScaling`), which Drake's OSQP interface applies: with
-    weights spanning six orders of magnitude, that and an adaptive step
-    size updated every 25 iterations halve the ADMM iterations. Drake
-    sets up a new OSQP workspace every solve and takes no dual warm
-    start, so ADMM is stopped early (eps 1e-4 from rho 0.01: 75-125
-    iterations) and the solution polished on the active set it found:
-    exact in about 99 % of the recorded steps, off by up to 1.5e-3
-    relative in the rest (a step 14.0 -> 9.3 ms CPU)."""
+    For OSQP the variables are scaled by 1/sqrt of the condensed Hessian's
+    diagonal (`SetVariableScaling`, which Drake's OSQP interface applies):
+    with weights spanning six orders of magnitude that and an adaptive
+    step size updated every 25 iterations halve the ADMM iterations. Drake
+    sets up a new OSQP workspace every solve and takes no dual warm start;
+    folding the shifted multipliers of the equalities into the linear cost
+    (which keeps the solution) does not help, since the input rows'
+    multipliers still start from zero: with the exact equality multipliers
+    a hard step of the overlapping start took 700 ADMM iterations instead
+    of 1175. So ADMM is stopped early (eps 1e-4 from rho 0.01) and the
+    solution polished on the active set it found."""
 
     #: OSQP settings (Drake's names): see the class docstring.
     OSQP_OPTIONS = {"eps_abs": 1e-4, "eps_rel": 1e-4, "max_iter": 20000,
                     "polishing": 1, "rho": 0.01, "adaptive_rho_interval": 25}
     #: Iterative refinement costs a third of Clarabel's time here; without
     #: it the recorded steps stay within 1e-7 of the exact solutions. Steps
-    #: of 0.999 of the way to the boundary (0.99 by default) save about
-    #: one interior-point iteration in 13. One pass of Clarabel's Ruiz
-    #: equilibration instead of 10 (its default) leaves the cost's scale
-    #: alone: 8 iterations instead of 11 on the recorded uav-uav steps,
-    #: as close to the exact solutions.
+    #: of 0.9999 of the way to the boundary (0.99 by default) save about
+    #: one interior-point iteration in 13 (0.999) and 6 % more (0.9999).
+    #: One pass of Clarabel's Ruiz equilibration instead of 10 (its
+    #: default): 8 iterations instead of 11 on the recorded uav-uav steps,
+    #: as close to the exact solutions (none: 6, but 2e-7 off at the
+    #: median). Looser tolerances (1e-7) save 5 % and move the worst step's
+    #: command three times as far.
     CLARABEL_OPTIONS = {"iterative_refinement_enable": False,
-                        "max_step_fraction": 0.999,
+                        "max_step_fraction": 0.9999,
                         "equilibrate_max_iter": 1}
+    #: Stages condensed into one block (see the class docstring).
+    STAGES_PER_BLOCK = 4
 
-    def __init__(self, qp, solver="drake-osqp", options=None):
+    def __init__(self, qp, solver="drake-osqp", options=None,
+                 stages_per_block=STAGES_PER_BLOCK):
+        if isinstance(stages_per_block, bool) or not isinstance(
+                stages_per_block, int) or stages_per_block < 1:
+            raise ValueError(f"stages_per_block must be a positive integer, "
+                             f"got {stages_per_block!r}")
         self.qp = qp
+        nx, nu, N = qp.model.nx, qp.model.nu, qp.N
+        self._n_eq = n_eq = (N + 1) * nx
+        self._map_dynamics(qp.A_layout.csc())
+        self._map_hessian(qp.P_layout.csc())
+        # Blocks of M stages (the last one may be shorter), in groups of
+        # equal length, each group condensed at once.
+        M = min(stages_per_block, N)
+        starts = np.arange(0, N, M)
+        self._groups = [(np.arange(N // M), M)]
+        if N % M:
+            self._groups.append((np.array([N // M]), N % M))
+        self.n_blocks = n_blocks = starts.size
+        self._starts = starts
+        # The program's unknowns: the blocks' first states, x_N, the inputs.
+        self.kept = np.append(starts, N)  # stages whose state is kept
+        self._u0 = u0 = (n_blocks + 1) * nx  # first input among them
+        n_y = u0 + N * nu
         self.prog = MathematicalProgram()
-        self.z = self.prog.NewContinuousVariables(qp.n, "z")
-        self._build_blocks(qp.P_layout.csc())
-        self.linear = self.prog.AddLinearCost(qp.q, 0.0, self.z)
+        self.y = self.prog.NewContinuousVariables(n_y, "y")
+        # Unknowns of each group's blocks (x_s, its inputs): (blocks, nv).
+        self._group_vars = [
+            np.concatenate([blocks[:, None] * nx + np.arange(nx),
+                            u0 + (starts[blocks, None] * nu
+                                  + np.arange(m * nu))], axis=1)
+            for blocks, m in self._groups]
+        self._terminal_vars = n_blocks * nx + np.arange(nx)
+        index_sets = [index for group in self._group_vars for index in group]
+        index_sets.append(self._terminal_vars)
         self.costs = [self.prog.AddQuadraticCost(
-            np.eye(index.size), np.zeros(index.size), self.z[index],
-            is_convex=True) for index in self._block_index]
-        # The gap and dynamics rows as equalities (Clarabel makes a
-        # `LinearConstraint` row with equal bounds two inequalities), the
-        # input rows as inequalities.
-        A = qp.A_layout.csc()
-        self._n_eq = n_eq = (qp.N + 1) * qp.model.nx
-        self._eq_rows = _RowBlock(A, 0, n_eq)
-        self._in_rows = _RowBlock(A, n_eq, qp.m)
+            np.eye(index.size), np.zeros(index.size), self.y[index],
+            is_convex=True) for index in index_sets]
+        self._cost_vars = index_sets
+        self.linear = self.prog.AddLinearCost(np.zeros(n_y), 0.0, self.y)
+        # Rows: x_0 = gap, then x_{s+M} - E_M [x_s, u..] = phi_M per block.
+        rows = [np.arange(u0)]
+        cols = [np.arange(u0)]
+        for blocks, index in zip((b for b, _ in self._groups),
+                                 self._group_vars):
+            nv = index.shape[1]
+            rows.append(np.repeat((blocks[:, None] + 1) * nx
+                                  + np.arange(nx), nv, axis=1).ravel())
+            cols.append(np.tile(index, (1, nx)).ravel())
+        self._eq_structure = (np.concatenate(rows), np.concatenate(cols))
+        self._E_end = [np.zeros((blocks.size, nx, index.shape[1]))
+                       for (blocks, _), index in zip(self._groups,
+                                                     self._group_vars)]
         self.equality = self.prog.AddLinearEqualityConstraint(
-            self._eq_rows.matrix(A.data), qp.lower[:n_eq], self.z)
+            self._equality_matrix(), np.zeros(u0), self.y)
+        # The input rows act on the inputs alone: kept as they are.
         self.inputs = self.prog.AddLinearConstraint(
-            self._in_rows.matrix(A.data), qp.lower[n_eq:], qp.upper[n_eq:],
-            self.z)
-        self._written_P = None  # values of the Hessian's CSC data written
-        self._written_A = None
-        self.scale = np.ones(qp.n)  # z = scale * (solver's variables)
+            qp.A_layout.csc()[n_eq:, n_eq:], qp.lower[n_eq:], qp.upper[n_eq:],
+            self.y[u0:])
+        self._written = None  # the QP's matrices condensed last
+        self._condensed = None
+        self.scale = np.ones(n_y)  # y = scale * (solver's variables)
         self._scaled = solver != "clarabel"
         self.solver = OsqpSolver() if self._scaled else ClarabelSolver()
         self.options = SolverOptions()
@@ -172,100 +222,168 @@ class DrakeQpBackend:
         for name, value in dict(defaults, **(options or {})).items():
             self.options.SetOption(self.solver.solver_id(), name, value)
 
-    def _build_blocks(self, upper):
-        """Maps the CSC data of the Hessian's upper triangle onto dense
-        per-stage blocks: `_block_index` (variables of each block),
-        `_data_to_block` (block, row, column of each stored entry)."""
+    def _map_dynamics(self, A):
+        """Where the entries of -Ad_k and -Bd_k sit in the QP's A (CSC
+        data): (positions, flat indices into (N, nx, nx) / (N, nx, nu))."""
+        qp = self.qp
+        nx, nu, N = qp.model.nx, qp.model.nu, qp.N
+        n_x = (N + 1) * nx
+        rows = A.indices
+        cols = np.repeat(np.arange(qp.n), np.diff(A.indptr))
+        k, i = rows // nx - 1, rows % nx  # row of x_{k+1}'s dynamics
+        dynamic = (rows >= nx) & (rows < n_x)
+        state = dynamic & (cols < n_x) & (cols // nx == k)
+        inputs = dynamic & (cols >= n_x)
+        if np.any(inputs & ((cols - n_x) // nu != k)) or np.any(
+                dynamic & (cols < n_x) & (cols // nx != k)
+                & (cols != rows)):
+            raise AssertionError("the QP's dynamics rows are not stagewise")
+        self._Ad_map = (np.flatnonzero(state), np.ravel_multi_index(
+            (k[state], i[state], cols[state] % nx), (N, nx, nx)))
+        self._Bd_map = (np.flatnonzero(inputs), np.ravel_multi_index(
+            (k[inputs], i[inputs], (cols[inputs] - n_x) % nu), (N, nx, nu)))
+
+    def _map_hessian(self, upper):
+        """(stage, row, column) in the stage blocks [x_k, u_k] of every
+        entry of the Hessian's upper triangle (CSC data)."""
         qp = self.qp
         nx, nu, N = qp.model.nx, qp.model.nu, qp.N
         n_x = (N + 1) * nx
         i = np.arange(qp.n)
         stage = np.where(i < n_x, i // nx, (i - n_x) // nu)
-        self._block_index = [np.flatnonzero(stage == k)
-                             for k in range(N + 1)]
-        # A block lists its states, then its inputs, in the order of z.
-        position = np.empty(qp.n, dtype=int)
-        for index in self._block_index:
-            position[index] = np.arange(index.size)
+        position = np.where(i < n_x, i % nx, nx + (i - n_x) % nu)
         rows = upper.indices
         cols = np.repeat(np.arange(qp.n), np.diff(upper.indptr))
         if np.any(stage[rows] != stage[cols]):
             raise AssertionError("the QP Hessian couples two stages")
-        self._structure = (upper.indptr.copy(), upper.indices.copy())
-        self._data_to_block = (stage[rows], position[rows], position[cols])
-        self._block_size = max(index.size for index in self._block_index)
+        self._hessian_map = (stage[rows], position[rows], position[cols])
 
-    def _write_hessian(self, upper):
-        if not (np.array_equal(upper.indptr, self._structure[0])
-                and np.array_equal(upper.indices, self._structure[1])):
-            self._build_blocks(upper)
-            self._written_P = None
-        if self._written_P is not None and np.array_equal(
-                upper.data, self._written_P):
-            return
-        m = self._block_size
-        blocks = np.zeros((len(self._block_index), m, m))
-        k, r, c = self._data_to_block
-        blocks[k, r, c] = upper.data
-        blocks[k, c, r] = upper.data
-        for cost, index, block in zip(self.costs, self._block_index, blocks):
-            size = index.size
-            cost.evaluator().UpdateCoefficients(
-                block[:size, :size], np.zeros(size), 0.0, True)
-        self._written_P = upper.data.copy()
+    def _equality_matrix(self):
+        values = np.concatenate([np.ones(self._u0)]
+                                + [-E.ravel() for E in self._E_end])
+        rows, cols = self._eq_structure
+        return sparse.csc_matrix((values, (rows, cols)),
+                                 shape=(self._u0, self.y.size))
+
+    def _condense_matrices(self, P, A):
+        """The blocks' E_i, S_i (stage i's [x; u] from the block's
+        unknowns), S_i^T H_i and Hessians, from the QP's Hessian (upper
+        triangle, CSC) and A; written into the program."""
+        qp = self.qp
+        nx, nu, N = qp.model.nx, qp.model.nu, qp.N
+        nz = nx + nu
+        Ad = np.zeros(N * nx * nx)
+        Bd = np.zeros(N * nx * nu)
+        Ad[self._Ad_map[1]] = -A.data[self._Ad_map[0]]
+        Bd[self._Bd_map[1]] = -A.data[self._Bd_map[0]]
+        Ad, Bd = Ad.reshape(N, nx, nx), Bd.reshape(N, nx, nu)
+        H = np.zeros((N + 1, nz, nz))
+        k, r, c = self._hessian_map
+        H[k, r, c] = P.data
+        H[k, c, r] = P.data
+        self._Ad = Ad
+        self._condensed, Q_blocks = [], []
+        for group, (blocks, M) in enumerate(self._groups):
+            stages = self._starts[blocks, None] + np.arange(M)  # (b, M)
+            nv = nx + M * nu
+            E = np.zeros((blocks.size, M + 1, nx, nv))
+            E[:, 0, :, :nx] = np.eye(nx)
+            S = np.zeros((blocks.size, M, nz, nv))
+            for i in range(M):
+                S[:, i, :nx] = E[:, i]
+                S[:, i, nx + np.arange(nu), nx + i * nu + np.arange(nu)] = 1.0
+                E[:, i + 1] = Ad[stages[:, i]] @ E[:, i]
+                E[:, i + 1, :, nx + i * nu:nx + (i + 1) * nu] += \
+                    Bd[stages[:, i]]
+            G = np.swapaxes(S, 2, 3) @ H[stages]  # S_i^T H_i
+            Q = np.einsum("bivz,bizw->bvw", G, S)
+            Q = 0.5 * (Q + np.swapaxes(Q, 1, 2))
+            self._condensed.append((blocks, stages, E, S, G))
+            self._E_end[group] = E[:, -1]
+            Q_blocks.extend(Q)
+        Q_blocks.append(H[N, :nx, :nx])
+        for cost, Q in zip(self.costs, Q_blocks):
+            cost.evaluator().UpdateCoefficients(Q, np.zeros(Q.shape[0]), 0.0,
+                                                True)
+        self.equality.evaluator().UpdateCoefficients(self._equality_matrix(),
+                                                     np.zeros(self._u0))
         if self._scaled:
-            d = upper.diagonal()
+            d = np.zeros(self.y.size)
+            for index, Q in zip(self._cost_vars, Q_blocks):
+                d[index] = np.diag(Q)
             self.scale = 1.0 / np.sqrt(np.maximum(d, 1e-6 * d.max()))
-            for variable, scale in zip(self.z, self.scale):
+            for variable, scale in zip(self.y, self.scale):
                 self.prog.SetVariableScaling(variable, float(scale))
+
+    def _offsets(self):
+        """phi_i of every group, the condensed linear cost and the
+        equalities' right-hand side, from the QP's vectors."""
+        qp = self.qp
+        nx, nu, N = qp.model.nx, qp.model.nu, qp.N
+        n_x = (N + 1) * nx
+        c = qp.lower[nx:n_x].reshape(N, nx)  # x_{k+1} = Ad x_k + Bd u_k + c
+        g = np.concatenate([qp.q[:N * nx].reshape(N, nx),
+                            qp.q[n_x:].reshape(N, nu)], axis=1)
+        linear = np.zeros(self.y.size)
+        rhs = np.empty(self._u0)
+        rhs[:nx] = qp.lower[:nx]
+        phis = []
+        for (blocks, stages, E, S, G), index in zip(self._condensed,
+                                                    self._group_vars):
+            M = stages.shape[1]
+            phi = np.zeros((stages.shape[0], M + 1, nx))
+            for i in range(M):
+                phi[:, i + 1] = np.einsum("bij,bj->bi", self._Ad[stages[:, i]],
+                                          phi[:, i]) + c[stages[:, i]]
+            linear[index] = np.einsum("bivx,bix->bv", G[..., :nx],
+                                      phi[:, :M]) + \
+                np.einsum("bizv,biz->bv", S, g[stages])
+            rhs[(blocks[:, None] + 1) * nx + np.arange(nx)] = \
+                phi[:, -1]
+            phis.append(phi)
+        linear[self._terminal_vars] = qp.q[N * nx:n_x]
+        return phis, linear, rhs
+
+    def _expand(self, y, phis):
+        """The QP's deviations dz from the program's unknowns y."""
+        qp = self.qp
+        nx, N = qp.model.nx, qp.N
+        X = np.empty((N + 1, nx))
+        X[self.kept] = y[:self._u0].reshape(-1, nx)
+        for (_, stages, E, _, _), phi, index in zip(
+                self._condensed, phis, self._group_vars):
+            X[stages[:, 1:]] = np.einsum("bivw,bw->biv", E[:, 1:-1],
+                                         y[index]) + phi[:, 1:-1]
+        return np.concatenate([X.ravel(), y[self._u0:]])
 
     def solve(self, z_guess, y_guess, warm=None):
         qp = self.qp
+        n_eq, nx = self._n_eq, qp.model.nx
         try:
-            self._write_hessian(qp.P_layout.csc())
-            self.linear.evaluator().UpdateCoefficients(qp.q, 0.0)
-            A = qp.A_layout.csc()
-            n_eq = self._n_eq
-            if self._written_A is None or not np.array_equal(
-                    A.data, self._written_A):
-                self.equality.evaluator().UpdateCoefficients(
-                    self._eq_rows.matrix(A.data), qp.lower[:n_eq])
-                self.inputs.evaluator().UpdateCoefficients(
-                    self._in_rows.matrix(A.data), qp.lower[n_eq:],
-                    qp.upper[n_eq:])
-                self._written_A = A.data.copy()
-            else:
-                self.equality.evaluator().set_bounds(qp.lower[:n_eq],
-                                                     qp.upper[:n_eq])
-                self.inputs.evaluator().set_bounds(qp.lower[n_eq:],
-                                                   qp.upper[n_eq:])
-            result = self.solver.Solve(
-                self.prog, (z_guess - qp.z_bar) / self.scale, self.options)
+            P, A = qp.P_layout.csc(), qp.A_layout.csc()
+            if self._written is None or not (
+                    np.array_equal(P.data, self._written[0])
+                    and np.array_equal(A.data, self._written[1])):
+                self._condense_matrices(P, A)
+                self._written = (P.data.copy(), A.data.copy())
+            phis, linear, rhs = self._offsets()
+            self.linear.evaluator().UpdateCoefficients(linear, 0.0)
+            self.equality.evaluator().set_bounds(rhs, rhs)
+            self.inputs.evaluator().set_bounds(qp.lower[n_eq:],
+                                               qp.upper[n_eq:])
+            dz = z_guess - qp.z_bar
+            guess = np.concatenate([dz[:n_eq].reshape(-1, nx)[self.kept]
+                                    .ravel(), dz[n_eq:]])
+            result = self.solver.Solve(self.prog, guess / self.scale,
+                                       self.options)
         except RuntimeError as error:  # Drake rejects the data or fails
             raise SolverFailure(f"{self.solver.solver_id().name()}: "
                                 f"{error}") from error
-        z = qp.z_bar + result.GetSolution(self.z)  # (unscaled by Drake)
+        y = result.get_x_val()  # the program's only variables, unscaled
+        z = qp.z_bar + self._expand(y, phis)
         return SolveResult(z=z, y=None, success=result.is_success(),
                            iterations=0,
                            status=str(result.get_solution_result()))
-
-
-class _RowBlock:
-    """Rows r0..r1-1 of a CSC matrix of fixed sparsity: its CSC structure
-    and where its entries sit in the whole matrix's data."""
-
-    def __init__(self, A, r0, r1):
-        ids = sparse.csc_matrix((np.arange(1.0, A.nnz + 1), A.indices,
-                                 A.indptr), shape=A.shape)[r0:r1].tocsc()
-        ids.sort_indices()
-        self.positions = ids.data.astype(int) - 1
-        self.indices, self.indptr, self.shape = ids.indices, ids.indptr, \
-            ids.shape
-
-    def matrix(self, data):
-        """The block from the whole matrix's CSC `data`."""
-        return sparse.csc_matrix((data[self.positions], self.indices,
-                                  self.indptr), shape=self.shape)
 
 
 def _stages(values, k0, k1, N):
