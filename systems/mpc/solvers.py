@@ -7,10 +7,11 @@
   bounds and the values of P and A (fixed sparsity) and warm starts primal
   and dual from the shifted previous solution.
 * ``auto``: the follower's own choice (its ``DEFAULT_SOLVER``).
-* ``drake-osqp``, ``clarabel``: the same QP as one Drake
-  `MathematicalProgram`, built once and updated in place
-  (`UpdateCoefficients`: one cost per stage block, the dynamics as one
-  sparse equality, both matrices only when they changed), solved by
+* ``drake-osqp``, ``clarabel``: the same QP, partially condensed (the
+  states inside blocks of 4 stages eliminated), as one Drake
+  `MathematicalProgram` built once and updated in place
+  (`UpdateCoefficients`: one dense cost per block, the block dynamics as
+  one sparse equality, the matrices only when they changed), solved by
   Drake's `OsqpSolver` (scaled variables, polished) or `ClarabelSolver`.
   The reference path for the QP.
 * ``ipopt``, ``snopt``: the full nonlinear program (RK4 defects as
@@ -420,6 +421,25 @@ class NlpBackend:
     alone; blocks keep that linear in N. Every step only the parameters,
     the bounds (`set_bounds`, `UpdateCoefficients`) and the guess change.
     Failures (the solver's or Drake's) raise `SolverFailure`.
+
+    Why this formulation (full multiple shooting): measured against it on
+    recorded uav-uav steps (solve CPU, same converged solutions), shooting
+    nodes only every M stages with the states between rolled out (the
+    QP backends' condensing, exact RK4 inside a block) shrinks IPOPT's
+    KKT matrix but its limited-memory Hessian then needs 16 iterations
+    instead of 6 (M = 4: 250 ms against 168); with the variables of each
+    block also whitened by the Cholesky factor of its Gauss-Newton
+    Hessian at the guess, 5 iterations, but each SPRAL factorisation of
+    the denser matrix costs 11 ms instead of 7 (M = 2, 3, 4: 160-200 ms;
+    8 and more: 340 ms and up, Drake's AutoDiff conversions growing with
+    the square of a block's variables). SNOPT gains from that form (133
+    against 173 ms at a tolerance that leaves the same distance to
+    IPOPT's solutions, its major optimality 1e-7), not enough to carry a
+    second formulation. Drake's IPOPT evaluates every Python cost and
+    constraint through AutoDiff (no double-gradient path) and factorises
+    with SPRAL only, whose factorisations stay near 7 ms for these
+    matrices; `mu_strategy` monotone (Drake's default is adaptive) makes
+    no difference.
     """
 
     #: Options a solver gets unless ``options`` say otherwise. IPOPT's
