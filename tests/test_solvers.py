@@ -107,6 +107,7 @@ def test_condensed_program_is_the_qp_and_follows_its_changes(
         qp.linearize(x0, X, U, params, reference)
         result = backend.solve(qp.stack(X, U), None)
         assert result.success
+        assert result.iterations > 0  # Clarabel's, for the statistics
         # The rolled-out states satisfy the QP's gap and dynamics rows.
         dz = result.z - qp.z_bar
         A = qp.A_layout.csc()

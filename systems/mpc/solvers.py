@@ -382,8 +382,10 @@ class DrakeQpBackend:
                                 f"{error}") from error
         y = result.get_x_val()  # the program's only variables, unscaled
         z = qp.z_bar + self._expand(y, phis)
+        details = result.get_solver_details()
+        iterations = details.iter if self._scaled else details.iterations
         return SolveResult(z=z, y=None, success=result.is_success(),
-                           iterations=0,
+                           iterations=int(iterations),
                            status=str(result.get_solution_result()))
 
 
