@@ -121,8 +121,8 @@ class DrakeQpBackend:
     Measured on the 500 recorded uav-uav steps (solve CPU, interleaved
     with the uncondensed program): Clarabel 8 iterations of 0.45 ms
     instead of 8 of 0.6 plus a smaller setup; OSQP 75 ADMM iterations
-    instead of 112 and no failure (2 before). Of 1, 2, 4, 5 and 8 stages
-    a block, 4 is the fastest for both (larger blocks: denser factors).
+    instead of 112 and no failure (2 before). 4 stages a block is the
+    fastest tried (Clarabel: of 1, 2, 4, 5, 8; OSQP: of 1, 4, 8).
 
     Drake gives Clarabel a `LinearConstraint` row with equal bounds as two
     inequalities, so the gap and dynamics rows are one sparse
