@@ -319,6 +319,12 @@ class FollowerMpc(LeafSystem):
         """(x0, dynamics params, reference) from the input ports."""
         raise NotImplementedError
 
+    def read_inputs(self, context, discrete_state):
+        """`update_extra_state`, then `read_problem` (a subclass may fuse
+        the two)."""
+        self.update_extra_state(context, discrete_state)
+        return self.read_problem(context)
+
     def initial_input(self, reference):
         raise NotImplementedError
 
@@ -474,8 +480,7 @@ class FollowerMpc(LeafSystem):
         faults = values.get_value(self._fault_index).copy()
         self._bearing_override = self._handled_bearing(context, plan, faults)
         try:
-            self.update_extra_state(context, discrete)
-            x0, params, reference = self.read_problem(context)
+            x0, params, reference = self.read_inputs(context, discrete)
         finally:
             self._bearing_override = None
         warm = state.get_mutable_abstract_state(

@@ -9,6 +9,13 @@ from numba import njit
 
 from bearing_formation.systems.bearing import normalized_desired_bearing
 from bearing_formation.systems.mpc.follower import FollowerMpc, diagonal_weights
+from bearing_formation.systems.mpc.follower_inputs import (
+    clearance_arguments,
+    disturbance_update,
+    obstacle_rows,
+    quadrotor_problem,
+    velocity_metric,
+)
 from bearing_formation.systems.mpc.kernels import (
     RK4_CHUNK,
     pattern_rows,
@@ -419,7 +426,7 @@ class QuadrotorFollowerMpc(FollowerMpc):
                 "neighbour_states", 6 * len(self.clearance.neighbours))
         self.declare_command_output()
         self._desired_row = self.desired_bearing[None]
-        self._velocity_weights = self.weights["D"][0:3].copy()
+        self._velocity_metric = velocity_metric(self.weights["D"][0:3])
         self._inertia = np.asarray(self.model.params.inertia, dtype=float)
         p = self.model.params
         # What full thrust and gravity add to |v| over the horizon [m/s].
@@ -447,38 +454,26 @@ class QuadrotorFollowerMpc(FollowerMpc):
         """The disturbance estimate, when `disturbance_observer` is on: the
         plan predicted the body rates w and the velocity v one step on;
         what the plant did less is the wrench deficit
-        [-J dw, -m (R e_z) . dv] / Ts, integrated."""
+        [-J dw, -m (R e_z) . dv] / Ts, integrated (compiled:
+        `disturbance_update`)."""
+        self._observe(context, discrete_state,
+                      self._problem_ports[0].Eval(context))
+
+    def _observe(self, context, discrete_state, state):
         if not self.disturbance_observer:
             return
         plan = context.get_discrete_state(self._plan_index).get_value()
         if plan[0] == 0.0:
             return
-        nx = self.model.nx
-        predicted = plan[1 + nx:1 + 2 * nx]  # X[1]
-        state = self._problem_ports[0].Eval(context)
-        dw = state[9:12] - predicted[6:9]
-        dv = state[6:9] - predicted[3:6]
-        roll, pitch, yaw = state[3:6].tolist()
-        cr, sr = math.cos(roll), math.sin(roll)
-        cp, sp = math.cos(pitch), math.sin(pitch)
-        cy, sy = math.cos(yaw), math.sin(yaw)
-        mass = self.model.params.mass
-        dvx, dvy, dvz = dv.tolist()
-        vertical = mass * (cr * sp * cy + sr * sy) * dvx + \
-            mass * (cr * sp * sy - sr * cy) * dvy + mass * (cr * cp) * dvz
-        deficit = np.empty(4)
-        deficit[0:3] = self._inertia * dw
-        deficit[3] = vertical
-        deficit = -deficit / self.period
-        if not np.isfinite(deficit).all():
-            return
-        estimate = context.get_discrete_state(
-            self._disturbance_index).get_value()
         # Anti-windup: rotors at their limits read as a deficit too; no
         # estimate beyond half of what the rotors can give per component.
-        discrete_state.set_value(self._disturbance_index, np.minimum(
-            np.maximum(estimate + self.DISTURBANCE_GAIN * deficit,
-                       -self._disturbance_limit), self._disturbance_limit))
+        estimate = disturbance_update(
+            plan, state, context.get_discrete_state(
+                self._disturbance_index).get_value(), self._inertia,
+            self.model.params.mass, self.period, self.DISTURBANCE_GAIN,
+            self._disturbance_limit)
+        if estimate.size:
+            discrete_state.set_value(self._disturbance_index, estimate)
 
     def applied_command(self, command, discrete_state):
         if not self.disturbance_observer:
@@ -488,69 +483,47 @@ class QuadrotorFollowerMpc(FollowerMpc):
 
     def problem(self, state, bearing, message, distance,
                 neighbour_states=None):
-        """(x0, params, reference) from the input values."""
+        """(x0, params, reference) from the input values (one compiled
+        call: `quadrotor_problem`)."""
         self.check_distance(distance)
-        state = np.asarray(state, dtype=float)
-        bearing = np.asarray(bearing, dtype=float)
-        message = np.asarray(message, dtype=float)
-        # x = [g, v, w, rpy] from the plant's [p, rpy, v, w].
-        x0 = np.concatenate((bearing, state[6:12], state[3:6]))
+        state = np.ascontiguousarray(state, dtype=float)
+        bearing = np.ascontiguousarray(bearing, dtype=float)
+        message = np.ascontiguousarray(message, dtype=float)
+        rows = self.clearance
+        fixed = None if rows is None or not rows.obstacles else \
+            obstacle_rows(rows, state[0:3])
+        x0, velocity_reference, normals, bounds, far = quadrotor_problem(
+            state, bearing, message, distance, self.desired_bearing,
+            self.bearing_velocity_gain, self.GUIDANCE_SPEED, self.qp.N,
+            self.qp.h, clearance_arguments(rows, fixed, neighbour_states),
+            -1.0 if rows is None or rows.ramp is None else rows.ramp,
+            0.0 if rows is None else rows.SPEED_MARGIN, self._speed_gain,
+            self._velocity_metric)
         params = {"leader_velocity": message[None, 0:3],
                   "distance": np.array([[distance]])}
-        # Rz(yaw) in scalars (a 3 x 3 array costs more than the rest).
-        c, s = math.cos(state[5]), math.sin(state[5])
-        # The velocity to match: the leader's plus the bearing-only law of
-        # Eq. 4.24, k d (g - g*) in the world frame (zero at g = g*).
-        ex, ey, ez = (bearing - self.desired_bearing).tolist()
-        k = self.bearing_velocity_gain * distance
-        cx, cy, cz = k * (c * ex - s * ey), k * (s * ex + c * ey), k * ez
-        # At most GUIDANCE_SPEED: far from g* (or with a distance estimate
-        # still far from the truth) the law asks for metres per second.
-        speed = math.sqrt(cx * cx + cy * cy + cz * cz)
-        if speed > self.GUIDANCE_SPEED:
-            scale = self.GUIDANCE_SPEED / speed
-            cx, cy, cz = cx * scale, cy * scale, cz * scale
-        velocity_reference = message[0:3] + (cx, cy, cz)
         reference = {"bearing": self._desired_row,
-                     "velocity_reference": velocity_reference[None],
+                     "velocity_reference": velocity_reference,
                      "leader_rates": message[None, 3:6],
                      "leader_rpy": message[None, 6:9],
                      "leader_actuation": message[None, 9:13]}
-        if self.clearance is not None:
-            # Its own position (odometry); the leader's from the bearing
-            # and d; velocities from the message and the broadcasts.
-            position, velocity = state[0:3], state[6:9]
-            gx, gy, gz = bearing.tolist()
-            leader = position + (distance * (c * gx - s * gy),
-                                 distance * (s * gx + c * gy), distance * gz)
-            rows = self.clearance.reference(
-                self.qp.N, self.qp.h, position, velocity,
-                speed_limit=self._point_speed_limit(velocity),
-                leader_position=leader, leader_velocity=message[0:3],
-                neighbour_states=neighbour_states)
-            reference.update(rows)
-            # The velocity to match, moved onto the safe side of every
-            # condition (its final bound, not the ramp).
-            reference["velocity_reference"] = self.clearance.project(
-                rows["clearance_normals"][0], rows["clearance_bounds"][-1],
-                velocity_reference, _EYE3, self._velocity_weights)[None]
+        if rows is not None:
+            reference.update(clearance_normals=normals,
+                             clearance_bounds=bounds, clearance_far=far)
         return x0, params, reference
 
-    def _point_speed_limit(self, velocity):
-        """A bound on |v| over the horizon: the present speed plus what
-        full thrust and gravity add in N h, with a margin."""
-        vx, vy, vz = velocity.tolist()
-        return self.clearance.SPEED_MARGIN * (
-            math.sqrt(vx * vx + vy * vy + vz * vz) + self._speed_gain)
-
-    def read_problem(self, context):
+    def read_problem(self, context, state=None):
         neighbours = None if self._neighbour_port is None else \
             self._neighbour_port.Eval(context)
         ports = self._problem_ports
-        return self.problem(ports[0].Eval(context),
-                            self.bearing_input(context),
+        return self.problem(ports[0].Eval(context) if state is None
+                            else state, self.bearing_input(context),
                             ports[2].Eval(context),
                             float(ports[3].Eval(context)[0]), neighbours)
+
+    def read_inputs(self, context, discrete_state):
+        state = self._problem_ports[0].Eval(context)
+        self._observe(context, discrete_state, state)
+        return self.read_problem(context, state)
 
     def initial_input(self, reference):
         return reference["leader_actuation"][0]

@@ -316,14 +316,6 @@ def _stage_residuals(x, u, bearing, input_reference, leader_heading,
     return r, Jx, Ju
 
 
-def leader_course(message):
-    """The direction of the leader's velocity, or its heading when it
-    stands still."""
-    if math.hypot(message[0], message[1]) > 1e-3:
-        return math.atan2(message[1], message[0])
-    return float(message[4])
-
-
 class UnicycleFollowerModel:
     """Prediction model: bearing rate of a unicycle follower + its heading.
 
@@ -476,8 +468,15 @@ class UnicycleFollowerMpc(FollowerMpc):
             self.DeclareVectorInputPort(
                 "neighbour_states", 6 * len(self.clearance.neighbours))
         self.declare_command_output()
-        self._stages = np.arange(self.qp.N + 1)
         self._reverse_row = self.leader_frame_bearing[None]
+        # The compiled inputs (imported here: they use this module's).
+        from bearing_formation.systems.mpc import follower_inputs
+        self._kernels = follower_inputs
+        self._filter_weight = self.period / (self.leader_velocity_filter
+                                             + self.period)
+        self._command_metric = follower_inputs.velocity_metric(
+            self.weights["M"])
+        self._point_speed_limit = 0.0
         if self.clearance is not None:
             # |q'| <= v + l |w| <= r w_max (1 + 2 l / d) within the wheel
             # limits, which bound the plan's inputs.
@@ -491,71 +490,87 @@ class UnicycleFollowerMpc(FollowerMpc):
         """(x0, params, reference); `course_rate` is the estimated rate of
         the leader's course, `holding` the latch of the approach (see
         `update_extra_state`)."""
+        leader = np.zeros(6)
+        leader[1:4], leader[5] = np.asarray(message, dtype=float)[0:3], \
+            course_rate
+        return self._problem(pose, bearing, message, distance, leader,
+                             holding, neighbour_states)
+
+    def _problem(self, pose, bearing, message, distance, leader, holding,
+                 neighbour_states):
+        """`problem` with the leader's velocity and course rate from the
+        estimate `leader` (`_leader_index`'s layout), one compiled call
+        (`follower_inputs.unicycle_problem`)."""
         self.check_distance(distance)
-        N = self.qp.N
-        pose = np.asarray(pose, dtype=float)
+        inputs = self._kernels
+        pose = np.ascontiguousarray(pose, dtype=float)
         bearing = np.ascontiguousarray(bearing, dtype=float)
-        x0 = np.concatenate((bearing, pose[3:4]))
-        velocity = np.ascontiguousarray(message[0:3], dtype=float)
-        params = {"leader_velocity": velocity[None],
+        message = np.ascontiguousarray(message, dtype=float)
+        rows = self.clearance
+        fixed = None
+        if rows is not None and rows.obstacles:
+            theta, look_ahead = float(pose[3]), rows.look_ahead
+            fixed = inputs.obstacle_rows(rows, np.array([
+                pose[0] + look_ahead * math.cos(theta),
+                pose[1] + look_ahead * math.sin(theta),
+                pose[2] + look_ahead * 0.0]))
+        x0, velocity, g_ref, command, scale, headings, normals, bounds, far \
+            = inputs.unicycle_problem(
+                pose, bearing, message, distance, leader, holding,
+                self.desired_bearing, self.bearing_velocity_gain, self.qp.N,
+                self.qp.h, self._max_speed, self._half_track,
+                inputs.clearance_arguments(rows, fixed, neighbour_states),
+                0.0 if rows is None else rows.look_ahead,
+                self._point_speed_limit, self._command_metric)
+        N = self.qp.N
+        params = {"leader_velocity": velocity,
                   "distance": np.array([[distance]])}
-        # The leader's frame: its course when it moves, else its heading,
-        # turning at the estimated course rate over the horizon (K terms).
-        course = leader_course(message)
-        theta = float(pose[3])
-        v, w, g_ref, _, blend = bearing_inversion(
-            bearing, distance, theta, velocity, self.desired_bearing,
-            self.bearing_velocity_gain, N, self.qp.h, self._max_speed,
-            self._half_track, course, holding)
-        headings = course + course_rate * self.qp.h * self._stages
+        # A tenth of the bearing terms stays through the approach
+        # (`scale`): it keeps the QP's Hessian well conditioned.
         reference = {"bearing": g_ref[:N], "bearing_terminal": g_ref[N],
-                     "input_reference": np.array([[v, w]]),
-                     # A tenth of the bearing terms stays through the
-                     # approach: it keeps the QP's Hessian well conditioned.
-                     "bearing_scale": np.array([[1.0 - 0.9 * blend]]),
+                     "input_reference": command, "bearing_scale": scale,
                      "leader_heading": headings[:N, None],
                      "leader_heading_terminal": headings[N:],
                      "reverse_bearing": self._reverse_row}
-        if self.clearance is not None:
-            # The point look_ahead ahead of the axle (its own odometry);
-            # the leader from the bearing and d.
-            c, s = math.cos(theta), math.sin(theta)
-            look_ahead = self.clearance.look_ahead
-            px, py, pz = pose[0:3].tolist()
-            gx, gy, gz = bearing.tolist()
-            point = np.array([px + look_ahead * c, py + look_ahead * s,
-                              pz + look_ahead * 0.0])
-            leader = np.array([px + distance * (c * gx - s * gy),
-                               py + distance * (s * gx + c * gy),
-                               pz + distance * gz])
-            rows = self.clearance.reference(
-                N, self.qp.h, point, speed_limit=self._point_speed_limit,
-                leader_position=leader, leader_velocity=velocity,
-                neighbour_states=neighbour_states)
-            reference.update(rows)
-            # The guidance (v, w) moved onto the safe side of every
-            # condition, in the metric of its weights M: q' = J (v, w).
-            jacobian = np.array([[c, -look_ahead * s],
-                                 [s, look_ahead * c], [0.0, 0.0]])
-            reference["input_reference"] = self.clearance.project(
-                rows["clearance_normals"][0], rows["clearance_bounds"][-1],
-                reference["input_reference"][0], jacobian,
-                self.weights["M"])[None]
+        if rows is not None:
+            reference.update(clearance_normals=normals,
+                             clearance_bounds=bounds, clearance_far=far)
         return x0, params, reference
 
     def read_problem(self, context):
         values = context.get_discrete_state()
-        _, vx, vy, vz, _, course_rate = values.get_value(
-            self._leader_index)[:6].tolist()
         ports = self._problem_ports
-        message = ports[2].Eval(context).copy()
-        message[0:3] = vx, vy, vz  # the filtered leader velocity
-        return self.problem(ports[0].Eval(context),
-                            self.bearing_input(context), message,
-                            float(ports[3].Eval(context)[0]), course_rate,
-                            bool(values.get_value(self._holding_index)[0]),
-                            None if self._neighbour_port is None else
-                            self._neighbour_port.Eval(context))
+        return self._problem(
+            ports[0].Eval(context), self.bearing_input(context),
+            ports[2].Eval(context), float(ports[3].Eval(context)[0]),
+            values.get_value(self._leader_index),
+            bool(values.get_value(self._holding_index)[0]),
+            None if self._neighbour_port is None else
+            self._neighbour_port.Eval(context))
+
+    def read_inputs(self, context, discrete_state):
+        """`update_extra_state` and `read_problem` in two compiled calls
+        (with fusion: as they are)."""
+        if self.fusion is not None:
+            return super().read_inputs(context, discrete_state)
+        values = context.get_discrete_state()
+        ports = self._problem_ports
+        pose, message = ports[0].Eval(context), ports[2].Eval(context)
+        distance = float(ports[3].Eval(context)[0])
+        self.check_distance(distance)
+        bearing = np.ascontiguousarray(self.bearing_input(context),
+                                       dtype=float)
+        leader = values.get_value(self._leader_index)
+        holding = bool(values.get_value(self._holding_index)[0])
+        new, holds = self._kernels.unicycle_leader_update(
+            leader, message, self.period, self._filter_weight, holding,
+            bearing, distance, float(pose[3]), self.desired_bearing)
+        discrete_state.set_value(self._leader_index, new)
+        if holds:
+            discrete_state.set_value(self._holding_index, [1.0])
+        return self._problem(pose, bearing, message, distance, leader,
+                             holding, None if self._neighbour_port is None
+                             else self._neighbour_port.Eval(context))
 
     def update_extra_state(self, context, discrete_state):
         """Estimates the leader's velocity and the rate of its course (a
