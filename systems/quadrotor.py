@@ -365,6 +365,7 @@ def make_quadrotor(params=None, name="quadrotor", initial_state=None,
         - rotor_speeds_squared
 
     ``initial_state`` (12, the plant's layout) is the plant's default state.
+    ``pose`` is the plant's, selected from ``state`` by a ``MatrixGain``.
     ``rotor_efficiency``, a list of (rotor, factor, start), puts a
     `RotorEfficiency` fault between the mapper and the plant (float only;
     ``rotor_speeds_squared`` stays the mapper's command).
@@ -385,7 +386,16 @@ def make_quadrotor(params=None, name="quadrotor", initial_state=None,
     builder.ExportInput(mapper.get_input_port(), "wrench")
     builder.ExportInput(plant.GetInputPort("disturbance_force"),
                         "disturbance_force")
-    for port in ("state", "pose", "velocity", "applied_wrench"):
+    # The pose as a C++ selection of the state (the plant's `pose` port,
+    # a Python callback, costs several microseconds a step).
+    select = np.zeros((4, QUADROTOR_STATE_SIZE))
+    select[0:3, POSITION] = np.eye(3)
+    select[3, 5] = 1.0  # yaw
+    pose = builder.AddNamedSystem("pose_selector", MatrixGain(select))
+    builder.Connect(plant.GetOutputPort("state"), pose.get_input_port())
+    builder.ExportOutput(plant.GetOutputPort("state"), "state")
+    builder.ExportOutput(pose.get_output_port(), "pose")
+    for port in ("velocity", "applied_wrench"):
         builder.ExportOutput(plant.GetOutputPort(port), port)
     builder.ExportOutput(mapper.get_output_port(), "rotor_speeds_squared")
     diagram = builder.Build()

@@ -158,7 +158,8 @@ def make_unicycle(params=None, name="unicycle", initial_state=None,
 
     ``command = [v, w]`` -> wheel speeds (``MatrixGain``, inverse of Eq. 2.5)
     -> ``Saturation`` to +-wheel_speed_limit -> ``FirstOrderLowPassFilter``
-    (Td) -> ``UnicyclePlant``. ``wheel_speeds`` is the filtered signal that
+    (Td) -> ``UnicyclePlant``; ``pose`` is the plant's, selected from
+    ``state`` by a ``MatrixGain``. ``wheel_speeds`` is the filtered signal that
     reaches the plant. The filter's state starts at zero (wheels at rest).
     ``initial_state`` ``[x, y, theta]`` is the plant's default state. The
     diagram converts to AutoDiffXd and Expression. ``wheel_limit``, a pair
@@ -189,8 +190,15 @@ def make_unicycle(params=None, name="unicycle", initial_state=None,
     builder.Connect(wheels, low_pass.get_input_port())
     builder.Connect(low_pass.get_output_port(), plant.get_input_port())
     builder.ExportInput(to_wheels.get_input_port(), "command")
-    for port in ("state", "pose", "velocity"):
-        builder.ExportOutput(plant.GetOutputPort(port), port)
+    # The pose [x, y, 0, theta] as a C++ selection of the state (the
+    # plant's `pose` port, a Python callback, costs microseconds a step).
+    select = np.zeros((4, UNICYCLE_STATE_SIZE))
+    select[0, 0] = select[1, 1] = select[3, 2] = 1.0
+    pose = builder.AddNamedSystem("pose_selector", MatrixGain(select))
+    builder.Connect(plant.GetOutputPort("state"), pose.get_input_port())
+    builder.ExportOutput(plant.GetOutputPort("state"), "state")
+    builder.ExportOutput(pose.get_output_port(), "pose")
+    builder.ExportOutput(plant.GetOutputPort("velocity"), "velocity")
     builder.ExportOutput(low_pass.get_output_port(), "wheel_speeds")
     diagram = builder.Build()
     diagram.set_name(name)
