@@ -188,6 +188,9 @@ class FollowerMpc(LeafSystem):
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0,
                                                     self._update)
         self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
+        # Imported here: it imports the follower modules, which import this.
+        from bearing_formation.systems.mpc.follower_inputs import plan_slack
+        self._plan_slack = plan_slack
         #: A `StepRecorder` to time the steps (the caller's; None: untimed).
         self.recorder = None
         self._warmed_up = False
@@ -308,6 +311,10 @@ class FollowerMpc(LeafSystem):
         return (ClearanceModel(model, clearance, point_velocity, x_columns,
                                u_columns),
                 np.full(clearance.count, clearance.weight))
+
+    #: (unicycle, look-ahead [m]) of the clearance rows' point (see
+    #: `follower_inputs.plan_slack`); a quadrotor's is its centre.
+    clearance_point = (False, 0.0)
 
     @property
     def clearance(self):
@@ -511,8 +518,12 @@ class FollowerMpc(LeafSystem):
         discrete.set_value(self._statistics_index, np.array(
             [solves + 1.0, failures, consecutive, iterations]))
         if self.clearance is not None:
-            X, U = self.qp.split(new_plan[1:])
-            slack = self.model.slack(X, U, reference)
+            slack = 0.0 if reference.get("clearance_far", False) else \
+                self._plan_slack(
+                    new_plan, self.model.nx, self.qp.N,
+                           reference["clearance_normals"],
+                           reference["clearance_bounds"],
+                           *self.clearance_point)
             _, largest, steps = values.get_value(self._slack_index).tolist()
             discrete.set_value(self._slack_index, np.array([
                 slack, max(largest, slack), steps + (slack > 1e-6)]))

@@ -50,6 +50,7 @@ from numba import njit
 
 from bearing_formation.systems.bearing import normalized_desired_bearing, rotation_z
 from bearing_formation.systems.checks import require_positive
+from bearing_formation.systems.mpc import follower_inputs
 from bearing_formation.systems.mpc.follower import FollowerMpc, diagonal_weights
 from bearing_formation.systems.mpc.kernels import (
     RK4_CHUNK,
@@ -469,8 +470,6 @@ class UnicycleFollowerMpc(FollowerMpc):
                 "neighbour_states", 6 * len(self.clearance.neighbours))
         self.declare_command_output()
         self._reverse_row = self.leader_frame_bearing[None]
-        # The compiled inputs (imported here: they use this module's).
-        from bearing_formation.systems.mpc import follower_inputs
         self._kernels = follower_inputs
         self._filter_weight = self.period / (self.leader_velocity_filter
                                              + self.period)
@@ -478,6 +477,7 @@ class UnicycleFollowerMpc(FollowerMpc):
             self.weights["M"])
         self._point_speed_limit = 0.0
         if self.clearance is not None:
+            self.clearance_point = (True, self.clearance.look_ahead)
             # |q'| <= v + l |w| <= r w_max (1 + 2 l / d) within the wheel
             # limits, which bound the plan's inputs.
             p = self.model.params
