@@ -519,11 +519,10 @@ class FollowerMpc(LeafSystem):
             [solves + 1.0, failures, consecutive, iterations]))
         if self.clearance is not None:
             slack = 0.0 if reference.get("clearance_far", False) else \
-                self._plan_slack(
-                    new_plan, self.model.nx, self.qp.N,
-                           reference["clearance_normals"],
-                           reference["clearance_bounds"],
-                           *self.clearance_point)
+                self._plan_slack(new_plan, self.model.nx, self.qp.N,
+                                 reference["clearance_normals"],
+                                 reference["clearance_bounds"],
+                                 *self.clearance_point)
             _, largest, steps = values.get_value(self._slack_index).tolist()
             discrete.set_value(self._slack_index, np.array([
                 slack, max(largest, slack), steps + (slack > 1e-6)]))

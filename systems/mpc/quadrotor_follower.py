@@ -478,8 +478,7 @@ class QuadrotorFollowerMpc(FollowerMpc):
     def applied_command(self, command, discrete_state):
         if not self.disturbance_observer:
             return command
-        return command + discrete_state.get_vector(
-            self._disturbance_index).get_value()
+        return command + discrete_state.get_value(self._disturbance_index)
 
     def problem(self, state, bearing, message, distance,
                 neighbour_states=None):
