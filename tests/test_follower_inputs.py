@@ -248,8 +248,8 @@ def test_estimators_equal_the_python_they_replaced(recorded):
                 args = (r["leader"], r["message"], r["holding"],
                         r["bearing"], r["distance"], float(r["own"][3]))
                 new, holds = follower_inputs.unicycle_leader_update(
-                    args[0], args[1], mpc.period, mpc._filter_weight,
-                    *args[2:], mpc.desired_bearing)
+                    args[0], args[1], np.zeros(0), mpc.period,
+                    mpc._filter_weight, *args[2:], mpc.desired_bearing)
                 old, old_holds = python_leader_update(mpc, *args)
                 np.testing.assert_allclose(new, old, rtol=0, atol=1e-12)
                 assert holds == old_holds

@@ -157,17 +157,21 @@ def _wrap(angle):
 
 
 @njit(cache=True)
-def unicycle_leader_update(leader, message, h, weight, holding, bearing,
-                           distance, heading, desired):
-    """`UnicycleFollowerMpc.update_extra_state` without fusion: the new
-    low-pass leader estimate [initialised, v (3), course, course rate, p
-    (3)] from the last (`leader`) and the `message` (`weight` = h / (tau +
-    h), h the period), and whether the approach hands over now (not
-    `holding` yet and within APPROACH_RADII[0] of the formation point)."""
+def unicycle_leader_update(leader, message, fused, h, weight, holding,
+                           bearing, distance, heading, desired):
+    """`UnicycleFollowerMpc.update_extra_state`: the new leader estimate
+    [initialised, v (3), course, course rate, p (3)] from the last
+    (`leader`) and the `message`: `fused` [p, v] when the fusion gave them,
+    else (empty) the message low-pass filtered (`weight` = h / (tau + h),
+    h the period), the course's rate filtered the same way; and whether
+    the approach hands over now (not `holding` yet and within
+    APPROACH_RADII[0] of the formation point)."""
     out = leader.copy()
     initialised = leader[0] != 0.0
     for i in range(3):
-        if initialised:
+        if fused.size:
+            out[6 + i], out[1 + i] = fused[i], fused[3 + i]
+        elif initialised:
             out[1 + i] = leader[1 + i] + weight * (message[i] - leader[1 + i])
         else:
             out[1 + i] = message[i]

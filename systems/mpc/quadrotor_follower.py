@@ -2,8 +2,6 @@
 leader at g* while matching the leader's velocities, attitude and
 actuation, from bearings and communicated leader signals only."""
 
-import math
-
 import numpy as np
 from numba import njit
 

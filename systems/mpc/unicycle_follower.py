@@ -61,7 +61,6 @@ from bearing_formation.systems.mpc.kernels import (
     stage_arrays,
 )
 from bearing_formation.systems.mpc.leader_estimate import LeaderVelocityFusion
-from bearing_formation.systems.tracking import wrap_angle
 from bearing_formation.systems.unicycle import UnicycleParams
 
 MESSAGE_SIZE = 5  # leader v (3, world), heading rate, heading
@@ -389,6 +388,10 @@ class UnicycleFollowerModel:
         return r[0, rows], Jx[0, rows]
 
 
+#: `unicycle_leader_update`'s `fused` without fusion: the low-pass filter.
+_LOW_PASS = np.zeros(0)
+
+
 class UnicycleFollowerMpc(FollowerMpc):
     """Bearing-only follower MPC for a unicycle (SPEC 4.2). Float only.
 
@@ -549,25 +552,12 @@ class UnicycleFollowerMpc(FollowerMpc):
             self._neighbour_port.Eval(context))
 
     def read_inputs(self, context, discrete_state):
-        """`update_extra_state` and `read_problem` in two compiled calls
-        (with fusion: as they are)."""
-        if self.fusion is not None:
-            return super().read_inputs(context, discrete_state)
-        values = context.get_discrete_state()
-        ports = self._problem_ports
-        pose, message = ports[0].Eval(context), ports[2].Eval(context)
-        distance = float(ports[3].Eval(context)[0])
-        self.check_distance(distance)
-        bearing = np.ascontiguousarray(self.bearing_input(context),
-                                       dtype=float)
-        leader = values.get_value(self._leader_index)
-        holding = bool(values.get_value(self._holding_index)[0])
-        new, holds = self._kernels.unicycle_leader_update(
-            leader, message, self.period, self._filter_weight, holding,
-            bearing, distance, float(pose[3]), self.desired_bearing)
-        discrete_state.set_value(self._leader_index, new)
-        if holds:
-            discrete_state.set_value(self._holding_index, [1.0])
+        """`update_extra_state` and `read_problem` with each input read
+        once (two compiled calls)."""
+        inputs = self._own_inputs(context)
+        leader, holding = self._estimate_leader(context, discrete_state,
+                                                *inputs)
+        pose, message, distance, bearing = inputs
         return self._problem(pose, bearing, message, distance, leader,
                              holding, None if self._neighbour_port is None
                              else self._neighbour_port.Eval(context))
@@ -584,55 +574,43 @@ class UnicycleFollowerMpc(FollowerMpc):
         communicated velocity of that noise. The course rate is the
         filtered rate of change of the estimated course either way.
         """
+        self._estimate_leader(context, discrete_state,
+                              *self._own_inputs(context))
+
+    def _own_inputs(self, context):
+        """(pose, message, distance, bearing) from the inputs."""
         ports = self._problem_ports
-        message = ports[2].Eval(context)
-        values = context.get_discrete_state()
-        state = values.get_value(self._leader_index)
-        initialised, velocity, course, rate, position = \
-            state[0], state[1:4], float(state[4]), float(state[5]), state[6:9]
-        tau, h = self.leader_velocity_filter, self.period
-        seen = None
-        if self.fusion is not None:
-            pose = ports[0].Eval(context)
-            distance = float(ports[3].Eval(context)[0])
-            self.check_distance(distance)
-            seen = pose[0:3] + distance * (
-                rotation_z(pose[3]) @ self.bearing_input(context))
-        if not initialised:
-            if seen is None:
-                velocity = message[0:3].copy()
-            else:  # a noisy first message can be off by metres per second
-                position, velocity = seen, np.zeros(3)
-        elif seen is not None:
-            position, velocity = self.fusion.update(position, velocity, seen,
-                                                    message[0:3])
-        else:
-            velocity = velocity + h / (tau + h) * (message[0:3] - velocity)
-        vx, vy, vz = velocity.tolist()
-        if math.hypot(vx, vy) > 1e-3:
-            new_course = math.atan2(vy, vx)
-            if initialised:
-                raw = wrap_angle(new_course - course) / h
-                rate = rate + h / (tau + h) * (raw - rate)
-            course = new_course
-        else:
-            rate = 0.0
-        leader = np.empty(9)
-        leader[0], leader[1:4], leader[4], leader[5] = 1.0, velocity, \
-            course, rate
-        leader[6:9] = position
-        discrete_state.set_value(self._leader_index, leader)
-        # The approach ends (for good) once the follower is within
-        # APPROACH_RADII[0] of the formation point of the leader's frame.
-        if not values.get_value(self._holding_index)[0]:
-            offset = approach_offset(
+        distance = float(ports[3].Eval(context)[0])
+        self.check_distance(distance)
+        return (ports[0].Eval(context), ports[2].Eval(context), distance,
                 np.ascontiguousarray(self.bearing_input(context),
-                                     dtype=float),
-                float(ports[3].Eval(context)[0]),
-                float(ports[0].Eval(context)[3]), self.desired_bearing,
-                course)
-            if offset < APPROACH_RADII[0]:
-                discrete_state.set_value(self._holding_index, [1.0])
+                                     dtype=float))
+
+    def _estimate_leader(self, context, discrete_state, pose, message,
+                         distance, bearing):
+        """Writes the new leader estimate and the approach's latch into
+        `discrete_state` (`follower_inputs.unicycle_leader_update`);
+        returns the last estimate and latch (what this step's problem
+        uses)."""
+        values = context.get_discrete_state()
+        leader = values.get_value(self._leader_index)
+        holding = bool(values.get_value(self._holding_index)[0])
+        fused = _LOW_PASS
+        if self.fusion is not None:
+            seen = pose[0:3] + distance * (rotation_z(pose[3]) @ bearing)
+            if not leader[0]:
+                # A noisy first message can be off by metres per second.
+                fused = np.concatenate([seen, np.zeros(3)])
+            else:
+                fused = np.concatenate(self.fusion.update(
+                    leader[6:9], leader[1:4], seen, message[0:3]))
+        new, holds = self._kernels.unicycle_leader_update(
+            leader, message, fused, self.period, self._filter_weight,
+            holding, bearing, distance, float(pose[3]), self.desired_bearing)
+        discrete_state.set_value(self._leader_index, new)
+        if holds:
+            discrete_state.set_value(self._holding_index, [1.0])
+        return leader, holding
 
     def initial_input(self, reference):
         """The inversion's (v, w), scaled into the wheel limits."""
