@@ -484,8 +484,14 @@ class FollowerMpc(LeafSystem):
         discrete = state.get_mutable_discrete_state()
         values = context.get_discrete_state()
         plan = values.get_value(self._plan_index)
-        faults = values.get_value(self._fault_index).copy()
-        self._bearing_override = self._handled_bearing(context, plan, faults)
+        # The fault counters are read and written only when they can
+        # change: a fault input wired, or a failed step.
+        faults = None
+        if self._age_port.HasValue(context) or \
+                self._valid_port.HasValue(context):
+            faults = values.get_value(self._fault_index).copy()
+            self._bearing_override = self._handled_bearing(context, plan,
+                                                           faults)
         try:
             x0, params, reference = self.read_inputs(context, discrete)
         finally:
@@ -503,6 +509,8 @@ class FollowerMpc(LeafSystem):
             consecutive = 0.0
         else:
             failures, consecutive = failures + 1, consecutive + 1
+            if faults is None:
+                faults = values.get_value(self._fault_index).copy()
             faults[4] += forced
             faults[5] = max(faults[5], consecutive)
             if consecutive % self.max_consecutive_fallbacks == 0:
@@ -511,7 +519,8 @@ class FollowerMpc(LeafSystem):
                 state.get_mutable_abstract_state(
                     self._warm_start_index).set_value(WarmStart())
                 faults[6] += 1
-        discrete.set_value(self._fault_index, faults)
+        if faults is not None:
+            discrete.set_value(self._fault_index, faults)
         discrete.set_value(self._command_index,
                            self.applied_command(command, discrete))
         discrete.set_value(self._plan_index, new_plan)
@@ -523,9 +532,11 @@ class FollowerMpc(LeafSystem):
                                  reference["clearance_normals"],
                                  reference["clearance_bounds"],
                                  *self.clearance_point)
-            _, largest, steps = values.get_value(self._slack_index).tolist()
-            discrete.set_value(self._slack_index, np.array([
-                slack, max(largest, slack), steps + (slack > 1e-6)]))
+            last, largest, steps = values.get_value(
+                self._slack_index).tolist()
+            if slack != 0.0 or last != 0.0:  # else unchanged
+                discrete.set_value(self._slack_index, np.array([
+                    slack, max(largest, slack), steps + (slack > 1e-6)]))
 
     def statistics(self, context):
         """The `summary.json` entry from this system's `context` (solves,
