@@ -426,6 +426,7 @@ class QuadrotorFollowerMpc(FollowerMpc):
         self._desired_row = self.desired_bearing[None]
         self._velocity_metric = velocity_metric(self.weights["D"][0:3])
         self._inertia = np.asarray(self.model.params.inertia, dtype=float)
+        self._mass = self.model.params.mass
         p = self.model.params
         # What full thrust and gravity add to |v| over the horizon [m/s].
         self._speed_gain = (4.0 * p.thrust_coefficient * p.max_rotor_speed**2
@@ -460,15 +461,15 @@ class QuadrotorFollowerMpc(FollowerMpc):
     def _observe(self, context, discrete_state, state):
         if not self.disturbance_observer:
             return
-        plan = context.get_discrete_state(self._plan_index).get_value()
+        values = context.get_discrete_state()
+        plan = values.get_value(self._plan_index)
         if plan[0] == 0.0:
             return
         # Anti-windup: rotors at their limits read as a deficit too; no
         # estimate beyond half of what the rotors can give per component.
         estimate = disturbance_update(
-            plan, state, context.get_discrete_state(
-                self._disturbance_index).get_value(), self._inertia,
-            self.model.params.mass, self.period, self.DISTURBANCE_GAIN,
+            plan, state, values.get_value(self._disturbance_index),
+            self._inertia, self._mass, self.period, self.DISTURBANCE_GAIN,
             self._disturbance_limit)
         if estimate.size:
             discrete_state.set_value(self._disturbance_index, estimate)
