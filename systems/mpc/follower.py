@@ -188,6 +188,9 @@ class FollowerMpc(LeafSystem):
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0,
                                                     self._update)
         self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
+        # Imported here: it imports the follower modules, which import this.
+        from bearing_formation.systems.mpc.follower_inputs import plan_slack
+        self._plan_slack = plan_slack
         #: A `StepRecorder` to time the steps (the caller's; None: untimed).
         self.recorder = None
         self._warmed_up = False
@@ -309,6 +312,10 @@ class FollowerMpc(LeafSystem):
                                u_columns),
                 np.full(clearance.count, clearance.weight))
 
+    #: (unicycle, look-ahead [m]) of the clearance rows' point (see
+    #: `follower_inputs.plan_slack`); a quadrotor's is its centre.
+    clearance_point = (False, 0.0)
+
     @property
     def clearance(self):
         """The `ClearanceRows` of the model, or None."""
@@ -318,6 +325,12 @@ class FollowerMpc(LeafSystem):
     def read_problem(self, context):
         """(x0, dynamics params, reference) from the input ports."""
         raise NotImplementedError
+
+    def read_inputs(self, context, discrete_state):
+        """`update_extra_state`, then `read_problem` (a subclass may fuse
+        the two)."""
+        self.update_extra_state(context, discrete_state)
+        return self.read_problem(context)
 
     def initial_input(self, reference):
         raise NotImplementedError
@@ -471,11 +484,16 @@ class FollowerMpc(LeafSystem):
         discrete = state.get_mutable_discrete_state()
         values = context.get_discrete_state()
         plan = values.get_value(self._plan_index)
-        faults = values.get_value(self._fault_index).copy()
-        self._bearing_override = self._handled_bearing(context, plan, faults)
+        # The fault counters are read and written only when they can
+        # change: a fault input wired, or a failed step.
+        faults = None
+        if self._age_port.HasValue(context) or \
+                self._valid_port.HasValue(context):
+            faults = values.get_value(self._fault_index).copy()
+            self._bearing_override = self._handled_bearing(context, plan,
+                                                           faults)
         try:
-            self.update_extra_state(context, discrete)
-            x0, params, reference = self.read_problem(context)
+            x0, params, reference = self.read_inputs(context, discrete)
         finally:
             self._bearing_override = None
         warm = state.get_mutable_abstract_state(
@@ -491,6 +509,8 @@ class FollowerMpc(LeafSystem):
             consecutive = 0.0
         else:
             failures, consecutive = failures + 1, consecutive + 1
+            if faults is None:
+                faults = values.get_value(self._fault_index).copy()
             faults[4] += forced
             faults[5] = max(faults[5], consecutive)
             if consecutive % self.max_consecutive_fallbacks == 0:
@@ -499,18 +519,24 @@ class FollowerMpc(LeafSystem):
                 state.get_mutable_abstract_state(
                     self._warm_start_index).set_value(WarmStart())
                 faults[6] += 1
-        discrete.set_value(self._fault_index, faults)
+        if faults is not None:
+            discrete.set_value(self._fault_index, faults)
         discrete.set_value(self._command_index,
                            self.applied_command(command, discrete))
         discrete.set_value(self._plan_index, new_plan)
         discrete.set_value(self._statistics_index, np.array(
             [solves + 1.0, failures, consecutive, iterations]))
         if self.clearance is not None:
-            X, U = self.qp.split(new_plan[1:])
-            slack = self.model.slack(X, U, reference)
-            _, largest, steps = values.get_value(self._slack_index).tolist()
-            discrete.set_value(self._slack_index, np.array([
-                slack, max(largest, slack), steps + (slack > 1e-6)]))
+            slack = 0.0 if reference.get("clearance_far", False) else \
+                self._plan_slack(new_plan, self.model.nx, self.qp.N,
+                                 reference["clearance_normals"],
+                                 reference["clearance_bounds"],
+                                 *self.clearance_point)
+            last, largest, steps = values.get_value(
+                self._slack_index).tolist()
+            if slack != 0.0 or last != 0.0:  # else unchanged
+                discrete.set_value(self._slack_index, np.array([
+                    slack, max(largest, slack), steps + (slack > 1e-6)]))
 
     def statistics(self, context):
         """The `summary.json` entry from this system's `context` (solves,
