@@ -510,3 +510,51 @@ def test_broadcast_positions_reach_every_follower_mpc():
     # A unicycle follower keeps clear of the other two, not of itself.
     assert built.mpcs["ugv_centre"].clearance.bodies[1:] == (
         "ugv_left", "ugv_right")
+
+
+@pytest.mark.parametrize("far", [False, True])
+def test_compiled_clearance_rows_match_their_formula(far):
+    """The rows appended by the compiled kernel: s = max(0, b + o - n . q')
+    and, where s > 0, the Jacobians -n . dq'/d(x, u) (numpy's formula)."""
+    from bearing_formation.systems.mpc.clearance import (
+        ClearanceModel, ClearanceRows, KnownBody, unicycle_point_velocity)
+    from bearing_formation.systems.mpc.unicycle_follower import (
+        UnicycleFollowerModel)
+    rows = ClearanceRows(leader=KnownBody("l", 0.2),
+                         neighbours=(KnownBody("a", 0.3),), look_ahead=0.1)
+    point_velocity = unicycle_point_velocity(0.1)
+    model = ClearanceModel(UnicycleFollowerModel(), rows, point_velocity,
+                           [3], [0, 1])
+    rng = np.random.default_rng(3)
+    M, K = 6, rows.count
+    x = rng.normal(size=(M, 4))
+    u = rng.normal(size=(M, 2))
+    base = {"bearing": x[:, :3], "input_reference": np.zeros((1, 2)),
+            "leader_heading": np.zeros((1, 1)),
+            "reverse_bearing": np.zeros((1, 3)),
+            "bearing_scale": np.ones((1, 1))}
+    normals = rng.normal(size=(1, K, 3))
+    normals /= np.linalg.norm(normals, axis=2)[..., None]
+    ref = dict(base, clearance_normals=normals,
+               clearance_bounds=rng.normal(size=(M, K)),
+               clearance_offsets=np.abs(rng.normal(size=(M, K))),
+               clearance_far=far)
+    r, Jx, Ju = model.stage_residuals(x, u, ref)
+    r0, Jx0, Ju0 = model._model.stage_residuals(x, u, ref)
+    velocity, dx, du = point_velocity(x, u)
+    slack = np.zeros((M, K)) if far else np.maximum(
+        ref["clearance_bounds"] + ref["clearance_offsets"]
+        - velocity @ normals[0].T, 0.0)
+    active = (slack > 0.0)[..., None]
+    assert far or (active.any() and not active.all())
+    np.testing.assert_allclose(r, np.concatenate([r0, slack], axis=1),
+                               rtol=0, atol=1e-14)
+    np.testing.assert_allclose(Jx, np.concatenate([Jx0, -np.einsum(
+        "kj,mjn->mkn", normals[0], dx) * active], axis=1), rtol=0,
+        atol=1e-14)
+    np.testing.assert_allclose(Ju, np.concatenate([Ju0, -np.einsum(
+        "kj,mjn->mkn", normals[0], du) * active], axis=1), rtol=0,
+        atol=1e-14)
+    # Without Jacobians: the same residuals.
+    np.testing.assert_array_equal(model.stage_residuals(x, u, ref, False)[0],
+                                  r)

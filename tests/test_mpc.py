@@ -683,6 +683,36 @@ def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
         assert np.count_nonzero(multipliers) > 0
 
 
+def test_after_a_hand_off_the_active_set_gets_one_iteration():
+    """A step after a hand-off tries the active set for RETRY_ITERATIONS
+    (the hand-offs come in runs) and hands the QP on with the same exact
+    solution; a settled step clears the mark."""
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
+    qp = _cycling_quadrotor_qp()
+    backend, warm = RiccatiBackend(qp), WarmStart()
+    first = backend.solve(qp.z_bar, None, warm)
+    assert warm.solver["handed_off"]
+    calls = []
+    polytope = backend._polytope
+
+    def counted(mu, factor, max_iterations):
+        calls.append(max_iterations)
+        return polytope(mu, factor, max_iterations)
+    backend._polytope = counted
+    again = backend.solve(qp.z_bar, None, warm)
+    assert calls[0] == RiccatiBackend.RETRY_ITERATIONS
+    assert backend.path["interior_point"] == 2 and warm.solver["handed_off"]
+    np.testing.assert_allclose(again.z, first.z, rtol=0, atol=1e-9 * (
+        1.0 + np.abs(first.z).max()))
+    mpc, _, _, _ = _linearized_quadrotor_problem(np.concatenate([
+        [0.05, 0.0, 0.0], np.zeros(6), [0, 0, 0, 14.715]]))
+    settled, warm = RiccatiBackend(mpc.qp), WarmStart()
+    warm.solver = {"handed_off": True}  # no multipliers: all free, settled
+    settled.solve(mpc.qp.z_bar, None, warm)
+    assert settled.path["interior_point"] == 0
+    assert not warm.solver["handed_off"]
+
+
 def test_riccati_hands_an_unpolished_interior_point_to_clarabel():
     from bearing_formation.systems.mpc.solvers import make_backend
     qp = _cycling_quadrotor_qp()

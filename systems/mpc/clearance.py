@@ -53,6 +53,8 @@ import math
 import numpy as np
 from numba import njit
 
+from bearing_formation.systems.mpc.kernels import stage
+
 
 @dataclasses.dataclass(frozen=True)
 class KnownBody:
@@ -188,6 +190,8 @@ class ClearanceRows:
 _ZERO3 = np.zeros(3)
 _NO_VALUES = np.zeros(0)
 _NO_NORMALS = np.zeros((0, 3))
+_NO_VELOCITY = np.zeros((0, 3))
+_NO_JACOBIAN = np.zeros((0, 3, 0))
 
 
 def _vector(values):
@@ -293,11 +297,76 @@ def _project(normals, bounds, value, jacobian, metric):
     return value
 
 
-def _slack(normals, bounds, velocity, offsets=0.0):
+def _slack(normals, bounds, velocity, offsets=None, cap=np.inf):
     """The violation max(0, b + o - n . q') (M, K) of each row at each
-    stage (normals (1, K, 3); bounds (M, K), or (1, K) held; offsets o
-    (M, K) the multiplier estimates, 0 for the violation itself)."""
-    return np.maximum(bounds + offsets - velocity @ normals[0].T, 0.0)
+    stage, at most `cap` (normals (1, K, 3); bounds (M, K), or (1, K)
+    held; offsets o (M, K) the multiplier estimates, None for the violation
+    itself)."""
+    K = normals.shape[1]
+    return _compiled_slack(
+        _vector(normals[0]), _vector(bounds), _vector(velocity),
+        np.zeros((1, K)) if offsets is None else _vector(offsets),
+        float(cap))
+
+
+@njit(cache=True)
+def _row_slack(normals, bounds, offsets, velocity, k, i):
+    """max(0, b + o - n . q') of row i at stage k (bounds and offsets per
+    stage or held)."""
+    value = stage(bounds, k)[i] + stage(offsets, k)[i] - (
+        normals[i, 0] * velocity[k, 0] + normals[i, 1] * velocity[k, 1] +
+        normals[i, 2] * velocity[k, 2])
+    return max(value, 0.0)
+
+
+@njit(cache=True)
+def _compiled_slack(normals, bounds, velocity, offsets, cap):
+    M, K = velocity.shape[0], normals.shape[0]
+    out = np.empty((M, K))
+    for k in range(M):
+        for i in range(K):
+            out[k, i] = min(_row_slack(normals, bounds, offsets, velocity, k,
+                                       i), cap)
+    return out
+
+
+@njit(cache=True)
+def _with_rows(r, Jx, Ju, velocity, dx, du, normals, bounds, offsets,
+               jacobians, far):
+    """The model's (r, Jx, Ju) with the K clearance rows appended: their
+    residuals s = max(0, b + o - n . q') and, where s > 0, the Jacobians
+    -n . dq'/d(x, u) (zero elsewhere, and everywhere when ``far``)."""
+    M, nr = r.shape
+    K = normals.shape[0]
+    out = np.zeros((M, nr + K))
+    out[:, :nr] = r
+    active = np.zeros((M, K), dtype=np.bool_)
+    if not far:
+        for k in range(M):
+            for i in range(K):
+                out[k, nr + i] = _row_slack(normals, bounds, offsets,
+                                            velocity, k, i)
+                active[k, i] = out[k, nr + i] > 0.0
+    if not jacobians:
+        return out, Jx, Ju
+    nx, nu = Jx.shape[2], Ju.shape[2]
+    out_x = np.zeros((M, nr + K, nx))
+    out_u = np.zeros((M, nr + K, nu))
+    out_x[:, :nr] = Jx
+    out_u[:, :nr] = Ju
+    for k in range(M):
+        for i in range(K):
+            if not active[k, i]:
+                continue
+            for n in range(nx):
+                out_x[k, nr + i, n] = -(normals[i, 0] * dx[k, 0, n] +
+                                        normals[i, 1] * dx[k, 1, n] +
+                                        normals[i, 2] * dx[k, 2, n])
+            for n in range(nu):
+                out_u[k, nr + i, n] = -(normals[i, 0] * du[k, 0, n] +
+                                        normals[i, 1] * du[k, 1, n] +
+                                        normals[i, 2] * du[k, 2, n])
+    return out, out_x, out_u
 
 
 class ClearanceModel:
@@ -330,27 +399,25 @@ class ClearanceModel:
 
     def stage_residuals(self, x, u, ref, jacobians=True):
         r, Jx, Ju = self._model.stage_residuals(x, u, ref, jacobians)
-        K, M = self.rows.count, x.shape[0]
-        active = None
-        if ref.get("clearance_far", False):  # no row can bind
-            slack = np.zeros((M, K))
-        else:
-            normals = ref["clearance_normals"]
-            velocity, dx, du = self._point_velocity(x, u)
-            slack = _slack(normals, ref["clearance_bounds"], velocity,
-                           ref.get("clearance_offsets", 0.0))
-            active = slack > 0.0
-        r = np.concatenate([r, slack], axis=1)
-        if not jacobians:
-            return r, Jx, Ju
-        if active is not None and active.any():
-            Jcx = -np.einsum("kj,mjn->mkn", normals[0], dx) * active[..., None]
-            Jcu = -np.einsum("kj,mjn->mkn", normals[0], du) * active[..., None]
-        else:  # no row binds (the usual case): zero rows, no products
-            Jcx = np.zeros((M, K, x.shape[1]))
-            Jcu = np.zeros((M, K, u.shape[1]))
-        return (r, np.concatenate([Jx, Jcx], axis=1),
-                np.concatenate([Ju, Jcu], axis=1))
+        K = self.rows.count
+        if ref.get("clearance_far", False):  # no row can bind: zero rows
+            return _with_rows(r, Jx, Ju, _NO_VELOCITY, _NO_JACOBIAN,
+                              _NO_JACOBIAN, np.zeros((K, 3)),
+                              np.zeros((1, K)), np.zeros((1, K)),
+                              jacobians, True)
+        velocity, dx, du = self._point_velocity(x, u)
+        return _with_rows(r, Jx, Ju, _vector(velocity), _vector(dx),
+                          _vector(du), ref["clearance_normals"][0],
+                          ref["clearance_bounds"], self._offsets(ref),
+                          jacobians, False)
+
+    def _offsets(self, ref):
+        """The reference's multiplier estimates (M or 1, K) (zeros held
+        when absent)."""
+        offsets = ref.get("clearance_offsets")
+        if offsets is None:
+            return np.zeros((1, self.rows.count))
+        return np.asarray(offsets, dtype=float)
 
     def slack(self, X, U, ref):
         """The largest violation [m/s] over the plan's stages and rows."""
@@ -375,9 +442,8 @@ class ClearanceModel:
         if ref.get("clearance_far", False):
             return np.zeros((U.shape[0], self.rows.count))
         velocity = self._point_velocity(X[:U.shape[0]], U, False)[0]
-        return np.minimum(_slack(
-            ref["clearance_normals"], ref["clearance_bounds"], velocity,
-            ref.get("clearance_offsets", 0.0)), self.rows.max_offset)
+        return _slack(ref["clearance_normals"], ref["clearance_bounds"],
+                      velocity, self._offsets(ref), self.rows.max_offset)
 
     def with_offsets(self, reference, offsets):
         """`reference` with the estimates `offsets` (N, K) of the last
@@ -406,20 +472,33 @@ def quadrotor_point_velocity(x, u, jacobians=True):
 def unicycle_point_velocity(look_ahead):
     """q' = v e_theta + l w e_theta_perp of the point l ahead of the axle
     (state [g (3), theta], input [v, w])."""
+    look_ahead = float(look_ahead)
+
     def point_velocity(x, u, jacobians=True):
-        M = x.shape[0]
-        c, s = np.cos(x[:, 3]), np.sin(x[:, 3])
-        v, w = u[:, 0], u[:, 1]
-        velocity = np.stack([v * c - look_ahead * w * s,
-                             v * s + look_ahead * w * c,
-                             np.zeros(M)], axis=1)
-        if not jacobians:
-            return velocity, None, None
-        dx = np.zeros((M, 3, 4))
-        dx[:, 0, 3] = -v * s - look_ahead * w * c
-        dx[:, 1, 3] = v * c - look_ahead * w * s
-        du = np.zeros((M, 3, 2))
-        du[:, 0, 0], du[:, 1, 0] = c, s
-        du[:, 0, 1], du[:, 1, 1] = -look_ahead * s, look_ahead * c
-        return velocity, dx, du
+        velocity, dx, du = _unicycle_point_velocity(
+            np.ascontiguousarray(x, dtype=float),
+            np.ascontiguousarray(u, dtype=float), look_ahead, jacobians)
+        return (velocity, dx, du) if jacobians else (velocity, None, None)
     return point_velocity
+
+
+@njit(cache=True)
+def _unicycle_point_velocity(x, u, look_ahead, jacobians):
+    """`unicycle_point_velocity` compiled: (q' (M, 3), dq'/dx (M, 3, 4),
+    dq'/du (M, 3, 2)), the last two without stages without
+    ``jacobians``."""
+    M = x.shape[0]
+    K = M if jacobians else 0
+    velocity = np.zeros((M, 3))
+    dx, du = np.zeros((K, 3, 4)), np.zeros((K, 3, 2))
+    for k in range(M):
+        c, s = np.cos(x[k, 3]), np.sin(x[k, 3])
+        v, w = u[k, 0], u[k, 1]
+        velocity[k, 0] = v * c - look_ahead * w * s
+        velocity[k, 1] = v * s + look_ahead * w * c
+        if jacobians:
+            dx[k, 0, 3] = -v * s - look_ahead * w * c
+            dx[k, 1, 3] = v * c - look_ahead * w * s
+            du[k, 0, 0], du[k, 1, 0] = c, s
+            du[k, 0, 1], du[k, 1, 1] = -look_ahead * s, look_ahead * c
+    return velocity, dx, du

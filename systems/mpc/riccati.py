@@ -205,29 +205,33 @@ class RiccatiBackend:
         """`solve` for general limits (the factor kept is the one of the
         unconstrained problem, used while no row binds)."""
         saved, lam, factor = self._warm_start(warm, self.qp.nc)
+        # After a hand-off the next QP is most likely handed off too.
+        budget = self.RETRY_ITERATIONS if saved.get("handed_off") else \
+            self.POLYTOPE_ITERATIONS
         try:
             dX, du, lam, iterations, settled, factor = self._polytope(
-                lam, factor, min(self.max_iterations,
-                                 self.POLYTOPE_ITERATIONS))
+                lam, factor, min(self.max_iterations, budget))
         except np.linalg.LinAlgError:  # a singular Quu: no solution here
             saved.clear()
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=0, status="singular Riccati step")
-        if not settled:
+        handed_off = not settled
+        if handed_off:
             result, dX, du, lam = self._solve_by_interior_point(
                 z_guess, iterations, factor)
             settled = lam is not None
             if not settled:  # Clarabel's own solution, no multipliers
                 if warm is not None:  # none to shift into the next step
                     warm.solver = {"generation": warm.generation,
-                                   "factor": factor, "multipliers": None}
+                                   "factor": factor, "multipliers": None,
+                                   "handed_off": True}
                 return result
             iterations = result.iterations
         else:
             self.path["active" if np.any(lam != 0.0) else "free"] += 1
         if warm is not None:
             warm.solver = {"generation": warm.generation, "factor": factor,
-                           "multipliers": lam}
+                           "multipliers": lam, "handed_off": handed_off}
         return SolveResult(z=self.qp.z_bar + np.concatenate([dX.ravel(),
                                                              du.ravel()]),
                            y=None, success=True, iterations=int(iterations),
@@ -258,6 +262,12 @@ class RiccatiBackend:
     #: iterations before the hand-off (3.6 ms median, 11 at most; with
     #: 5: 1.6 and 2.0, the same QPs handed off).
     POLYTOPE_ITERATIONS = 5
+    #: The same right after a step handed off: at the thesis' overlapping
+    #: start the hand-offs come in runs (about 100 of the team's first 500
+    #: full-RTI steps) whose QPs cycle again; one iteration settles the QP
+    #: whose shifted guess is right (team, first 500 full-RTI steps: p95
+    #: 4.0 -> 2.8 ms, 30 more hand-offs, the same solutions to 1e-12).
+    RETRY_ITERATIONS = 1
 
     #: Relative distance (1 + |bound|) within which a row of the fallback's
     #: solution counts as held, for the active set's polish.
