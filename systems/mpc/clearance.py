@@ -331,42 +331,34 @@ def _compiled_slack(normals, bounds, velocity, offsets, cap):
 
 
 @njit(cache=True)
-def _with_rows(r, Jx, Ju, velocity, dx, du, normals, bounds, offsets,
+def _fill_rows(r, Jx, Ju, velocity, dx, du, normals, bounds, offsets,
                jacobians, far):
-    """The model's (r, Jx, Ju) with the K clearance rows appended: their
-    residuals s = max(0, b + o - n . q') and, where s > 0, the Jacobians
-    -n . dq'/d(x, u) (zero elsewhere, and everywhere when ``far``)."""
-    M, nr = r.shape
+    """Writes the K clearance rows, the last of the model's (r, Jx, Ju)
+    (its Jacobians zero there): the residuals s = max(0, b + o - n . q')
+    and, where s > 0, the Jacobians -n . dq'/d(x, u) (zero residuals and
+    Jacobians when ``far``)."""
+    M = r.shape[0]
     K = normals.shape[0]
-    out = np.zeros((M, nr + K))
-    out[:, :nr] = r
-    active = np.zeros((M, K), dtype=np.bool_)
-    if not far:
-        for k in range(M):
-            for i in range(K):
-                out[k, nr + i] = _row_slack(normals, bounds, offsets,
-                                            velocity, k, i)
-                active[k, i] = out[k, nr + i] > 0.0
-    if not jacobians:
-        return out, Jx, Ju
-    nx, nu = Jx.shape[2], Ju.shape[2]
-    out_x = np.zeros((M, nr + K, nx))
-    out_u = np.zeros((M, nr + K, nu))
-    out_x[:, :nr] = Jx
-    out_u[:, :nr] = Ju
+    nr = r.shape[1] - K
     for k in range(M):
         for i in range(K):
-            if not active[k, i]:
+            r[k, nr + i] = 0.0 if far else _row_slack(
+                normals, bounds, offsets, velocity, k, i)
+    if not jacobians or far:
+        return
+    nx, nu = Jx.shape[2], Ju.shape[2]
+    for k in range(M):
+        for i in range(K):
+            if not r[k, nr + i] > 0.0:
                 continue
             for n in range(nx):
-                out_x[k, nr + i, n] = -(normals[i, 0] * dx[k, 0, n] +
-                                        normals[i, 1] * dx[k, 1, n] +
-                                        normals[i, 2] * dx[k, 2, n])
+                Jx[k, nr + i, n] = -(normals[i, 0] * dx[k, 0, n] +
+                                     normals[i, 1] * dx[k, 1, n] +
+                                     normals[i, 2] * dx[k, 2, n])
             for n in range(nu):
-                out_u[k, nr + i, n] = -(normals[i, 0] * du[k, 0, n] +
-                                        normals[i, 1] * du[k, 1, n] +
-                                        normals[i, 2] * du[k, 2, n])
-    return out, out_x, out_u
+                Ju[k, nr + i, n] = -(normals[i, 0] * du[k, 0, n] +
+                                     normals[i, 1] * du[k, 1, n] +
+                                     normals[i, 2] * du[k, 2, n])
 
 
 class ClearanceModel:
@@ -398,18 +390,20 @@ class ClearanceModel:
         return getattr(self._model, name)
 
     def stage_residuals(self, x, u, ref, jacobians=True):
-        r, Jx, Ju = self._model.stage_residuals(x, u, ref, jacobians)
         K = self.rows.count
+        r, Jx, Ju = self._model.stage_residuals(x, u, ref, jacobians,
+                                                extra_rows=K)
         if ref.get("clearance_far", False):  # no row can bind: zero rows
-            return _with_rows(r, Jx, Ju, _NO_VELOCITY, _NO_JACOBIAN,
-                              _NO_JACOBIAN, np.zeros((K, 3)),
-                              np.zeros((1, K)), np.zeros((1, K)),
-                              jacobians, True)
-        velocity, dx, du = self._point_velocity(x, u)
-        return _with_rows(r, Jx, Ju, _vector(velocity), _vector(dx),
-                          _vector(du), ref["clearance_normals"][0],
-                          ref["clearance_bounds"], self._offsets(ref),
-                          jacobians, False)
+            _fill_rows(r, Jx, Ju, _NO_VELOCITY, _NO_JACOBIAN, _NO_JACOBIAN,
+                       np.zeros((K, 3)), np.zeros((1, K)), np.zeros((1, K)),
+                       jacobians, True)
+        else:
+            velocity, dx, du = self._point_velocity(x, u)
+            _fill_rows(r, Jx, Ju, _vector(velocity), _vector(dx),
+                       _vector(du), ref["clearance_normals"][0],
+                       ref["clearance_bounds"], self._offsets(ref),
+                       jacobians, False)
+        return r, Jx, Ju
 
     def _offsets(self, ref):
         """The reference's multiplier estimates (M or 1, K) (zeros held

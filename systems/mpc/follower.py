@@ -21,7 +21,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from bearing_formation.systems.checks import require_positive
-from bearing_formation.systems.mpc.kernels import within_limits
+from bearing_formation.systems.mpc.kernels import shifted_plan, within_limits
 from bearing_formation.systems.mpc.ocp import MultipleShootingQp
 from bearing_formation.systems.mpc.result import SolverFailure
 from bearing_formation.systems.mpc.solvers import NLP_SOLVERS, make_backend
@@ -370,11 +370,7 @@ class FollowerMpc(LeafSystem):
             U = np.tile(self.initial_input(reference), (N, 1))
             return X, U
         # Shifted by one interval, the last stage repeated.
-        X_old, U_old = qp.split(plan[1:])
-        X, U = np.empty_like(X_old), np.empty_like(U_old)
-        X[:-1], X[-1] = X_old[1:], X_old[-1]
-        U[:-1], U[-1] = U_old[1:], U_old[-1]
-        return X, U
+        return shifted_plan(plan, N, qp.model.nx, qp.model.nu)
 
     def _within_bounds(self, U):
         return within_limits(U, *self._tolerant_limits)

@@ -221,6 +221,80 @@ def qp_vectors(x0, X, U, X_next, gx, gu, gN, C, input_lower, input_upper,
 
 
 @njit(cache=True)
+def linearized_vectors(x0, X, U, X_next, r, Jx, Ju, rN, JN, W, WN,
+                       stage_rows, terminal_rows, hessian, C, input_lower,
+                       input_upper, q, lower, upper):
+    """`gauss_newton` of the stages and of the terminal residuals (rN, JN
+    (nr_terminal, nx)), then `qp_vectors` (q, lower, upper written in
+    place), in one call: (z_bar, Hxx, Hxu, Huu, HN (1, nx, nx)), the Hessian
+    blocks without stages without ``hessian``."""
+    gx, gu, Hxx, Hxu, Huu = gauss_newton(Jx, Ju, r, W, stage_rows[0],
+                                         stage_rows[1], stage_rows[2],
+                                         stage_rows[3], hessian)
+    nt, nx = JN.shape
+    JN3 = np.empty((1, nt, nx))
+    JN3[0] = JN
+    r3 = np.empty((1, nt))
+    r3[0] = rN
+    gN, _, HN, _, _ = gauss_newton(JN3, np.zeros((1, nt, 0)), r3, WN,
+                                   terminal_rows[0], terminal_rows[1],
+                                   terminal_rows[2], terminal_rows[3],
+                                   hessian)
+    z = qp_vectors(x0, X, U, X_next, gx, gu, gN[0], C, input_lower,
+                   input_upper, q, lower, upper)
+    return z, Hxx, Hxu, Huu, HN
+
+
+@njit(cache=True)
+def shifted_plan(plan, N, nx, nu):
+    """(X (N+1, nx), U (N, nu)) of the stacked ``plan`` [flag, X, U]
+    shifted by one interval, the last stage repeated (new arrays)."""
+    X, U = np.empty((N + 1, nx)), np.empty((N, nu))
+    offset = 1 + (N + 1) * nx
+    for k in range(N + 1):
+        source = min(k + 1, N)
+        for i in range(nx):
+            X[k, i] = plan[1 + source * nx + i]
+    for k in range(N):
+        source = min(k + 1, N - 1)
+        for i in range(nu):
+            U[k, i] = plan[offset + source * nu + i]
+    return X, U
+
+
+@njit(cache=True)
+def finite(a, b):
+    """Whether every entry of the arrays a and b is finite."""
+    for value in a.ravel():
+        if not np.isfinite(value):
+            return False
+    for value in b.ravel():
+        if not np.isfinite(value):
+            return False
+    return True
+
+
+@njit(cache=True)
+def stacked_solution(z_bar, dX, du, multipliers):
+    """(z_bar + [dX; du] stacked, whether it is finite, whether any
+    multiplier is nonzero)."""
+    z = np.empty_like(z_bar)
+    n = dX.size
+    flat_x, flat_u = dX.ravel(), du.ravel()
+    ok = True
+    for i in range(n):
+        z[i] = z_bar[i] + flat_x[i]
+        ok = ok and np.isfinite(z[i])
+    for i in range(flat_u.size):
+        z[n + i] = z_bar[n + i] + flat_u[i]
+        ok = ok and np.isfinite(z[n + i])
+    held = False
+    for value in multipliers.ravel():
+        held = held or value != 0.0
+    return z, ok, held
+
+
+@njit(cache=True)
 def within_limits(U, C, lower, upper):
     """Whether lower <= C U_k <= upper at every stage (U (N, nu))."""
     for k in range(U.shape[0]):

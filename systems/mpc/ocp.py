@@ -35,9 +35,8 @@ import scipy.sparse as sparse
 
 from bearing_formation.systems.mpc.kernels import (
     BLAS_SIZE,
-    gauss_newton,
+    linearized_vectors,
     pattern_rows,
-    qp_vectors,
 )
 
 
@@ -281,13 +280,19 @@ class MultipleShootingQp:
             X_next = model.rk4(X[:N], U, params, self.h, False)[0]
         r, Jx, Ju = model.stage_residuals(X[:N], U, reference, refresh)
         rN, JN = model.terminal_residuals(X[N], reference)
+        if not refresh:  # the gradient J^T W r with the kept Jacobians
+            kept = self._jacobians
+            Jx, Ju, JN = kept.Jx, kept.Ju, kept.JN
+        # Gauss-Newton gradient (and with a refresh the Hessian) and the
+        # QP's vectors, in deviations dz from the plan: dx_0 = x0 - xb_0
+        # and dx_{k+1} - Ad dx_k - Bd du_k = F(xb_k, ub_k) - xb_{k+1}.
+        self.z_bar, Hxx, Hxu, Huu, HN = linearized_vectors(
+            np.asarray(x0, dtype=float), X, U, X_next, r, Jx, Ju,
+            np.ascontiguousarray(rN, dtype=float),
+            np.ascontiguousarray(JN, dtype=float), self.W, self.WN,
+            self._stage_rows, self._terminal_rows, refresh, self._C,
+            *self._input_limits, self.q, self.lower, self.upper)
         if refresh:
-            # Gradient and Hessian at once, then the Jacobians are kept.
-            g_x, g_u, Hxx, Hxu, Huu = gauss_newton(
-                Jx, Ju, r, self.W, *self._stage_rows, True)
-            gN, _, HN, _, _ = gauss_newton(
-                JN[None], np.zeros((1, JN.shape[0], 0)), rN[None], self.WN,
-                *self._terminal_rows, True)
             self._jacobians = Jacobians(Ad, Bd, Jx, Ju, JN, Hxx, Hxu, Huu,
                                         HN[0])
             self._layouts_stale = True
@@ -297,22 +302,10 @@ class MultipleShootingQp:
                 warm.generation = next(_GENERATIONS)
                 warm.steps_since_refresh = 0
         else:
-            # Gauss-Newton gradient J^T W r with the kept Jacobians.
-            kept = self._jacobians
-            g_x, g_u = gauss_newton(kept.Jx, kept.Ju, r, self.W,
-                                    *self._stage_rows, False)[:2]
-            gN = gauss_newton(kept.JN[None], np.zeros((1, JN.shape[0], 0)),
-                              rN[None], self.WN, *self._terminal_rows,
-                              False)[0]
             self.matrices_changed = reloaded
         if warm is not None:
             warm.steps_since_refresh += 1
             self._source_generation = warm.generation
-        # In deviations dz from the plan: dx_0 = x0 - xb_0 and
-        # dx_{k+1} - Ad dx_k - Bd du_k = F(xb_k, ub_k) - xb_{k+1}.
-        self.z_bar = qp_vectors(
-            np.asarray(x0, dtype=float), X, U, X_next, g_x, g_u, gN[0],
-            self._C, *self._input_limits, self.q, self.lower, self.upper)
 
     def _write_layouts(self):
         jac = self._jacobians

@@ -208,15 +208,17 @@ def _rk4(x, u, leader_velocity, distance, constants, h, starts, columns,
 
 
 @njit(cache=True)
-def _stage_residuals(x, u, target, actuation, max_tilt, jacobians):
+def _stage_residuals(x, u, target, actuation, max_tilt, jacobians,
+                     extra_rows):
     """(r, Jx, Ju) of the stage cost, per stage (compiled): [x_ref - x (12,
-    the angles wrapped), act_l - u (4), the tilt beyond +-max_tilt (2)];
+    the angles wrapped), act_l - u (4), the tilt beyond +-max_tilt (2)],
+    then ``extra_rows`` rows left to the caller (r unset, Jacobians zero);
     without ``jacobians`` Jx and Ju have no stages."""
     M = x.shape[0]
-    r = np.empty((M, 18))
+    r = np.empty((M, 18 + extra_rows))
     K = M if jacobians else 0
-    Jx = np.zeros((K, 18, 12))
-    Ju = np.zeros((K, 18, 4))
+    Jx = np.zeros((K, 18 + extra_rows, 12))
+    Ju = np.zeros((K, 18 + extra_rows, 4))
     for k in range(M):
         t, a = stage(target, k), stage(actuation, k)
         for j in range(12):
@@ -340,17 +342,18 @@ class QuadrotorFollowerModel:
         return _rk4(*stage_arrays(x, u, p), self._constants, h,
                     *self._A_rows, jacobians)
 
-    def stage_residuals(self, x, u, ref, jacobians=True):
+    def stage_residuals(self, x, u, ref, jacobians=True, extra_rows=0):
         """r = [g* - g, v_ref - v, w_l - w, rpy_l - rpy, act_l - u,
         tilt]: the last two, the attitude limit, are what roll and pitch
         exceed +-max_tilt by (zero inside: a soft bound, Gauss-Newton on a
         hinge; the Riccati backend takes no state bounds). Without
-        ``jacobians`` Jx and Ju are empty."""
+        ``jacobians`` Jx and Ju are empty. ``extra_rows`` rows follow,
+        unset, for the caller (`ClearanceModel`)."""
         return _stage_residuals(
             np.ascontiguousarray(x, dtype=float),
             np.ascontiguousarray(u, dtype=float), self._target(ref),
             np.ascontiguousarray(ref["leader_actuation"], dtype=float),
-            self.max_tilt, jacobians)
+            self.max_tilt, jacobians, extra_rows)
 
     @staticmethod
     def _target(ref):

@@ -40,10 +40,12 @@ import numpy as np
 from bearing_formation.systems.mpc.kernels import (
     active_set_solve,
     changed_inputs,
+    finite,
     held_guess,
     interior_point_solve,
     load,
     polytope_active_set_solve,
+    stacked_solution,
 )
 from bearing_formation.systems.mpc.result import SolveResult
 
@@ -74,6 +76,7 @@ class RiccatiBackend:
         self.max_iterations = max_iterations
         load()
         self._blocks = None  # scratch: the QP's matrices in stage blocks
+        self._views = None  # (q, lower, upper, their stage views)
         self._placeholder = None
         # For general limits: makes the backend that takes a QP whose
         # active set did not settle (`make_backend` gives Clarabel's).
@@ -164,15 +167,21 @@ class RiccatiBackend:
     def _stage_vectors(self):
         """Views (no copies) of the QP's vectors in stage blocks: the cost
         gradients gx (N+1, nx) and gu (N, nu, in u), the initial gap and
-        the defects (N, nx), the limits' lower and upper (N, nc)."""
+        the defects (N, nx), the limits' lower and upper (N, nc). Made
+        once: the QP writes its vectors in place."""
         qp = self.qp
+        if self._views is not None and self._views[0] is qp.q and \
+                self._views[1] is qp.lower and self._views[2] is qp.upper:
+            return self._views[3]
         N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
         inputs = (N + 1) * nx
-        return (qp.q[:inputs].reshape(N + 1, nx),
-                qp.q[inputs:].reshape(N, nu), qp.lower[:nx],
-                qp.lower[nx:inputs].reshape(N, nx),
-                qp.lower[inputs:].reshape(N, nc),
-                qp.upper[inputs:].reshape(N, nc))
+        views = (qp.q[:inputs].reshape(N + 1, nx),
+                 qp.q[inputs:].reshape(N, nu), qp.lower[:nx],
+                 qp.lower[nx:inputs].reshape(N, nx),
+                 qp.lower[inputs:].reshape(N, nc),
+                 qp.upper[inputs:].reshape(N, nc))
+        self._views = (qp.q, qp.lower, qp.upper, views)
+        return views
 
     def _interior_point(self, gu, C):
         """`kernels.interior_point_solve` on the QP with the input
@@ -227,15 +236,14 @@ class RiccatiBackend:
                                    "handed_off": True}
                 return result
             iterations = result.iterations
-        else:
-            self.path["active" if np.any(lam != 0.0) else "free"] += 1
+        z, _, held = stacked_solution(self.qp.z_bar, dX, du, lam)
+        if not handed_off:
+            self.path["active" if held else "free"] += 1
         if warm is not None:
             warm.solver = {"generation": warm.generation, "factor": factor,
                            "multipliers": lam, "handed_off": handed_off}
-        return SolveResult(z=self.qp.z_bar + np.concatenate([dX.ravel(),
-                                                             du.ravel()]),
-                           y=None, success=True, iterations=int(iterations),
-                           status="solved")
+        return SolveResult(z=z, y=None, success=True,
+                           iterations=int(iterations), status="solved")
 
     def _polytope(self, mu, factor, max_iterations):
         """`kernels.polytope_active_set_solve` on the QP from the
@@ -249,8 +257,7 @@ class RiccatiBackend:
             polytope_active_set_solve(
                 *self._blocks, gx, gu, gap, defects, self.C, lower, upper,
                 mu, max_iterations, factor, have_factor)
-        settled = success and bool(np.all(np.isfinite(dX))) and bool(
-            np.all(np.isfinite(du)))
+        settled = success and finite(dX, du)
         return (dX, du, mu, iterations, settled,
                 factor if have_factor else None)
 

@@ -277,15 +277,17 @@ def _rk4(x, u, leader_velocity, distance, h, starts, columns, jacobians):
 
 @njit(cache=True)
 def _stage_residuals(x, u, bearing, input_reference, leader_heading,
-                     reverse_bearing, bearing_scale, sign, jacobians):
+                     reverse_bearing, bearing_scale, sign, jacobians,
+                     extra_rows):
     """(r, Jx, Ju) of the stage cost, per stage (compiled): [s_g (g_ref -
     g) (3), v_ref - v, w_ref - w, leader-frame bearing error (3)], s_g the
-    ``bearing_scale`` (1 - 0.9 lambda of `bearing_inversion`)."""
+    ``bearing_scale`` (1 - 0.9 lambda of `bearing_inversion`), then
+    ``extra_rows`` rows left to the caller (r unset, Jacobians zero)."""
     M = x.shape[0]
-    r = np.empty((M, 8))
+    r = np.empty((M, 8 + extra_rows))
     K = M if jacobians else 0  # no Jacobians without ``jacobians``
-    Jx = np.zeros((K, 8, 4))
-    Ju = np.zeros((K, 8, 2))
+    Jx = np.zeros((K, 8 + extra_rows, 4))
+    Ju = np.zeros((K, 8 + extra_rows, 2))
     for k in range(M):
         g0, g1, g2, theta = x[k, 0], x[k, 1], x[k, 2], x[k, 3]
         g_ref, u_ref = stage(bearing, k), stage(input_reference, k)
@@ -375,7 +377,10 @@ class UnicycleFollowerModel:
         ``jacobians``)."""
         return _rk4(*stage_arrays(x, u, p), h, *self._A_rows, jacobians)
 
-    def stage_residuals(self, x, u, ref, jacobians=True):
+    def stage_residuals(self, x, u, ref, jacobians=True, extra_rows=0):
+        """(r, Jx, Ju) of the stage cost (see `_stage_residuals`), with
+        ``extra_rows`` unset rows after the model's for the caller
+        (`ClearanceModel`)."""
         def values(key):
             return np.ascontiguousarray(ref[key], dtype=float)
         return _stage_residuals(
@@ -383,7 +388,8 @@ class UnicycleFollowerModel:
             np.ascontiguousarray(u, dtype=float),
             values("bearing"), values("input_reference"),
             values("leader_heading")[:, 0], values("reverse_bearing"),
-            values("bearing_scale")[:, 0], self.leader_frame_sign, jacobians)
+            values("bearing_scale")[:, 0], self.leader_frame_sign, jacobians,
+            extra_rows)
 
     def terminal_residuals(self, x, ref):
         """[g_ref - g, leader-frame bearing error]: those rows of the stage
