@@ -331,6 +331,21 @@ def _compiled_slack(normals, bounds, velocity, offsets, cap):
 
 
 @njit(cache=True)
+def _binding_rows(normals, bounds, velocity, offsets, cap):
+    """Whether min(cap, max(0, b + o - n . q')) > 0 at some stage, per row
+    (K,)."""
+    M, K = velocity.shape[0], normals.shape[0]
+    out = np.zeros(K, dtype=np.bool_)
+    for i in range(K):
+        for k in range(M):
+            if min(_row_slack(normals, bounds, offsets, velocity, k, i),
+                   cap) > 0.0:
+                out[i] = True
+                break
+    return out
+
+
+@njit(cache=True)
 def _fill_rows(r, Jx, Ju, velocity, dx, du, normals, bounds, offsets,
                jacobians, far):
     """Writes the K clearance rows, the last of the model's (r, Jx, Ju)
@@ -427,7 +442,13 @@ class ClearanceModel:
         with the multiplier estimates, is positive): the Jacobians are
         refreshed when this set changes (a row switching on between
         refreshes would have a zero Jacobian)."""
-        return np.any(self.offsets(X, U, ref) > 0.0, axis=0)
+        if ref.get("clearance_far", False):
+            return np.zeros(self.rows.count, dtype=bool)
+        velocity = self._point_velocity(X[:U.shape[0]], U, False)[0]
+        return _binding_rows(
+            _vector(ref["clearance_normals"][0]),
+            _vector(ref["clearance_bounds"]), _vector(velocity),
+            self._offsets(ref), self.rows.max_offset)
 
     def offsets(self, X, U, ref):
         """The multiplier estimates (N, K) [m/s] after an iteration that

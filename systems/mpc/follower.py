@@ -376,7 +376,8 @@ class FollowerMpc(LeafSystem):
         return within_limits(U, *self._tolerant_limits)
 
     def _solve(self, z_guess, warm, x0, params, reference):
-        """The backend's result, or SolverFailure when it is unusable."""
+        """(the backend's result, its inputs U (N, nu)), or SolverFailure
+        when it is unusable."""
         y_guess = None if warm.duals is None else \
             self.qp.shift_duals(warm.duals)
         if self.solver_name in NLP_SOLVERS:
@@ -391,7 +392,7 @@ class FollowerMpc(LeafSystem):
         _, U = self.qp.split(result.z)
         if not self._within_bounds(U):
             raise SolverFailure("solution outside the input bounds")
-        return result
+        return result, U
 
     def step(self, x0, params, reference, plan, warm, force_failure=False):
         """One real-time iteration from `plan` and the `WarmStart` `warm`
@@ -423,7 +424,8 @@ class FollowerMpc(LeafSystem):
         try:
             if force_failure:
                 raise SolverFailure("forced failure (fault injection)")
-            result = self._solve(z_guess, warm, x0, params, reference)
+            result, U_new = self._solve(z_guess, warm, x0, params,
+                                        reference)
         except SolverFailure:  # counted: the shifted plan is applied
             warm.duals = None
             command = self._clip(U[0])
@@ -431,7 +433,6 @@ class FollowerMpc(LeafSystem):
             solved, iterations = False, 0
         else:
             warm.duals = result.y
-            _, U_new = self.qp.split(result.z)
             command = self._clip(U_new[0])
             new_plan = np.concatenate([[1.0], result.z])
             solved, iterations = True, int(result.iterations)

@@ -18,7 +18,6 @@ from bearing_formation.systems.mpc.kernels import (
     stage_arrays,
 )
 from bearing_formation.systems.quadrotor import QuadrotorParams
-from bearing_formation.systems.tracking import wrap_angle
 
 # Prediction state x = [g (3), v (3), w (3), rpy (3)]; input u = [tau, T].
 G, V, W, RPY = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
@@ -241,6 +240,22 @@ def _stage_residuals(x, u, target, actuation, max_tilt, jacobians,
     return r, Jx, Ju
 
 
+@njit(cache=True)
+def _terminal_residuals(x, target):
+    """x_ref - x of the first row of `target`, the angles wrapped (as
+    `_stage_residuals`)."""
+    r = np.empty(12)
+    for j in range(12):
+        r[j] = target[0, j] - x[j]
+    for j in range(9, 12):
+        r[j] = np.pi - np.mod(np.pi - r[j], 2.0 * np.pi)
+    return r
+
+
+_MINUS_EYE = -np.eye(12)
+_MINUS_EYE.setflags(write=False)
+
+
 def rotor_limited_inputs(params, box_lower, box_upper):
     """The input constraint (C, lower, upper) on u = [tau_x, tau_y, tau_z,
     T]: the rotor limits 0 <= u_i^2 <= w_max^2, linear in u through the
@@ -363,9 +378,10 @@ class QuadrotorFollowerModel:
                               axis=1)
 
     def terminal_residuals(self, x, ref):
-        r = self._target(ref)[0] - x
-        r[RPY] = wrap_angle(r[RPY])
-        return r, -np.eye(12)
+        """(x_ref - x (the angles wrapped), its Jacobian -I (shared, read
+        only))."""
+        return _terminal_residuals(np.ascontiguousarray(x, dtype=float),
+                                   self._target(ref)), _MINUS_EYE
 
 
 class QuadrotorFollowerMpc(FollowerMpc):

@@ -157,9 +157,9 @@ class RiccatiBackend:
         if factor is not None:
             self.path["free" if free.all() else "active"] += 1
         du = w if self.C_inv is None else w @ self.C_inv.T
-        dz = np.concatenate([dX.ravel(), du.ravel()])
-        success = success and bool(np.all(np.isfinite(dz)))
-        return SolveResult(z=qp.z_bar + dz, y=None, success=success,
+        z, finite_z, _ = stacked_solution(qp.z_bar, dX, du, lam)
+        success = success and finite_z
+        return SolveResult(z=z, y=None, success=success,
                            iterations=int(iterations),
                            status="solved" if success else
                            "active set did not settle")

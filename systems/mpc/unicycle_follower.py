@@ -326,6 +326,11 @@ def leader_course(message):
     return float(message[4])
 
 
+_NO_INPUT = np.zeros((1, 2))
+#: The stage residuals' rows that the terminal cost has.
+_TERMINAL_ROWS = np.array([0, 1, 2, 5, 6, 7])
+
+
 class UnicycleFollowerModel:
     """Prediction model: bearing rate of a unicycle follower + its heading.
 
@@ -394,12 +399,14 @@ class UnicycleFollowerModel:
     def terminal_residuals(self, x, ref):
         """[g_ref - g, leader-frame bearing error]: those rows of the stage
         residuals, at the end of the horizon."""
-        r, Jx, _ = self.stage_residuals(
-            x[None], np.zeros((1, 2)),
-            dict(ref, bearing=ref["bearing_terminal"][None],
-                 leader_heading=ref["leader_heading_terminal"][None]))
-        rows = [0, 1, 2, 5, 6, 7]
-        return r[0, rows], Jx[0, rows]
+        def values(key):
+            return np.ascontiguousarray(ref[key], dtype=float)
+        r, Jx, _ = _stage_residuals(
+            np.ascontiguousarray(x, dtype=float)[None], _NO_INPUT,
+            values("bearing_terminal")[None], values("input_reference"),
+            values("leader_heading_terminal"), values("reverse_bearing"),
+            values("bearing_scale")[:, 0], self.leader_frame_sign, True, 0)
+        return r[0, _TERMINAL_ROWS], Jx[0, _TERMINAL_ROWS]
 
 
 class UnicycleFollowerMpc(FollowerMpc):
