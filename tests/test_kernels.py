@@ -434,3 +434,121 @@ def test_changed_inputs_are_the_stage_products():
     np.testing.assert_allclose(Bt, Bd @ T, atol=1e-14)
     np.testing.assert_allclose(Hxut, Hxu @ T, atol=1e-14)
     np.testing.assert_allclose(Huut, T.T @ Huu @ T, atol=1e-14)
+
+
+@pytest.mark.parametrize("hessian", [True, False])
+def test_linearized_vectors_are_gauss_newton_then_the_qp_vectors(hessian):
+    """The fused call equals its parts: `gauss_newton` of the stages and of
+    the terminal rows, then `qp_vectors`, bit for bit."""
+    from bearing_formation.systems.mpc.kernels import (
+        gauss_newton, linearized_vectors, pattern_rows, qp_vectors)
+    rng = np.random.default_rng(4)
+    M, nr, nt, nx, nu, nc = 5, 6, 3, 4, 2, 3
+    x_pattern = rng.random((nr, nx)) < 0.6
+    u_pattern = rng.random((nr, nu)) < 0.6
+    t_pattern = rng.random((nt, nx)) < 0.6
+    Jx = rng.normal(size=(M, nr, nx)) * x_pattern
+    Ju = rng.normal(size=(M, nr, nu)) * u_pattern
+    JN = rng.normal(size=(nt, nx)) * t_pattern
+    r, rN = rng.normal(size=(M, nr)), rng.normal(size=nt)
+    W, WN = rng.random(nr), rng.random(nt)
+    X, U = rng.normal(size=(M + 1, nx)), rng.normal(size=(M, nu))
+    X_next, x0 = rng.normal(size=(M, nx)), rng.normal(size=nx)
+    C = rng.normal(size=(nc, nu))
+    lo, hi = -rng.random(nc), rng.random(nc)
+    stage_rows = pattern_rows(x_pattern) + pattern_rows(u_pattern)
+    terminal_rows = pattern_rows(t_pattern) + pattern_rows(
+        np.zeros((nt, 0), dtype=bool))
+    n, m = (M + 1) * nx + M * nu, (M + 1) * nx + M * nc
+    q, lower, upper = np.zeros(n), np.zeros(m), np.zeros(m)
+    z, Hxx, Hxu, Huu, HN = linearized_vectors(
+        x0, X, U, X_next, r, Jx, Ju, rN, JN, W, WN, stage_rows,
+        terminal_rows, hessian, C, lo, hi, q, lower, upper)
+    gx, gu, *H = gauss_newton(Jx, Ju, r, W, *stage_rows, hessian)
+    gN, _, HN_ref, _, _ = gauss_newton(JN[None], np.zeros((1, nt, 0)),
+                                       rN[None], WN, *terminal_rows, hessian)
+    q2, lower2, upper2 = np.zeros(n), np.zeros(m), np.zeros(m)
+    z2 = qp_vectors(x0, X, U, X_next, gx, gu, gN[0], C, lo, hi, q2, lower2,
+                    upper2)
+    for a, b in zip((z, q, lower, upper, Hxx, Hxu, Huu, HN),
+                    (z2, q2, lower2, upper2, *H, HN_ref)):
+        np.testing.assert_array_equal(a, b)
+    assert HN.shape[0] == (1 if hessian else 0)
+
+
+def test_shifted_plan_drops_the_first_stage_and_repeats_the_last():
+    from bearing_formation.systems.mpc.kernels import shifted_plan
+    N, nx, nu = 4, 3, 2
+    X = np.arange((N + 1) * nx, dtype=float).reshape(N + 1, nx)
+    U = -np.arange(N * nu, dtype=float).reshape(N, nu)
+    plan = np.concatenate([[1.0], X.ravel(), U.ravel()])
+    X2, U2 = shifted_plan(plan, N, nx, nu)
+    np.testing.assert_array_equal(X2, np.vstack([X[1:], X[-1:]]))
+    np.testing.assert_array_equal(U2, np.vstack([U[1:], U[-1:]]))
+
+
+def test_stacked_solution_and_finite():
+    from bearing_formation.systems.mpc.kernels import (
+        finite, stacked_solution)
+    z_bar = np.arange(7.0)
+    dX, du = np.ones((2, 2)), np.full((1, 3), 2.0)
+    z, ok, held = stacked_solution(z_bar, dX, du, np.zeros((1, 4)))
+    np.testing.assert_array_equal(z, z_bar + [1, 1, 1, 1, 2, 2, 2])
+    assert ok and not held and finite(dX, du)
+    du[0, 1] = np.inf
+    z, ok, held = stacked_solution(z_bar, dX, du, np.eye(2))
+    assert not ok and held and not finite(dX, du)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_change_of_variables_holds_the_rows_and_completes_them(seed):
+    """M (whose inverse the kernel returns) has the held rows first and an
+    orthonormal completion orthogonal to them after; `_small_inverse` is
+    numpy's inverse."""
+    from bearing_formation.systems.mpc.kernels import (
+        _independent_rows, _small_inverse, _stage_change_of_variables)
+    rng = np.random.default_rng(seed)
+    nc, nu = 6, 4
+    C = rng.normal(size=(nc, nu))
+    C[3] = C[0] + C[1]  # depends on rows held before it: skipped
+    state = np.zeros((1, nc), dtype=np.int8)
+    state[0, [0, 1, 3]] = 1
+    rows = np.zeros(nu, dtype=np.int64)
+    count = _independent_rows(C, state, 0, rows, np.zeros((nu, nu)),
+                              np.zeros(nu))
+    assert count == 2 and list(rows[:2]) == [0, 1] and state[0, 3] == 0
+    scratch = (np.zeros((nu, nu)), np.zeros((nu, nu)), np.zeros((nu, nu)),
+               np.zeros((1, nu)))
+    inverse = np.empty((nu, nu))
+    _stage_change_of_variables(C, rows, count, scratch, inverse)
+    M = np.linalg.inv(inverse)
+    np.testing.assert_allclose(M[:2], C[:2], atol=1e-12)
+    np.testing.assert_allclose(M[2:] @ C[:2].T, 0.0, atol=1e-12)
+    np.testing.assert_allclose(M[2:] @ M[2:].T, np.eye(2), atol=1e-12)
+    A = rng.normal(size=(nu, nu))
+    out = np.empty((nu, nu))
+    _small_inverse(A, np.empty((nu, nu)), out)
+    np.testing.assert_allclose(out, np.linalg.inv(A), rtol=1e-10,
+                               atol=1e-12)
+    with pytest.raises(np.linalg.LinAlgError):
+        _small_inverse(np.ones((nu, nu)) * 0.0, np.empty((nu, nu)), out)
+
+
+def test_free_riccati_solve_is_the_general_sweep(lq):
+    """With every input free `riccati_solve` takes its own sweep: the same
+    as the general one with a held input whose value is the free
+    solution's (the minimiser does not move)."""
+    factor = riccati_factor(lq["Ad"], lq["Bd"], lq["Hxx"], lq["Hxu"],
+                            lq["Huu"], lq["HN"], np.ones((N, NU), bool))
+    free = np.ones((N, NU), dtype=bool)
+    args = (lq["gx"], lq["gu"], lq["gap"], lq["defects"])
+    dx, du = riccati_solve(lq["Ad"], lq["Bd"], lq["Hxu"], lq["Huu"], factor,
+                           free, np.zeros((N, NU)), *args)
+    held = free.copy()
+    held[2, 1] = False
+    held_factor = riccati_factor(lq["Ad"], lq["Bd"], lq["Hxx"], lq["Hxu"],
+                                 lq["Huu"], lq["HN"], held)
+    dx2, du2 = riccati_solve(lq["Ad"], lq["Bd"], lq["Hxu"], lq["Huu"],
+                             held_factor, held, du, *args)
+    np.testing.assert_allclose(dx2, dx, atol=1e-10)
+    np.testing.assert_allclose(du2, du, atol=1e-10)

@@ -694,54 +694,116 @@ def active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, lower,
 
 
 @njit(cache=True)
-def _stage_change_of_variables(C, rows, count):
-    """M^-1 for the inputs w = M u of one stage whose first ``count``
-    entries are the held rows C[rows[:count]] u and whose others complete
-    them to a basis (orthonormal, orthogonal to the held rows): the free
-    entries then move the inputs along the held rows' null space only."""
+def _stage_change_of_variables(C, rows, count, scratch, out):
+    """Writes into ``out`` M^-1 for the inputs w = M u of one stage whose
+    first ``count`` entries are the held rows C[rows[:count]] u and whose
+    others complete them to a basis (orthonormal, orthogonal to the held
+    rows): the free entries then move the inputs along the held rows' null
+    space only. ``scratch``: (M, basis, work (nu, nu), r (1, nu)), no
+    allocation per stage."""
     nu = C.shape[1]
-    M = np.zeros((nu, nu))
-    basis = np.zeros((nu, nu))  # orthonormal basis of the rows so far
+    M, basis, work, r = scratch[0], scratch[1], scratch[2], scratch[3][0]
     filled = 0
     for j in range(count):
-        M[j] = C[rows[j]]
-        r = M[j].copy()
+        for a in range(nu):
+            M[j, a] = C[rows[j], a]
+            r[a] = M[j, a]
         for b in range(filled):
-            r -= (basis[b] @ M[j]) * basis[b]
-        basis[filled] = r / np.sqrt(r @ r)
+            dot = 0.0
+            for a in range(nu):
+                dot += basis[b, a] * M[j, a]
+            for a in range(nu):
+                r[a] -= dot * basis[b, a]
+        norm = 0.0
+        for a in range(nu):
+            norm += r[a] * r[a]
+        norm = np.sqrt(norm)
+        for a in range(nu):
+            basis[filled, a] = r[a] / norm
         filled += 1
     e = 0
     while filled < nu:
-        r = np.zeros(nu)
-        r[e] = 1.0
+        for a in range(nu):
+            r[a] = 1.0 if a == e else 0.0
         for b in range(filled):
-            r -= basis[b, e] * basis[b]
-        norm = np.sqrt(r @ r)
+            c = basis[b, e]
+            for a in range(nu):
+                r[a] -= c * basis[b, a]
+        norm = 0.0
+        for a in range(nu):
+            norm += r[a] * r[a]
+        norm = np.sqrt(norm)
         if norm > 1e-6:
-            basis[filled] = r / norm
-            M[filled] = basis[filled]
+            for a in range(nu):
+                basis[filled, a] = r[a] / norm
+                M[filled, a] = basis[filled, a]
             filled += 1
         e += 1
-    return np.linalg.inv(M)
+    _small_inverse(M, work, out)
 
 
 @njit(cache=True)
-def _independent_rows(C, state, k, rows):
+def _small_inverse(M, work, out):
+    """out = M^-1 by Gauss-Jordan elimination with partial pivoting (M
+    square and small; ``work`` scratch of its shape); raises LinAlgError
+    for a singular M."""
+    n = M.shape[0]
+    for i in range(n):
+        for j in range(n):
+            work[i, j] = M[i, j]
+            out[i, j] = 1.0 if i == j else 0.0
+    for c in range(n):
+        pivot = c
+        for i in range(c + 1, n):
+            if abs(work[i, c]) > abs(work[pivot, c]):
+                pivot = i
+        if work[pivot, c] == 0.0:
+            raise np.linalg.LinAlgError("singular change of variables")
+        if pivot != c:
+            for j in range(n):
+                work[c, j], work[pivot, j] = work[pivot, j], work[c, j]
+                out[c, j], out[pivot, j] = out[pivot, j], out[c, j]
+        scale = 1.0 / work[c, c]
+        for j in range(n):
+            work[c, j] *= scale
+            out[c, j] *= scale
+        for i in range(n):
+            if i == c:
+                continue
+            factor = work[i, c]
+            if factor != 0.0:
+                for j in range(n):
+                    work[i, j] -= factor * work[c, j]
+                    out[i, j] -= factor * out[c, j]
+
+
+@njit(cache=True)
+def _independent_rows(C, state, k, rows, basis, r):
     """Writes into ``rows`` the rows held at stage k (state != 0), skipping
     any that depends on those before it (Gram-Schmidt, in row order);
-    clears the state of the skipped ones. Returns their count."""
+    clears the state of the skipped ones. Returns their count. ``basis``
+    (nu, nu) and ``r`` (nu,): scratch."""
     nc, nu = C.shape
-    basis = np.zeros((nu, nu))
     count = 0
     for i in range(nc):
         if state[k, i] == 0:
             continue
-        r = C[i].copy()
+        for a in range(nu):
+            r[a] = C[i, a]
         for b in range(count):
-            r -= (basis[b] @ C[i]) * basis[b]
-        norm = np.sqrt(r @ r)
-        if count < nu and norm > 1e-9 * np.sqrt(C[i] @ C[i]):
-            basis[count] = r / norm
+            dot = 0.0
+            for a in range(nu):
+                dot += basis[b, a] * C[i, a]
+            for a in range(nu):
+                r[a] -= dot * basis[b, a]
+        norm, size = 0.0, 0.0
+        for a in range(nu):
+            norm += r[a] * r[a]
+            size += C[i, a] * C[i, a]
+        norm = np.sqrt(norm)
+        if count < nu and norm > 1e-9 * np.sqrt(size):
+            for a in range(nu):
+                basis[count, a] = r[a] / norm
             rows[count] = i
             count += 1
         else:
@@ -764,10 +826,10 @@ def _row_state(C, du, mu, lower, upper, k, i):
 
 
 @njit(cache=True)
-def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut):
+def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut, HT):
     """Stage k in the inputs w with du = T w: B T, Hxu T, T^T Huu T,
     T^T gu into the t-arrays (loops: a BLAS call per small product costs
-    more)."""
+    more; ``HT`` (nu, nu) scratch)."""
     nx, nu = Bd.shape[1], Bd.shape[2]
     for i in range(nx):
         for j in range(nu):
@@ -776,7 +838,6 @@ def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut):
                 b += Bd[k, i, n] * T[n, j]
                 h += Hxu[k, i, n] * T[n, j]
             Bt[k, i, j], Hxut[k, i, j] = b, h
-    HT = np.empty((nu, nu))
     for i in range(nu):
         for j in range(nu):
             total = 0.0
@@ -865,12 +926,17 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     free = np.ones((N, nu), dtype=np.bool_)
     fixed = np.zeros((N, nu))
     dx = np.zeros((N + 1, nx))
+    # Per-stage scratch: (M, basis, work, r), and T^T Huu's Huu T.
+    scratch = (np.zeros((nu, nu)), np.zeros((nu, nu)), np.zeros((nu, nu)),
+               np.zeros((1, nu)))
+    HT = np.empty((nu, nu))
     for iteration in range(1, max_iterations + 1):
         all_free = True
         for k in range(N):
             for i in range(nc):
                 state[k, i] = _row_state(C, du, mu, lower, upper, k, i)
-            counts[k] = _independent_rows(C, state, k, rows[k])
+            counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
+                                          scratch[3][0])
             all_free = all_free and counts[k] == 0
         for back in range(min(iteration - 1, CYCLE_MEMORY)):
             if np.array_equal(seen[back], state):
@@ -894,10 +960,10 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                     Bt[k], Hxut[k], Huut[k], gut[k] = Bd[k], Hxu[k], \
                         Huu[k], gu[k]
                 else:
-                    Minv[k] = _stage_change_of_variables(C, rows[k],
-                                                         counts[k])
+                    _stage_change_of_variables(C, rows[k], counts[k],
+                                               scratch, Minv[k])
                     _change_inputs(k, Minv[k], Bd, Hxu, Huu, gu, Bt, Hxut,
-                                   Huut, gut)
+                                   Huut, gut, HT)
                 for j in range(nu):
                     free[k, j] = j >= counts[k]
                     fixed[k, j] = 0.0
