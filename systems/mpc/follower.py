@@ -21,7 +21,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from bearing_formation.systems.checks import require_positive
-from bearing_formation.systems.mpc.kernels import shifted_plan, within_limits
+from bearing_formation.systems.mpc.kernels import checked_plan, shifted_plan
 from bearing_formation.systems.mpc.ocp import MultipleShootingQp
 from bearing_formation.systems.mpc.result import SolverFailure
 from bearing_formation.systems.mpc.solvers import NLP_SOLVERS, make_backend
@@ -194,7 +194,7 @@ class FollowerMpc(LeafSystem):
         self._default_discrete = None
         self._input_box = self._command_box(model)
         # The input limits widened by 1e-4 (1 + |bound|) (an infinite bound
-        # on one side: the scale of the other), for `_within_bounds`.
+        # on one side: the scale of the other), for `_solve`.
         scale = np.where(np.isfinite(model.input_upper), model.input_upper,
                          model.input_lower)
         tol = 1e-4 * (1.0 + np.abs(scale))
@@ -372,12 +372,10 @@ class FollowerMpc(LeafSystem):
         # Shifted by one interval, the last stage repeated.
         return shifted_plan(plan, N, qp.model.nx, qp.model.nu)
 
-    def _within_bounds(self, U):
-        return within_limits(U, *self._tolerant_limits)
-
     def _solve(self, z_guess, warm, x0, params, reference):
-        """(the backend's result, its inputs U (N, nu)), or SolverFailure
-        when it is unusable."""
+        """(the backend's result, the command from its first input, the
+        new plan [1, z]), or SolverFailure when it is unusable (the inputs
+        checked against the limits widened by 1e-4 (1 + |bound|))."""
         y_guess = None if warm.duals is None else \
             self.qp.shift_duals(warm.duals)
         if self.solver_name in NLP_SOLVERS:
@@ -387,12 +385,14 @@ class FollowerMpc(LeafSystem):
             result = self.backend.solve(z_guess, y_guess, warm)
         if not result.success:
             raise SolverFailure(f"solver reported {result.status}")
-        if not np.isfinite(result.z).all():
+        status, command, plan = checked_plan(
+            np.ascontiguousarray(result.z, dtype=float), self.qp.N,
+            self.model.nx, *self._tolerant_limits, *self._input_box)
+        if status == 1:
             raise SolverFailure("non-finite solution")
-        _, U = self.qp.split(result.z)
-        if not self._within_bounds(U):
+        if status == 2:
             raise SolverFailure("solution outside the input bounds")
-        return result, U
+        return result, command, plan
 
     def step(self, x0, params, reference, plan, warm, force_failure=False):
         """One real-time iteration from `plan` and the `WarmStart` `warm`
@@ -411,12 +411,14 @@ class FollowerMpc(LeafSystem):
         if self.clearance is not None:
             reference = self.model.with_offsets(reference,
                                                 warm.clearance_offsets)
-            # A clearance row switching on or off: new Jacobians now.
-            active = self.model.active_rows(X, U, reference)
-            refresh = refresh or warm.clearance_active is None or \
-                bool((active != warm.clearance_active).any())
-            if refresh:
-                warm.clearance_active = active
+            # A clearance row switching on or off: new Jacobians now (with
+            # a refresh every step there is nothing to compare).
+            if self.jacobian_interval > 1:
+                active = self.model.active_rows(X, U, reference)
+                refresh = refresh or warm.clearance_active is None or \
+                    bool((active != warm.clearance_active).any())
+                if refresh:
+                    warm.clearance_active = active
         self.qp.linearize(x0, X, U, params, reference, refresh, warm)
         linearized = time.perf_counter()
         X[0] = x0
@@ -424,8 +426,8 @@ class FollowerMpc(LeafSystem):
         try:
             if force_failure:
                 raise SolverFailure("forced failure (fault injection)")
-            result, U_new = self._solve(z_guess, warm, x0, params,
-                                        reference)
+            result, command, new_plan = self._solve(z_guess, warm, x0,
+                                                    params, reference)
         except SolverFailure:  # counted: the shifted plan is applied
             warm.duals = None
             command = self._clip(U[0])
@@ -433,8 +435,6 @@ class FollowerMpc(LeafSystem):
             solved, iterations = False, 0
         else:
             warm.duals = result.y
-            command = self._clip(U_new[0])
-            new_plan = np.concatenate([[1.0], result.z])
             solved, iterations = True, int(result.iterations)
         if self.clearance is not None:  # the multiplier update
             X_new, U_new = self.qp.split(new_plan[1:])

@@ -295,6 +295,28 @@ def stacked_solution(z_bar, dX, du, multipliers):
 
 
 @njit(cache=True)
+def checked_plan(z, N, nx, C, lower, upper, box_lower, box_upper):
+    """A QP solution z = [X; U] checked and taken apart: (0, or 1 when an
+    entry is not finite, 2 when some C U_k leaves [lower, upper]; the first
+    input within the box [box_lower, box_upper]; the plan [1, z])."""
+    nu = C.shape[1]
+    plan = np.empty(z.size + 1)
+    plan[0] = 1.0
+    status = 0
+    for i in range(z.size):
+        plan[i + 1] = z[i]
+        if not np.isfinite(z[i]):
+            status = 1
+    U = z[(N + 1) * nx:].reshape(N, nu)
+    if status == 0 and not within_limits(U, C, lower, upper):
+        status = 2
+    command = np.empty(nu)
+    for j in range(nu):
+        command[j] = min(max(U[0, j], box_lower[j]), box_upper[j])
+    return status, command, plan
+
+
+@njit(cache=True)
 def within_limits(U, C, lower, upper):
     """Whether lower <= C U_k <= upper at every stage (U (N, nu))."""
     for k in range(U.shape[0]):
