@@ -53,7 +53,7 @@ import math
 import numpy as np
 from numba import njit
 
-from bearing_formation.systems.mpc.kernels import stage
+from bearing_formation.systems.mpc.kernels import shifted_rows, stage
 
 
 @dataclasses.dataclass(frozen=True)
@@ -400,6 +400,10 @@ class ClearanceModel:
         ru[:, u_columns] = True
         self.residual_x_pattern = np.vstack([model.residual_x_pattern, rx])
         self.residual_u_pattern = np.vstack([model.residual_u_pattern, ru])
+        # What every MPC step asks for, found without `__getattr__` (0.5 us
+        # a lookup).
+        for name in ("nx", "nu", "nr_terminal", "rk4", "terminal_residuals"):
+            setattr(self, name, getattr(model, name))
 
     def __getattr__(self, name):
         return getattr(self._model, name)
@@ -457,8 +461,9 @@ class ClearanceModel:
         if ref.get("clearance_far", False):
             return np.zeros((U.shape[0], self.rows.count))
         velocity = self._point_velocity(X[:U.shape[0]], U, False)[0]
-        return _slack(ref["clearance_normals"], ref["clearance_bounds"],
-                      velocity, self._offsets(ref), self.rows.max_offset)
+        return _compiled_slack(ref["clearance_normals"][0],
+                               ref["clearance_bounds"], _vector(velocity),
+                               self._offsets(ref), self.rows.max_offset)
 
     def with_offsets(self, reference, offsets):
         """`reference` with the estimates `offsets` (N, K) of the last
@@ -470,7 +475,7 @@ class ClearanceModel:
             shifted = np.zeros((len(reference["clearance_bounds"]),
                                 self.rows.count))
         else:
-            shifted = np.concatenate([offsets[1:], offsets[-1:]])
+            shifted = shifted_rows(offsets)
         return dict(reference, clearance_offsets=shifted)
 
 
@@ -478,10 +483,19 @@ def quadrotor_point_velocity(x, u, jacobians=True):
     """q' = v, the state's entries 3:6 (without `jacobians`, q' alone)."""
     if not jacobians:
         return x[:, 3:6], None, None
-    M, nx = x.shape
+    return (x[:, 3:6], *_selection_jacobians(x.shape[0], x.shape[1],
+                                             u.shape[1], 3))
+
+
+@njit(cache=True)
+def _selection_jacobians(M, nx, nu, first):
+    """d/d(x, u) (M, 3, nx), (M, 3, nu) of the state's entries first ..
+    first + 2."""
     dx = np.zeros((M, 3, nx))
-    dx[:, :, 3:6] = np.eye(3)[None]
-    return x[:, 3:6], dx, np.zeros((M, 3, u.shape[1]))
+    for k in range(M):
+        for i in range(3):
+            dx[k, i, first + i] = 1.0
+    return dx, np.zeros((M, 3, nu))
 
 
 def unicycle_point_velocity(look_ahead):

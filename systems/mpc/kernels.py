@@ -317,6 +317,17 @@ def checked_plan(z, N, nx, C, lower, upper, box_lower, box_upper):
 
 
 @njit(cache=True)
+def shifted_rows(values):
+    """The rows of ``values`` (M, K) shifted up by one, the last repeated
+    (a new array): a plan's per-stage values moved on one interval."""
+    M = values.shape[0]
+    out = np.empty_like(values)
+    for k in range(M):
+        out[k] = values[min(k + 1, M - 1)]
+    return out
+
+
+@njit(cache=True)
 def within_limits(U, C, lower, upper):
     """Whether lower <= C U_k <= upper at every stage (U (N, nu))."""
     for k in range(U.shape[0]):

@@ -45,6 +45,7 @@ from bearing_formation.systems.mpc.kernels import (
     interior_point_solve,
     load,
     polytope_active_set_solve,
+    shifted_rows,
     stacked_solution,
 )
 from bearing_formation.systems.mpc.result import SolveResult
@@ -111,7 +112,7 @@ class RiccatiBackend:
         saved = {} if warm is None else warm.solver
         multipliers = saved.get("multipliers")
         lam = np.zeros((self.qp.N, width)) if multipliers is None else \
-            np.concatenate([multipliers[1:], multipliers[-1:]])
+            shifted_rows(multipliers)
         factor = saved.get("factor")
         if factor is not None and saved.get("generation") != (
                 None if warm is None else warm.generation):
