@@ -190,8 +190,6 @@ class ClearanceRows:
 _ZERO3 = np.zeros(3)
 _NO_VALUES = np.zeros(0)
 _NO_NORMALS = np.zeros((0, 3))
-_NO_VELOCITY = np.zeros((0, 3))
-_NO_JACOBIAN = np.zeros((0, 3, 0))
 
 
 def _vector(values):
@@ -347,19 +345,18 @@ def _binding_rows(normals, bounds, velocity, offsets, cap):
 
 @njit(cache=True)
 def _fill_rows(r, Jx, Ju, velocity, dx, du, normals, bounds, offsets,
-               jacobians, far):
+               jacobians):
     """Writes the K clearance rows, the last of the model's (r, Jx, Ju)
     (its Jacobians zero there): the residuals s = max(0, b + o - n . q')
-    and, where s > 0, the Jacobians -n . dq'/d(x, u) (zero residuals and
-    Jacobians when ``far``)."""
+    and, where s > 0, the Jacobians -n . dq'/d(x, u)."""
     M = r.shape[0]
     K = normals.shape[0]
     nr = r.shape[1] - K
     for k in range(M):
         for i in range(K):
-            r[k, nr + i] = 0.0 if far else _row_slack(
-                normals, bounds, offsets, velocity, k, i)
-    if not jacobians or far:
+            r[k, nr + i] = _row_slack(normals, bounds, offsets, velocity, k,
+                                      i)
+    if not jacobians:
         return
     nx, nu = Jx.shape[2], Ju.shape[2]
     for k in range(M):
@@ -412,16 +409,17 @@ class ClearanceModel:
         K = self.rows.count
         r, Jx, Ju = self._model.stage_residuals(x, u, ref, jacobians,
                                                 extra_rows=K)
-        if ref.get("clearance_far", False):  # no row can bind: zero rows
-            _fill_rows(r, Jx, Ju, _NO_VELOCITY, _NO_JACOBIAN, _NO_JACOBIAN,
-                       np.zeros((K, 3)), np.zeros((1, K)), np.zeros((1, K)),
-                       jacobians, True)
+        if ref.get("clearance_far", False):
+            # No row can bind: zero rows (their Jacobians are zeros). Not
+            # the kernel: its empty arguments would be a second signature,
+            # compiled when a quadrotor first gets far mid-run.
+            r[:, r.shape[1] - K:] = 0.0
         else:
             velocity, dx, du = self._point_velocity(x, u)
             _fill_rows(r, Jx, Ju, _vector(velocity), _vector(dx),
                        _vector(du), ref["clearance_normals"][0],
                        ref["clearance_bounds"], self._offsets(ref),
-                       jacobians, False)
+                       jacobians)
         return r, Jx, Ju
 
     def _offsets(self, ref):

@@ -572,7 +572,9 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
 def _free_riccati_solve(Ad, Bd, factor, gx, gu, gap, defects):
     """`riccati_solve` with every input free (the usual step, and every
     interior point iteration): the same operations in the same order
-    without the tests of ``free`` in the inner loops (2x faster)."""
+    without the tests of ``free`` in the inner loops (N = 80, nx = 12:
+    23.6 against 27.3 us; its forward sweep spelled out again on purpose:
+    as a shared helper it took 26.5)."""
     P, Quu_inv, Qux, K = factor
     N, nx, nu = Bd.shape
     feedforward = np.empty((N, nu))
@@ -1355,4 +1357,17 @@ def load():
                          du, gap, defects, np.array([[1.0], [2.0]]),
                          np.full((1, 2), -1.0), np.full((1, 2), np.inf), 3,
                          1e-8, 1e-6, 3)
+    # The step's own (a first call otherwise lands in a step of the run).
+    z = np.zeros(5)
+    plan = np.zeros(6)
+    shifted_plan(plan, 1, 2, 1)
+    plan.setflags(write=False)  # as a Context's discrete state gives it
+    shifted_plan(plan, 1, 2, 1)
+    shifted_rows(np.zeros((2, 3)))
+    finite(np.zeros((2, 2)), du)
+    held_guess(np.zeros((1, 2), dtype=np.int8), np.full((1, 2), -1.0),
+               np.ones((1, 2)))
+    stacked_solution(z, np.zeros((2, 2)), du, du)
+    checked_plan(z, 1, 2, np.ones((1, 1)), np.zeros(1), np.ones(1),
+                 np.zeros(1), np.ones(1))
     _LOADED = True
