@@ -264,7 +264,7 @@ class MultipleShootingQp:
         differ from those of the previous call, whichever warm start that
         was.
         """
-        model, N, nx = self.model, self.N, self.model.nx
+        model, N = self.model, self.N
         reloaded = False
         if warm is not None:
             update_matrices = update_matrices or warm.jacobians is None
