@@ -221,6 +221,113 @@ def qp_vectors(x0, X, U, X_next, gx, gu, gN, C, input_lower, input_upper,
 
 
 @njit(cache=True)
+def linearized_vectors(x0, X, U, X_next, r, Jx, Ju, rN, JN, W, WN,
+                       stage_rows, terminal_rows, hessian, C, input_lower,
+                       input_upper, q, lower, upper):
+    """`gauss_newton` of the stages and of the terminal residuals (rN, JN
+    (nr_terminal, nx)), then `qp_vectors` (q, lower, upper written in
+    place), in one call: (z_bar, Hxx, Hxu, Huu, HN (1, nx, nx)), the Hessian
+    blocks without stages without ``hessian``."""
+    gx, gu, Hxx, Hxu, Huu = gauss_newton(Jx, Ju, r, W, stage_rows[0],
+                                         stage_rows[1], stage_rows[2],
+                                         stage_rows[3], hessian)
+    nt, nx = JN.shape
+    JN3 = np.empty((1, nt, nx))
+    JN3[0] = JN
+    r3 = np.empty((1, nt))
+    r3[0] = rN
+    gN, _, HN, _, _ = gauss_newton(JN3, np.zeros((1, nt, 0)), r3, WN,
+                                   terminal_rows[0], terminal_rows[1],
+                                   terminal_rows[2], terminal_rows[3],
+                                   hessian)
+    z = qp_vectors(x0, X, U, X_next, gx, gu, gN[0], C, input_lower,
+                   input_upper, q, lower, upper)
+    return z, Hxx, Hxu, Huu, HN
+
+
+@njit(cache=True)
+def shifted_plan(plan, N, nx, nu):
+    """(X (N+1, nx), U (N, nu)) of the stacked ``plan`` [flag, X, U]
+    shifted by one interval, the last stage repeated (new arrays)."""
+    X, U = np.empty((N + 1, nx)), np.empty((N, nu))
+    offset = 1 + (N + 1) * nx
+    for k in range(N + 1):
+        source = min(k + 1, N)
+        for i in range(nx):
+            X[k, i] = plan[1 + source * nx + i]
+    for k in range(N):
+        source = min(k + 1, N - 1)
+        for i in range(nu):
+            U[k, i] = plan[offset + source * nu + i]
+    return X, U
+
+
+@njit(cache=True)
+def finite(a, b):
+    """Whether every entry of the arrays a and b is finite."""
+    for value in a.ravel():
+        if not np.isfinite(value):
+            return False
+    for value in b.ravel():
+        if not np.isfinite(value):
+            return False
+    return True
+
+
+@njit(cache=True)
+def stacked_solution(z_bar, dX, du, multipliers):
+    """(z_bar + [dX; du] stacked, whether it is finite, whether any
+    multiplier is nonzero)."""
+    z = np.empty_like(z_bar)
+    n = dX.size
+    flat_x, flat_u = dX.ravel(), du.ravel()
+    ok = True
+    for i in range(n):
+        z[i] = z_bar[i] + flat_x[i]
+        ok = ok and np.isfinite(z[i])
+    for i in range(flat_u.size):
+        z[n + i] = z_bar[n + i] + flat_u[i]
+        ok = ok and np.isfinite(z[n + i])
+    held = False
+    for value in multipliers.ravel():
+        held = held or value != 0.0
+    return z, ok, held
+
+
+@njit(cache=True)
+def checked_plan(z, N, nx, C, lower, upper, box_lower, box_upper):
+    """A QP solution z = [X; U] checked and taken apart: (0, or 1 when an
+    entry is not finite, 2 when some C U_k leaves [lower, upper]; the first
+    input within the box [box_lower, box_upper]; the plan [1, z])."""
+    nu = C.shape[1]
+    plan = np.empty(z.size + 1)
+    plan[0] = 1.0
+    status = 0
+    for i in range(z.size):
+        plan[i + 1] = z[i]
+        if not np.isfinite(z[i]):
+            status = 1
+    U = z[(N + 1) * nx:].reshape(N, nu)
+    if status == 0 and not within_limits(U, C, lower, upper):
+        status = 2
+    command = np.empty(nu)
+    for j in range(nu):
+        command[j] = min(max(U[0, j], box_lower[j]), box_upper[j])
+    return status, command, plan
+
+
+@njit(cache=True)
+def shifted_rows(values):
+    """The rows of ``values`` (M, K) shifted up by one, the last repeated
+    (a new array): a plan's per-stage values moved on one interval."""
+    M = values.shape[0]
+    out = np.empty_like(values)
+    for k in range(M):
+        out[k] = values[min(k + 1, M - 1)]
+    return out
+
+
+@njit(cache=True)
 def within_limits(U, C, lower, upper):
     """Whether lower <= C U_k <= upper at every stage (U (N, nu))."""
     for k in range(U.shape[0]):
@@ -385,6 +492,12 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     (dx (N+1, nx), du (N, nu))."""
     P, Quu_inv, Qux, K = factor
     N, nx, nu = Bd.shape
+    all_free = True
+    for k in range(N):
+        for i in range(nu):
+            all_free = all_free and free[k, i]
+    if all_free:
+        return _free_riccati_solve(Ad, Bd, factor, gx, gu, gap, defects)
     feedforward = np.zeros((N, nu))
     p = gx[N].copy()
     v = np.empty(nx)
@@ -442,6 +555,69 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
                 du[k, i] = total
             else:
                 du[k, i] = fixed[k, i]
+        for i in range(nx):
+            dx[k + 1, i] = defects[k, i]
+        for j in range(nx):
+            c = dx[k, j]
+            for i in range(nx):
+                dx[k + 1, i] += Ad[k, i, j] * c
+        for j in range(nu):
+            c = du[k, j]
+            for i in range(nx):
+                dx[k + 1, i] += Bd[k, i, j] * c
+    return dx, du
+
+
+@njit(cache=True)
+def _free_riccati_solve(Ad, Bd, factor, gx, gu, gap, defects):
+    """`riccati_solve` with every input free (the usual step, and every
+    interior point iteration): the same operations in the same order
+    without the tests of ``free`` in the inner loops (N = 80, nx = 12:
+    23.6 against 27.3 us; its forward sweep spelled out again on purpose:
+    as a shared helper it took 26.5)."""
+    P, Quu_inv, Qux, K = factor
+    N, nx, nu = Bd.shape
+    feedforward = np.empty((N, nu))
+    p = gx[N].copy()
+    v = np.empty(nx)
+    qu = np.empty(nu)
+    for k in range(N - 1, -1, -1):
+        S = P[k + 1]
+        for i in range(nx):
+            v[i] = p[i]
+        for j in range(nx):
+            c = defects[k, j]
+            for i in range(nx):
+                v[i] += S[j, i] * c
+        for i in range(nu):
+            qu[i] = gu[k, i]
+        for j in range(nx):
+            c = v[j]
+            for i in range(nu):
+                qu[i] += Bd[k, j, i] * c
+        for i in range(nu):
+            total = 0.0
+            for n in range(nu):
+                total -= Quu_inv[k, i, n] * qu[n]
+            feedforward[k, i] = total
+        for i in range(nx):
+            total = gx[k, i]
+            for n in range(nu):
+                total += Qux[k, n, i] * feedforward[k, n]
+            p[i] = total
+        for j in range(nx):
+            c = v[j]
+            for i in range(nx):
+                p[i] += c * Ad[k, j, i]
+    dx = np.empty((N + 1, nx))
+    du = np.empty((N, nu))
+    dx[0] = gap
+    for k in range(N):
+        for i in range(nu):
+            total = feedforward[k, i]
+            for j in range(nx):
+                total += K[k, i, j] * dx[k, j]
+            du[k, i] = total
         for i in range(nx):
             dx[k + 1, i] = defects[k, i]
         for j in range(nx):
@@ -553,54 +729,116 @@ def active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, lower,
 
 
 @njit(cache=True)
-def _stage_change_of_variables(C, rows, count):
-    """M^-1 for the inputs w = M u of one stage whose first ``count``
-    entries are the held rows C[rows[:count]] u and whose others complete
-    them to a basis (orthonormal, orthogonal to the held rows): the free
-    entries then move the inputs along the held rows' null space only."""
+def _stage_change_of_variables(C, rows, count, scratch, out):
+    """Writes into ``out`` M^-1 for the inputs w = M u of one stage whose
+    first ``count`` entries are the held rows C[rows[:count]] u and whose
+    others complete them to a basis (orthonormal, orthogonal to the held
+    rows): the free entries then move the inputs along the held rows' null
+    space only. ``scratch``: (M, basis, work (nu, nu), r (1, nu)), no
+    allocation per stage."""
     nu = C.shape[1]
-    M = np.zeros((nu, nu))
-    basis = np.zeros((nu, nu))  # orthonormal basis of the rows so far
+    M, basis, work, r = scratch[0], scratch[1], scratch[2], scratch[3][0]
     filled = 0
     for j in range(count):
-        M[j] = C[rows[j]]
-        r = M[j].copy()
+        for a in range(nu):
+            M[j, a] = C[rows[j], a]
+            r[a] = M[j, a]
         for b in range(filled):
-            r -= (basis[b] @ M[j]) * basis[b]
-        basis[filled] = r / np.sqrt(r @ r)
+            dot = 0.0
+            for a in range(nu):
+                dot += basis[b, a] * M[j, a]
+            for a in range(nu):
+                r[a] -= dot * basis[b, a]
+        norm = 0.0
+        for a in range(nu):
+            norm += r[a] * r[a]
+        norm = np.sqrt(norm)
+        for a in range(nu):
+            basis[filled, a] = r[a] / norm
         filled += 1
     e = 0
     while filled < nu:
-        r = np.zeros(nu)
-        r[e] = 1.0
+        for a in range(nu):
+            r[a] = 1.0 if a == e else 0.0
         for b in range(filled):
-            r -= basis[b, e] * basis[b]
-        norm = np.sqrt(r @ r)
+            c = basis[b, e]
+            for a in range(nu):
+                r[a] -= c * basis[b, a]
+        norm = 0.0
+        for a in range(nu):
+            norm += r[a] * r[a]
+        norm = np.sqrt(norm)
         if norm > 1e-6:
-            basis[filled] = r / norm
-            M[filled] = basis[filled]
+            for a in range(nu):
+                basis[filled, a] = r[a] / norm
+                M[filled, a] = basis[filled, a]
             filled += 1
         e += 1
-    return np.linalg.inv(M)
+    _small_inverse(M, work, out)
 
 
 @njit(cache=True)
-def _independent_rows(C, state, k, rows):
+def _small_inverse(M, work, out):
+    """out = M^-1 by Gauss-Jordan elimination with partial pivoting (M
+    square and small; ``work`` scratch of its shape); raises LinAlgError
+    for a singular M."""
+    n = M.shape[0]
+    for i in range(n):
+        for j in range(n):
+            work[i, j] = M[i, j]
+            out[i, j] = 1.0 if i == j else 0.0
+    for c in range(n):
+        pivot = c
+        for i in range(c + 1, n):
+            if abs(work[i, c]) > abs(work[pivot, c]):
+                pivot = i
+        if work[pivot, c] == 0.0:
+            raise np.linalg.LinAlgError("singular change of variables")
+        if pivot != c:
+            for j in range(n):
+                work[c, j], work[pivot, j] = work[pivot, j], work[c, j]
+                out[c, j], out[pivot, j] = out[pivot, j], out[c, j]
+        scale = 1.0 / work[c, c]
+        for j in range(n):
+            work[c, j] *= scale
+            out[c, j] *= scale
+        for i in range(n):
+            if i == c:
+                continue
+            factor = work[i, c]
+            if factor != 0.0:
+                for j in range(n):
+                    work[i, j] -= factor * work[c, j]
+                    out[i, j] -= factor * out[c, j]
+
+
+@njit(cache=True)
+def _independent_rows(C, state, k, rows, basis, r):
     """Writes into ``rows`` the rows held at stage k (state != 0), skipping
     any that depends on those before it (Gram-Schmidt, in row order);
-    clears the state of the skipped ones. Returns their count."""
+    clears the state of the skipped ones. Returns their count. ``basis``
+    (nu, nu) and ``r`` (nu,): scratch."""
     nc, nu = C.shape
-    basis = np.zeros((nu, nu))
     count = 0
     for i in range(nc):
         if state[k, i] == 0:
             continue
-        r = C[i].copy()
+        for a in range(nu):
+            r[a] = C[i, a]
         for b in range(count):
-            r -= (basis[b] @ C[i]) * basis[b]
-        norm = np.sqrt(r @ r)
-        if count < nu and norm > 1e-9 * np.sqrt(C[i] @ C[i]):
-            basis[count] = r / norm
+            dot = 0.0
+            for a in range(nu):
+                dot += basis[b, a] * C[i, a]
+            for a in range(nu):
+                r[a] -= dot * basis[b, a]
+        norm, size = 0.0, 0.0
+        for a in range(nu):
+            norm += r[a] * r[a]
+            size += C[i, a] * C[i, a]
+        norm = np.sqrt(norm)
+        if count < nu and norm > 1e-9 * np.sqrt(size):
+            for a in range(nu):
+                basis[count, a] = r[a] / norm
             rows[count] = i
             count += 1
         else:
@@ -623,10 +861,10 @@ def _row_state(C, du, mu, lower, upper, k, i):
 
 
 @njit(cache=True)
-def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut):
+def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut, HT):
     """Stage k in the inputs w with du = T w: B T, Hxu T, T^T Huu T,
     T^T gu into the t-arrays (loops: a BLAS call per small product costs
-    more)."""
+    more; ``HT`` (nu, nu) scratch)."""
     nx, nu = Bd.shape[1], Bd.shape[2]
     for i in range(nx):
         for j in range(nu):
@@ -635,7 +873,6 @@ def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut):
                 b += Bd[k, i, n] * T[n, j]
                 h += Hxu[k, i, n] * T[n, j]
             Bt[k, i, j], Hxut[k, i, j] = b, h
-    HT = np.empty((nu, nu))
     for i in range(nu):
         for j in range(nu):
             total = 0.0
@@ -724,12 +961,17 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     free = np.ones((N, nu), dtype=np.bool_)
     fixed = np.zeros((N, nu))
     dx = np.zeros((N + 1, nx))
+    # Per-stage scratch: (M, basis, work, r), and T^T Huu's Huu T.
+    scratch = (np.zeros((nu, nu)), np.zeros((nu, nu)), np.zeros((nu, nu)),
+               np.zeros((1, nu)))
+    HT = np.empty((nu, nu))
     for iteration in range(1, max_iterations + 1):
         all_free = True
         for k in range(N):
             for i in range(nc):
                 state[k, i] = _row_state(C, du, mu, lower, upper, k, i)
-            counts[k] = _independent_rows(C, state, k, rows[k])
+            counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
+                                          scratch[3][0])
             all_free = all_free and counts[k] == 0
         for back in range(min(iteration - 1, CYCLE_MEMORY)):
             if np.array_equal(seen[back], state):
@@ -753,10 +995,10 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                     Bt[k], Hxut[k], Huut[k], gut[k] = Bd[k], Hxu[k], \
                         Huu[k], gu[k]
                 else:
-                    Minv[k] = _stage_change_of_variables(C, rows[k],
-                                                         counts[k])
+                    _stage_change_of_variables(C, rows[k], counts[k],
+                                               scratch, Minv[k])
                     _change_inputs(k, Minv[k], Bd, Hxu, Huu, gu, Bt, Hxut,
-                                   Huut, gut)
+                                   Huut, gut, HT)
                 for j in range(nu):
                     free[k, j] = j >= counts[k]
                     fixed[k, j] = 0.0
@@ -1115,4 +1357,17 @@ def load():
                          du, gap, defects, np.array([[1.0], [2.0]]),
                          np.full((1, 2), -1.0), np.full((1, 2), np.inf), 3,
                          1e-8, 1e-6, 3)
+    # The step's own (a first call otherwise lands in a step of the run).
+    z = np.zeros(5)
+    plan = np.zeros(6)
+    shifted_plan(plan, 1, 2, 1)
+    plan.setflags(write=False)  # as a Context's discrete state gives it
+    shifted_plan(plan, 1, 2, 1)
+    shifted_rows(np.zeros((2, 3)))
+    finite(np.zeros((2, 2)), du)
+    held_guess(np.zeros((1, 2), dtype=np.int8), np.full((1, 2), -1.0),
+               np.ones((1, 2)))
+    stacked_solution(z, np.zeros((2, 2)), du, du)
+    checked_plan(z, 1, 2, np.ones((1, 1)), np.zeros(1), np.ones(1),
+                 np.zeros(1), np.ones(1))
     _LOADED = True

@@ -23,7 +23,6 @@ from bearing_formation.systems.mpc.kernels import (
     stage_arrays,
 )
 from bearing_formation.systems.quadrotor import QuadrotorParams
-from bearing_formation.systems.tracking import wrap_angle
 
 # Prediction state x = [g (3), v (3), w (3), rpy (3)]; input u = [tau, T].
 G, V, W, RPY = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
@@ -213,15 +212,17 @@ def _rk4(x, u, leader_velocity, distance, constants, h, starts, columns,
 
 
 @njit(cache=True)
-def _stage_residuals(x, u, target, actuation, max_tilt, jacobians):
+def _stage_residuals(x, u, target, actuation, max_tilt, jacobians,
+                     extra_rows):
     """(r, Jx, Ju) of the stage cost, per stage (compiled): [x_ref - x (12,
-    the angles wrapped), act_l - u (4), the tilt beyond +-max_tilt (2)];
+    the angles wrapped), act_l - u (4), the tilt beyond +-max_tilt (2)],
+    then ``extra_rows`` rows left to the caller (r unset, Jacobians zero);
     without ``jacobians`` Jx and Ju have no stages."""
     M = x.shape[0]
-    r = np.empty((M, 18))
+    r = np.empty((M, 18 + extra_rows))
     K = M if jacobians else 0
-    Jx = np.zeros((K, 18, 12))
-    Ju = np.zeros((K, 18, 4))
+    Jx = np.zeros((K, 18 + extra_rows, 12))
+    Ju = np.zeros((K, 18 + extra_rows, 4))
     for k in range(M):
         t, a = stage(target, k), stage(actuation, k)
         for j in range(12):
@@ -242,6 +243,22 @@ def _stage_residuals(x, u, target, actuation, max_tilt, jacobians):
                 Jx[k, 16 + j, 9 + j] = -1.0 if abs(x[k, 9 + j]) > max_tilt \
                     else 0.0
     return r, Jx, Ju
+
+
+@njit(cache=True)
+def _terminal_residuals(x, target):
+    """x_ref - x of the first row of `target`, the angles wrapped (as
+    `_stage_residuals`)."""
+    r = np.empty(12)
+    for j in range(12):
+        r[j] = target[0, j] - x[j]
+    for j in range(9, 12):
+        r[j] = np.pi - np.mod(np.pi - r[j], 2.0 * np.pi)
+    return r
+
+
+_MINUS_EYE = -np.eye(12)
+_MINUS_EYE.setflags(write=False)
 
 
 def rotor_limited_inputs(params, box_lower, box_upper):
@@ -345,17 +362,18 @@ class QuadrotorFollowerModel:
         return _rk4(*stage_arrays(x, u, p), self._constants, h,
                     *self._A_rows, jacobians)
 
-    def stage_residuals(self, x, u, ref, jacobians=True):
+    def stage_residuals(self, x, u, ref, jacobians=True, extra_rows=0):
         """r = [g* - g, v_ref - v, w_l - w, rpy_l - rpy, act_l - u,
         tilt]: the last two, the attitude limit, are what roll and pitch
         exceed +-max_tilt by (zero inside: a soft bound, Gauss-Newton on a
         hinge; the Riccati backend takes no state bounds). Without
-        ``jacobians`` Jx and Ju are empty."""
+        ``jacobians`` Jx and Ju are empty. ``extra_rows`` rows follow,
+        unset, for the caller (`ClearanceModel`)."""
         return _stage_residuals(
             np.ascontiguousarray(x, dtype=float),
             np.ascontiguousarray(u, dtype=float), self._target(ref),
             np.ascontiguousarray(ref["leader_actuation"], dtype=float),
-            self.max_tilt, jacobians)
+            self.max_tilt, jacobians, extra_rows)
 
     @staticmethod
     def _target(ref):
@@ -365,9 +383,10 @@ class QuadrotorFollowerModel:
                               axis=1)
 
     def terminal_residuals(self, x, ref):
-        r = self._target(ref)[0] - x
-        r[RPY] = wrap_angle(r[RPY])
-        return r, -np.eye(12)
+        """(x_ref - x (the angles wrapped), its Jacobian -I (shared, read
+        only))."""
+        return _terminal_residuals(np.ascontiguousarray(x, dtype=float),
+                                   self._target(ref)), _MINUS_EYE
 
 
 class QuadrotorFollowerMpc(FollowerMpc):

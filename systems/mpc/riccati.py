@@ -40,10 +40,13 @@ import numpy as np
 from bearing_formation.systems.mpc.kernels import (
     active_set_solve,
     changed_inputs,
+    finite,
     held_guess,
     interior_point_solve,
     load,
     polytope_active_set_solve,
+    shifted_rows,
+    stacked_solution,
 )
 from bearing_formation.systems.mpc.result import SolveResult
 
@@ -74,6 +77,7 @@ class RiccatiBackend:
         self.max_iterations = max_iterations
         load()
         self._blocks = None  # scratch: the QP's matrices in stage blocks
+        self._views = None  # (q, lower, upper, their stage views)
         self._placeholder = None
         # For general limits: makes the backend that takes a QP whose
         # active set did not settle (`make_backend` gives Clarabel's).
@@ -108,7 +112,7 @@ class RiccatiBackend:
         saved = {} if warm is None else warm.solver
         multipliers = saved.get("multipliers")
         lam = np.zeros((self.qp.N, width)) if multipliers is None else \
-            np.concatenate([multipliers[1:], multipliers[-1:]])
+            shifted_rows(multipliers)
         factor = saved.get("factor")
         if factor is not None and saved.get("generation") != (
                 None if warm is None else warm.generation):
@@ -154,9 +158,9 @@ class RiccatiBackend:
         if factor is not None:
             self.path["free" if free.all() else "active"] += 1
         du = w if self.C_inv is None else w @ self.C_inv.T
-        dz = np.concatenate([dX.ravel(), du.ravel()])
-        success = success and bool(np.all(np.isfinite(dz)))
-        return SolveResult(z=qp.z_bar + dz, y=None, success=success,
+        z, finite_z, _ = stacked_solution(qp.z_bar, dX, du, lam)
+        success = success and finite_z
+        return SolveResult(z=z, y=None, success=success,
                            iterations=int(iterations),
                            status="solved" if success else
                            "active set did not settle")
@@ -164,15 +168,21 @@ class RiccatiBackend:
     def _stage_vectors(self):
         """Views (no copies) of the QP's vectors in stage blocks: the cost
         gradients gx (N+1, nx) and gu (N, nu, in u), the initial gap and
-        the defects (N, nx), the limits' lower and upper (N, nc)."""
+        the defects (N, nx), the limits' lower and upper (N, nc). Made
+        once: the QP writes its vectors in place."""
         qp = self.qp
+        if self._views is not None and self._views[0] is qp.q and \
+                self._views[1] is qp.lower and self._views[2] is qp.upper:
+            return self._views[3]
         N, nx, nu, nc = qp.N, qp.model.nx, qp.model.nu, qp.nc
         inputs = (N + 1) * nx
-        return (qp.q[:inputs].reshape(N + 1, nx),
-                qp.q[inputs:].reshape(N, nu), qp.lower[:nx],
-                qp.lower[nx:inputs].reshape(N, nx),
-                qp.lower[inputs:].reshape(N, nc),
-                qp.upper[inputs:].reshape(N, nc))
+        views = (qp.q[:inputs].reshape(N + 1, nx),
+                 qp.q[inputs:].reshape(N, nu), qp.lower[:nx],
+                 qp.lower[nx:inputs].reshape(N, nx),
+                 qp.lower[inputs:].reshape(N, nc),
+                 qp.upper[inputs:].reshape(N, nc))
+        self._views = (qp.q, qp.lower, qp.upper, views)
+        return views
 
     def _interior_point(self, gu, C):
         """`kernels.interior_point_solve` on the QP with the input
@@ -205,33 +215,36 @@ class RiccatiBackend:
         """`solve` for general limits (the factor kept is the one of the
         unconstrained problem, used while no row binds)."""
         saved, lam, factor = self._warm_start(warm, self.qp.nc)
+        # After a hand-off the next QP is most likely handed off too.
+        budget = self.RETRY_ITERATIONS if saved.get("handed_off") else \
+            self.POLYTOPE_ITERATIONS
         try:
             dX, du, lam, iterations, settled, factor = self._polytope(
-                lam, factor, min(self.max_iterations,
-                                 self.POLYTOPE_ITERATIONS))
+                lam, factor, min(self.max_iterations, budget))
         except np.linalg.LinAlgError:  # a singular Quu: no solution here
             saved.clear()
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=0, status="singular Riccati step")
-        if not settled:
+        handed_off = not settled
+        if handed_off:
             result, dX, du, lam = self._solve_by_interior_point(
                 z_guess, iterations, factor)
             settled = lam is not None
             if not settled:  # Clarabel's own solution, no multipliers
                 if warm is not None:  # none to shift into the next step
                     warm.solver = {"generation": warm.generation,
-                                   "factor": factor, "multipliers": None}
+                                   "factor": factor, "multipliers": None,
+                                   "handed_off": True}
                 return result
             iterations = result.iterations
-        else:
-            self.path["active" if np.any(lam != 0.0) else "free"] += 1
+        z, _, held = stacked_solution(self.qp.z_bar, dX, du, lam)
+        if not handed_off:
+            self.path["active" if held else "free"] += 1
         if warm is not None:
             warm.solver = {"generation": warm.generation, "factor": factor,
-                           "multipliers": lam}
-        return SolveResult(z=self.qp.z_bar + np.concatenate([dX.ravel(),
-                                                             du.ravel()]),
-                           y=None, success=True, iterations=int(iterations),
-                           status="solved")
+                           "multipliers": lam, "handed_off": handed_off}
+        return SolveResult(z=z, y=None, success=True,
+                           iterations=int(iterations), status="solved")
 
     def _polytope(self, mu, factor, max_iterations):
         """`kernels.polytope_active_set_solve` on the QP from the
@@ -245,8 +258,7 @@ class RiccatiBackend:
             polytope_active_set_solve(
                 *self._blocks, gx, gu, gap, defects, self.C, lower, upper,
                 mu, max_iterations, factor, have_factor)
-        settled = success and bool(np.all(np.isfinite(dX))) and bool(
-            np.all(np.isfinite(du)))
+        settled = success and finite(dX, du)
         return (dX, du, mu, iterations, settled,
                 factor if have_factor else None)
 
@@ -258,6 +270,12 @@ class RiccatiBackend:
     #: iterations before the hand-off (3.6 ms median, 11 at most; with
     #: 5: 1.6 and 2.0, the same QPs handed off).
     POLYTOPE_ITERATIONS = 5
+    #: The same right after a step handed off: at the thesis' overlapping
+    #: start the hand-offs come in runs (about 100 of the team's first 500
+    #: full-RTI steps) whose QPs cycle again; one iteration settles the QP
+    #: whose shifted guess is right (team, first 500 full-RTI steps: p95
+    #: 4.0 -> 2.8 ms, 30 more hand-offs, the same solutions to 1e-12).
+    RETRY_ITERATIONS = 1
 
     #: Relative distance (1 + |bound|) within which a row of the fallback's
     #: solution counts as held, for the active set's polish.

@@ -277,15 +277,17 @@ def _rk4(x, u, leader_velocity, distance, h, starts, columns, jacobians):
 
 @njit(cache=True)
 def _stage_residuals(x, u, bearing, input_reference, leader_heading,
-                     reverse_bearing, bearing_scale, sign, jacobians):
+                     reverse_bearing, bearing_scale, sign, jacobians,
+                     extra_rows):
     """(r, Jx, Ju) of the stage cost, per stage (compiled): [s_g (g_ref -
     g) (3), v_ref - v, w_ref - w, leader-frame bearing error (3)], s_g the
-    ``bearing_scale`` (1 - 0.9 lambda of `bearing_inversion`)."""
+    ``bearing_scale`` (1 - 0.9 lambda of `bearing_inversion`), then
+    ``extra_rows`` rows left to the caller (r unset, Jacobians zero)."""
     M = x.shape[0]
-    r = np.empty((M, 8))
+    r = np.empty((M, 8 + extra_rows))
     K = M if jacobians else 0  # no Jacobians without ``jacobians``
-    Jx = np.zeros((K, 8, 4))
-    Ju = np.zeros((K, 8, 2))
+    Jx = np.zeros((K, 8 + extra_rows, 4))
+    Ju = np.zeros((K, 8 + extra_rows, 2))
     for k in range(M):
         g0, g1, g2, theta = x[k, 0], x[k, 1], x[k, 2], x[k, 3]
         g_ref, u_ref = stage(bearing, k), stage(input_reference, k)
@@ -314,6 +316,11 @@ def _stage_residuals(x, u, bearing, input_reference, leader_heading,
         Jx[k, 7, 2] = -sign
         Jx[k, 5, 3], Jx[k, 6, 3] = b1, -b0  # -S_Z (s R g)
     return r, Jx, Ju
+
+
+_NO_INPUT = np.zeros((1, 2))
+#: The stage residuals' rows that the terminal cost has.
+_TERMINAL_ROWS = np.array([0, 1, 2, 5, 6, 7])
 
 
 class UnicycleFollowerModel:
@@ -367,7 +374,10 @@ class UnicycleFollowerModel:
         ``jacobians``)."""
         return _rk4(*stage_arrays(x, u, p), h, *self._A_rows, jacobians)
 
-    def stage_residuals(self, x, u, ref, jacobians=True):
+    def stage_residuals(self, x, u, ref, jacobians=True, extra_rows=0):
+        """(r, Jx, Ju) of the stage cost (see `_stage_residuals`), with
+        ``extra_rows`` unset rows after the model's for the caller
+        (`ClearanceModel`)."""
         def values(key):
             return np.ascontiguousarray(ref[key], dtype=float)
         return _stage_residuals(
@@ -375,17 +385,20 @@ class UnicycleFollowerModel:
             np.ascontiguousarray(u, dtype=float),
             values("bearing"), values("input_reference"),
             values("leader_heading")[:, 0], values("reverse_bearing"),
-            values("bearing_scale")[:, 0], self.leader_frame_sign, jacobians)
+            values("bearing_scale")[:, 0], self.leader_frame_sign, jacobians,
+            extra_rows)
 
     def terminal_residuals(self, x, ref):
         """[g_ref - g, leader-frame bearing error]: those rows of the stage
         residuals, at the end of the horizon."""
-        r, Jx, _ = self.stage_residuals(
-            x[None], np.zeros((1, 2)),
-            dict(ref, bearing=ref["bearing_terminal"][None],
-                 leader_heading=ref["leader_heading_terminal"][None]))
-        rows = [0, 1, 2, 5, 6, 7]
-        return r[0, rows], Jx[0, rows]
+        def values(key):
+            return np.ascontiguousarray(ref[key], dtype=float)
+        r, Jx, _ = _stage_residuals(
+            np.ascontiguousarray(x, dtype=float)[None], _NO_INPUT,
+            values("bearing_terminal")[None], values("input_reference"),
+            values("leader_heading_terminal"), values("reverse_bearing"),
+            values("bearing_scale")[:, 0], self.leader_frame_sign, True, 0)
+        return r[0, _TERMINAL_ROWS], Jx[0, _TERMINAL_ROWS]
 
 
 #: `unicycle_leader_update`'s `fused` without fusion: the low-pass filter.
