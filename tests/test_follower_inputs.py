@@ -255,22 +255,6 @@ def test_estimators_equal_the_python_they_replaced(recorded):
                 assert holds == old_holds
 
 
-def test_plan_slack_equals_the_clearance_models(recorded):
-    built, records = recorded
-    for key, mpc in built.mpcs.items():
-        for r in records[key][1:]:
-            reference = _problems(mpc, r)[1][2]
-            X, U = mpc.qp.split(r["plan"][1:])
-            expected = mpc.model.slack(X, U, reference)
-            if reference["clearance_far"]:
-                continue
-            got = follower_inputs.plan_slack(
-                r["plan"], mpc.model.nx, mpc.qp.N,
-                reference["clearance_normals"],
-                reference["clearance_bounds"], *mpc.clearance_point)
-            assert got == pytest.approx(expected, abs=1e-12)
-
-
 def test_a_non_finite_deficit_leaves_the_estimate():
     mpc = QuadrotorFollowerMpc()
     plan = np.zeros(mpc.qp.n + 1)

@@ -188,9 +188,6 @@ class FollowerMpc(LeafSystem):
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0,
                                                     self._update)
         self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
-        # Imported here: it imports the follower modules, which import this.
-        from bearing_formation.systems.mpc.follower_inputs import plan_slack
-        self._plan_slack = plan_slack
         #: A `StepRecorder` to time the steps (the caller's; None: untimed).
         self.recorder = None
         self._warmed_up = False
@@ -311,10 +308,6 @@ class FollowerMpc(LeafSystem):
         return (ClearanceModel(model, clearance, point_velocity, x_columns,
                                u_columns),
                 np.full(clearance.count, clearance.weight))
-
-    #: (unicycle, look-ahead [m]) of the clearance rows' point (see
-    #: `follower_inputs.plan_slack`); a quadrotor's is its centre.
-    clearance_point = (False, 0.0)
 
     @property
     def clearance(self):
@@ -524,11 +517,8 @@ class FollowerMpc(LeafSystem):
         discrete.set_value(self._statistics_index, np.array(
             [solves + 1.0, failures, consecutive, iterations]))
         if self.clearance is not None:
-            slack = 0.0 if reference.get("clearance_far", False) else \
-                self._plan_slack(new_plan, self.model.nx, self.qp.N,
-                                 reference["clearance_normals"],
-                                 reference["clearance_bounds"],
-                                 *self.clearance_point)
+            slack = self.model.slack(*self.qp.split(new_plan[1:]),
+                                     reference)
             last, largest, steps = values.get_value(
                 self._slack_index).tolist()
             if slack != 0.0 or last != 0.0:  # else unchanged

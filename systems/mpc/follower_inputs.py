@@ -244,31 +244,3 @@ def unicycle_problem(pose, bearing, message, distance, leader, holding,
     _project(normals, bounds[-1], command[0], jacobian, metric)
     return x0, velocity, g_ref, command, scale, headings, \
         normals.reshape((1,) + normals.shape), bounds, far
-
-
-@njit(cache=True)
-def plan_slack(plan, nx, horizon, normals, bounds, unicycle, look_ahead):
-    """`ClearanceModel.slack` of the plan [flag, X, U] (the largest
-    violation max(0, b - n . q') over its stages and rows [m/s]): q' the
-    velocity (entries 3:6) of a quadrotor's state, or with `unicycle` that
-    of the point `look_ahead` ahead of the axle (heading entry 3, input
-    [v, w]); normals (1, K, 3), bounds (N, K) or (1, K) held."""
-    K = normals.shape[1]
-    largest = 0.0
-    inputs = 1 + (horizon + 1) * nx
-    for m in range(horizon):
-        x = 1 + m * nx
-        if unicycle:
-            c, s = math.cos(plan[x + 3]), math.sin(plan[x + 3])
-            v, w = plan[inputs + 2 * m], plan[inputs + 2 * m + 1]
-            q0, q1, q2 = v * c - look_ahead * w * s, \
-                v * s + look_ahead * w * c, 0.0
-        else:
-            q0, q1, q2 = plan[x + 3], plan[x + 4], plan[x + 5]
-        row = m if bounds.shape[0] > 1 else 0
-        for k in range(K):
-            slack = bounds[row, k] - (q0 * normals[0, k, 0]
-                                      + q1 * normals[0, k, 1]
-                                      + q2 * normals[0, k, 2])
-            largest = max(largest, slack)
-    return largest

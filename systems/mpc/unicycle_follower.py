@@ -493,7 +493,6 @@ class UnicycleFollowerMpc(FollowerMpc):
             self.weights["M"])
         self._point_speed_limit = 0.0
         if self.clearance is not None:
-            self.clearance_point = (True, self.clearance.look_ahead)
             # |q'| <= v + l |w| <= r w_max (1 + 2 l / d) within the wheel
             # limits, which bound the plan's inputs.
             p = self.model.params
