@@ -92,14 +92,18 @@ def test_drake_qp_backends_follow_the_default_over_the_first_steps(
     np.testing.assert_allclose(plans, fast_plans, atol=10 * atol)
 
 
-@pytest.mark.parametrize("stages_per_block", [1, 3, 4])
+@pytest.mark.parametrize("solver, horizon, stages_per_block", [
+    ("clarabel", 10, 1), ("clarabel", 10, 3), ("clarabel", 10, 4),
+    ("clarabel", 3, 4), ("drake-osqp", 10, 3)])
 def test_condensed_program_is_the_qp_and_follows_its_changes(
-        stages_per_block):
-    # N = 10: blocks of 3 stages leave a shorter last one.
-    mpc, (x0, params, reference) = _quadrotor(horizon=10)
+        solver, horizon, stages_per_block):
+    # N = 10: blocks of 3 stages leave a shorter last one; N = 3 is one
+    # block shorter than asked.
+    mpc, (x0, params, reference) = _quadrotor(horizon=horizon)
     qp = mpc.qp
-    backend = DrakeQpBackend(qp, "clarabel",
-                             stages_per_block=stages_per_block)
+    backend = DrakeQpBackend(qp, solver, stages_per_block=stages_per_block)
+    # Clarabel converges to 1e-8; OSQP stops at eps 1e-4 and polishes.
+    atol = 1e-6 if solver == "clarabel" else 1e-4
     exact = make_backend(qp, "riccati")
     X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
     results = []
@@ -107,7 +111,7 @@ def test_condensed_program_is_the_qp_and_follows_its_changes(
         qp.linearize(x0, X, U, params, reference)
         result = backend.solve(qp.stack(X, U), None)
         assert result.success
-        assert result.iterations > 0  # Clarabel's, for the statistics
+        assert result.iterations > 0  # the solver's, for the statistics
         # The rolled-out states satisfy the QP's gap and dynamics rows.
         dz = result.z - qp.z_bar
         A = qp.A_layout.csc()
@@ -115,7 +119,7 @@ def test_condensed_program_is_the_qp_and_follows_its_changes(
         np.testing.assert_allclose((A @ dz)[:n_eq], qp.lower[:n_eq],
                                    atol=1e-9)
         reference_z = exact.solve(qp.stack(X, U), None, WarmStart()).z
-        np.testing.assert_allclose(result.z, reference_z, atol=1e-6)
+        np.testing.assert_allclose(result.z, reference_z, atol=atol)
         results.append(result.z)
         qp.W = 2.0 * qp.W  # a new Hessian reaches the program
     assert not np.allclose(*results)
@@ -130,6 +134,12 @@ def test_bad_condensing_raises(stages_per_block):
     mpc, _ = _quadrotor(horizon=4)
     with pytest.raises(ValueError, match="stages_per_block"):
         DrakeQpBackend(mpc.qp, "clarabel", stages_per_block=stages_per_block)
+
+
+def test_unknown_drake_qp_solver_raises():
+    mpc, _ = _quadrotor(horizon=4)
+    with pytest.raises(ValueError, match="'gurobi'"):
+        DrakeQpBackend(mpc.qp, "gurobi")
 
 
 @pytest.mark.parametrize("solver", NLP)

@@ -161,13 +161,16 @@ class DrakeQpBackend:
 
     def __init__(self, qp, solver="drake-osqp", options=None,
                  stages_per_block=STAGES_PER_BLOCK):
+        if solver not in ("drake-osqp", "clarabel"):
+            raise ValueError(f"solver must be 'drake-osqp' or 'clarabel', "
+                             f"got {solver!r}")
         if isinstance(stages_per_block, bool) or not isinstance(
                 stages_per_block, int) or stages_per_block < 1:
             raise ValueError(f"stages_per_block must be a positive integer, "
                              f"got {stages_per_block!r}")
         self.qp = qp
         nx, nu, N = qp.model.nx, qp.model.nu, qp.N
-        self._n_eq = n_eq = (N + 1) * nx
+        self._n_eq = n_eq = (N + 1) * nx  # rows and columns of the states
         self._map_dynamics(qp.A_layout.csc())
         self._map_hessian(qp.P_layout.csc())
         # Blocks of M stages (the last one may be shorter), in groups of
@@ -215,9 +218,11 @@ class DrakeQpBackend:
         self.equality = self.prog.AddLinearEqualityConstraint(
             self._equality_matrix(), np.zeros(u0), self.y)
         # The input rows act on the inputs alone: kept as they are.
+        A = qp.A_layout.csc()
+        if A[n_eq:, :n_eq].nnz:
+            raise AssertionError("the QP's input rows involve states")
         self.inputs = self.prog.AddLinearConstraint(
-            qp.A_layout.csc()[n_eq:, n_eq:], qp.lower[n_eq:], qp.upper[n_eq:],
-            self.y[u0:])
+            A[n_eq:, n_eq:], qp.lower[n_eq:], qp.upper[n_eq:], self.y[u0:])
         self._written = None  # the QP's matrices condensed last
         self._condensed = None
         self.scale = np.ones(n_y)  # y = scale * (solver's variables)
@@ -370,6 +375,8 @@ class DrakeQpBackend:
             if self._written is None or not (
                     np.array_equal(P.data, self._written[0])
                     and np.array_equal(A.data, self._written[1])):
+                # Forgotten first: a failed write leaves no stale match.
+                self._written = None
                 self._condense_matrices(P, A)
                 self._written = (P.data.copy(), A.data.copy())
             phis, linear, rhs = self._offsets()
@@ -377,11 +384,12 @@ class DrakeQpBackend:
             self.equality.evaluator().set_bounds(rhs, rhs)
             self.inputs.evaluator().set_bounds(qp.lower[n_eq:],
                                                qp.upper[n_eq:])
+            # In the program's own unknowns (Drake applies the scaling; its
+            # OSQP starts cold whatever the guess, Clarabel takes none).
             dz = z_guess - qp.z_bar
             guess = np.concatenate([dz[:n_eq].reshape(-1, nx)[self.kept]
                                     .ravel(), dz[n_eq:]])
-            result = self.solver.Solve(self.prog, guess / self.scale,
-                                       self.options)
+            result = self.solver.Solve(self.prog, guess, self.options)
         except RuntimeError as error:  # Drake rejects the data or fails
             raise SolverFailure(f"{self.solver.solver_id().name()}: "
                                 f"{error}") from error
