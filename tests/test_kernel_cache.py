@@ -75,3 +75,20 @@ def test_the_package_kernel_files_exist():
     missing = [path for path in kernel_cache.KERNEL_FILES
                if not os.path.exists(path)]
     assert not missing
+
+
+def test_every_cached_kernel_file_is_in_the_unit():
+    root = os.path.dirname(os.path.dirname(os.path.abspath(
+        kernel_cache.__file__)))
+    cached = []
+    for package in ("systems", "diagrams"):  # the package's sources
+        for folder, _, names in os.walk(os.path.join(root, package)):
+            for name in names:
+                path = os.path.join(folder, name)
+                if name.endswith(".py"):
+                    with open(path) as f:
+                        if "cache=True" in f.read():
+                            cached.append(path)
+    assert cached
+    unit = set(map(os.path.normpath, kernel_cache.KERNEL_FILES))
+    assert set(map(os.path.normpath, cached)) <= unit
