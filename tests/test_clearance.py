@@ -283,6 +283,68 @@ def test_rows_far_from_binding_are_skipped_exactly():
     assert not model.active_rows(np.vstack([x, x[:1]]), u, skipped).any()
 
 
+def _unicycle_rows_problem():
+    """A unicycle's model with a pillar's and the leader's rows, a plan of
+    3 stages driving at the pillar and its reference."""
+    from bearing_formation.systems.mpc.clearance import (
+        ClearanceModel, ClearanceRows, KnownBody, unicycle_point_velocity)
+    from bearing_formation.systems.mpc.unicycle_follower import (
+        UnicycleFollowerModel)
+    rows = ClearanceRows([ObstacleSpec(**PILLAR)], radius=0.14,
+                         leader=KnownBody("leader", 0.3), look_ahead=0.1)
+    model = ClearanceModel(UnicycleFollowerModel(), rows,
+                           unicycle_point_velocity(0.1), [3], [0, 1])
+    ref = rows.reference(3, 0.001, np.array([1.7, 0.05, 0.0]),
+                         leader_position=np.array([1.5, 0.3, 2.0]),
+                         leader_velocity=np.array([0.1, 0.0, 0.0]))
+    X = np.array([[0.6, 0.6, 0.52, 0.05]] * 4)
+    U = np.array([[0.3, 0.2], [0.1, -0.5], [0.35, 1.0]])
+    ref.update({"bearing": X[:3, :3], "input_reference": np.zeros((1, 2)),
+                "leader_heading": np.zeros((1, 1)),
+                "reverse_bearing": np.zeros((1, 3)),
+                "bearing_scale": np.ones((1, 1))})
+    return model, X, U, ref
+
+
+def test_binding_rows_and_offsets_follow_the_residual_formula():
+    from bearing_formation.systems.mpc.clearance import unicycle_point_velocity
+    model, X, U, ref = _unicycle_rows_problem()
+    velocity = unicycle_point_velocity(0.1)(X[:3], U, False)[0]
+    normals = ref["clearance_normals"][0]
+    for offsets in (None, np.array([[0.0, 0.05]]),
+                    np.array([[-1.0, 0.0], [0.0, 0.2], [0.0, -1.0]])):
+        held = dict(ref)
+        if offsets is not None:
+            held["clearance_offsets"] = offsets
+        o = np.zeros((1, 2)) if offsets is None else offsets
+        # max(0, b + o - n . q') per stage and row, capped.
+        residual = np.minimum(np.maximum(
+            ref["clearance_bounds"] + o - velocity @ normals.T, 0.0),
+            model.rows.max_offset)
+        np.testing.assert_allclose(model.offsets(X, U, held), residual,
+                                   rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(model.active_rows(X, U, held),
+                                      (residual > 0).any(axis=0))
+    assert model.active_rows(X, U, ref)[0]  # the pillar's row binds
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("clearance_bounds", np.zeros((2, 2)), r"clearance_bounds .*\(2, 2\)"),
+    ("clearance_bounds", np.zeros((3, 1)), r"clearance_bounds .*\(3, 1\)"),
+    ("clearance_offsets", np.zeros((1, 3)), r"clearance_offsets .*\(1, 3\)"),
+    ("clearance_normals", np.zeros((2, 3)), r"clearance_normals .*\(2, 3\)"),
+])
+def test_rows_of_the_wrong_shape_raise(key, value, message):
+    model, X, U, ref = _unicycle_rows_problem()
+    ref[key] = value
+    for call in (lambda: model.stage_residuals(X[:3], U, ref),
+                 lambda: model.offsets(X, U, ref),
+                 lambda: model.active_rows(X, U, ref),
+                 lambda: model.slack(X, U, ref)):
+        with pytest.raises(ValueError, match=message):
+            call()
+
+
 def test_projected_reference_meets_the_condition():
     from bearing_formation.systems.mpc.clearance import ClearanceRows
     normals = np.array([[1.0, 0.0, 0.0]])

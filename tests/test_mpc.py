@@ -713,6 +713,62 @@ def test_after_a_hand_off_the_active_set_gets_one_iteration():
     assert not warm.solver["handed_off"]
 
 
+def test_a_qp_settled_by_more_iterations_keeps_its_solution_after_a_hand_off():
+    """RETRY_ITERATIONS after a hand-off: a QP the active set settles in 4
+    iterations goes to the interior point instead, whose polish gives the
+    same exact solution (other counts and path)."""
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
+    mpc, _, _, _ = _linearized_quadrotor_problem(np.concatenate([
+        [0.5, 0.0, 1.5], np.zeros(6), [0, 0, 0, 14.715]]))
+    qp = mpc.qp
+    solutions, paths = [], []
+    for mark in ({}, {"handed_off": True}):
+        backend, warm = RiccatiBackend(qp), WarmStart()
+        warm.solver = dict(mark)
+        result = backend.solve(qp.z_bar, None, warm)
+        assert result.success
+        solutions.append(result.z)
+        paths.append(dict(backend.path))
+    assert paths[0]["active"] == 1 and paths[0]["interior_point"] == 0
+    assert paths[1]["interior_point"] == 1
+    np.testing.assert_allclose(solutions[1], solutions[0], rtol=0,
+                               atol=1e-12 * (1.0 + np.abs(solutions[0]).max()))
+
+
+def test_a_plan_of_the_wrong_length_raises():
+    mpc, x0, params, reference = _linearized_quadrotor_problem(
+        np.concatenate([np.zeros(9), [0, 0, 0, 14.715]]), horizon=4)
+    for length in (5, mpc.qp.n, mpc.qp.n + 8):
+        with pytest.raises(ValueError, match=rf"plan .*\({length},\)"):
+            mpc.step(x0, params, reference, np.zeros(length), WarmStart())
+
+
+def test_a_solution_outside_the_input_limits_is_a_failed_step():
+    """A backend's solution beyond the limits (widened by 1e-4) is not
+    applied: the step fails and sends the shifted plan's first input."""
+    from bearing_formation.systems.mpc.result import (SolveResult,
+                                                      SolverFailure)
+    mpc, x0, params, reference = _linearized_quadrotor_problem(
+        np.concatenate([np.zeros(9), [0, 0, 0, 14.715]]), horizon=4)
+    qp = mpc.qp
+
+    class BeyondTheLimits:  # a backend answering too high a thrust
+        def solve(self, z_guess, y_guess, warm=None):
+            z = np.array(z_guess)
+            z[qp.u_offsets[0] + 3] = 1e3
+            return SolveResult(z=z, y=None, success=True, iterations=1,
+                               status="solved")
+    mpc.backend = BeyondTheLimits()
+    plan = np.zeros(qp.n + 1)
+    command, new_plan, solved, _ = mpc.step(x0, params, reference, plan,
+                                            WarmStart())
+    assert not solved
+    assert command[3] < 1e3 and np.all(command <= mpc._input_box[1])
+    with pytest.raises(SolverFailure, match="outside the input bounds"):
+        mpc._solve(qp.stack(*mpc._guess(plan, x0, reference)), WarmStart(),
+                   x0, params, reference)
+
+
 def test_riccati_hands_an_unpolished_interior_point_to_clarabel():
     from bearing_formation.systems.mpc.solvers import make_backend
     qp = _cycling_quadrotor_qp()

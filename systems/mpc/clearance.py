@@ -295,18 +295,6 @@ def _project(normals, bounds, value, jacobian, metric):
     return value
 
 
-def _slack(normals, bounds, velocity, offsets=None, cap=np.inf):
-    """The violation max(0, b + o - n . q') (M, K) of each row at each
-    stage, at most `cap` (normals (1, K, 3); bounds (M, K), or (1, K)
-    held; offsets o (M, K) the multiplier estimates, None for the violation
-    itself)."""
-    K = normals.shape[1]
-    return _compiled_slack(
-        _vector(normals[0]), _vector(bounds), _vector(velocity),
-        np.zeros((1, K)) if offsets is None else _vector(offsets),
-        float(cap))
-
-
 @njit(cache=True)
 def _row_slack(normals, bounds, offsets, velocity, k, i):
     """max(0, b + o - n . q') of row i at stage k (bounds and offsets per
@@ -319,6 +307,9 @@ def _row_slack(normals, bounds, offsets, velocity, k, i):
 
 @njit(cache=True)
 def _compiled_slack(normals, bounds, velocity, offsets, cap):
+    """The violation min(cap, max(0, b + o - n . q')) (M, K) of each row at
+    each stage (normals (K, 3); bounds and offsets o, the multiplier
+    estimates, (M, K) or (1, K) held)."""
     M, K = velocity.shape[0], normals.shape[0]
     out = np.empty((M, K))
     for k in range(M):
@@ -375,14 +366,19 @@ def _fill_rows(r, Jx, Ju, velocity, dx, du, normals, bounds, offsets,
 
 class ClearanceModel:
     """A prediction model with the clearance rows appended to its stage
-    residuals (the model's other attributes pass through).
+    residuals (the model's other attributes pass through; those a step
+    uses are copied at construction, so wrap the model once it is set up).
+    The model's ``stage_residuals`` takes ``extra_rows``: rows it leaves
+    for these (see `MultipleShootingQp`'s model protocol).
 
     ``point_velocity(x, u, jacobians=True) -> (q' (M, 3), dq'/dx (M, 3,
     nx), dq'/du (M, 3, nu))`` (None for both without `jacobians`), with
     the structural ``x_columns`` and ``u_columns`` it depends on. The
-    reference carries ``clearance_normals`` (K, 3) and
-    ``clearance_bounds`` (N, K) from `ClearanceRows.reference`, and
-    ``clearance_offsets`` (N, K) from `with_offsets` (absent: zeros).
+    reference carries ``clearance_normals`` (1, K, 3) and
+    ``clearance_bounds`` (N, K) or (1, K) held from
+    `ClearanceRows.reference`, and ``clearance_offsets`` (N, K) or (1, K)
+    from `with_offsets` (absent: zeros). A shape that does not fit raises
+    a ValueError (the kernels index unchecked).
     """
 
     def __init__(self, model, rows, point_velocity, x_columns, u_columns):
@@ -401,6 +397,30 @@ class ClearanceModel:
         # a lookup).
         for name in ("nx", "nu", "nr_terminal", "rk4", "terminal_residuals"):
             setattr(self, name, getattr(model, name))
+        self._load()
+
+    def _load(self):
+        """Calls the rows' kernels once, with the argument types of a run:
+        a first call costs 3-4 ms (compiling or loading numba's cache),
+        which would otherwise land in the step where the rows first come
+        near."""
+        K, nx, nu = self.rows.count, self.nx, self.nu
+        if K == 0:
+            return
+        X, U = np.zeros((2, nx)), np.zeros((1, nu))
+        ref = {"clearance_normals": np.zeros((1, K, 3)),
+               "clearance_bounds": np.zeros((1, K))}
+        normals, bounds, offsets = self._rows(ref, 1)
+        velocity, dx, du = self._point_velocity(X[:1], U)
+        for stages in (1, 0):  # with and without the Jacobians
+            _fill_rows(np.zeros((1, self.nr)),
+                       np.zeros((stages, self.nr, nx)),
+                       np.zeros((stages, self.nr, nu)), _vector(velocity),
+                       _vector(dx), _vector(du), normals, bounds, offsets,
+                       stages == 1)
+        self.active_rows(X, U, ref)
+        self.offsets(X, U, ref)
+        self.slack(X, U, ref)
 
     def __getattr__(self, name):
         return getattr(self._model, name)
@@ -415,28 +435,39 @@ class ClearanceModel:
             # compiled when a quadrotor first gets far mid-run.
             r[:, r.shape[1] - K:] = 0.0
         else:
+            normals, bounds, offsets = self._rows(ref, x.shape[0])
             velocity, dx, du = self._point_velocity(x, u)
             _fill_rows(r, Jx, Ju, _vector(velocity), _vector(dx),
-                       _vector(du), ref["clearance_normals"][0],
-                       ref["clearance_bounds"], self._offsets(ref),
-                       jacobians)
+                       _vector(du), normals, bounds, offsets, jacobians)
         return r, Jx, Ju
 
-    def _offsets(self, ref):
-        """The reference's multiplier estimates (M or 1, K) (zeros held
-        when absent)."""
+    def _rows(self, ref, stages):
+        """(normals (K, 3), bounds, offsets (stages or 1, K)) of the
+        reference (offsets: zeros held when absent), shapes checked."""
+        K = self.rows.count
+        normals = _vector(ref["clearance_normals"])
+        if normals.shape != (1, K, 3):
+            raise ValueError(f"clearance_normals must have shape (1, {K}, "
+                             f"3), got {normals.shape}")
+        bounds = _vector(ref["clearance_bounds"])
         offsets = ref.get("clearance_offsets")
-        if offsets is None:
-            return np.zeros((1, self.rows.count))
-        return np.asarray(offsets, dtype=float)
+        offsets = np.zeros((1, K)) if offsets is None else _vector(offsets)
+        for key, value in (("clearance_bounds", bounds),
+                           ("clearance_offsets", offsets)):
+            if value.ndim != 2 or value.shape[0] not in (1, stages) or \
+                    value.shape[1] != K:
+                raise ValueError(f"{key} must have shape ({stages}, {K}) "
+                                 f"or (1, {K}), got {value.shape}")
+        return normals[0], bounds, offsets
 
     def slack(self, X, U, ref):
         """The largest violation [m/s] over the plan's stages and rows."""
         if ref.get("clearance_far", False):
             return 0.0
+        normals, bounds, _ = self._rows(ref, U.shape[0])
         velocity = self._point_velocity(X[:U.shape[0]], U, False)[0]
-        slack = _slack(ref["clearance_normals"], ref["clearance_bounds"],
-                       velocity)
+        slack = _compiled_slack(normals, bounds, _vector(velocity),
+                                np.zeros((1, normals.shape[0])), np.inf)
         return float(slack.max()) if slack.size else 0.0
 
     def active_rows(self, X, U, ref):
@@ -446,11 +477,10 @@ class ClearanceModel:
         refreshes would have a zero Jacobian)."""
         if ref.get("clearance_far", False):
             return np.zeros(self.rows.count, dtype=bool)
+        normals, bounds, offsets = self._rows(ref, U.shape[0])
         velocity = self._point_velocity(X[:U.shape[0]], U, False)[0]
-        return _binding_rows(
-            _vector(ref["clearance_normals"][0]),
-            _vector(ref["clearance_bounds"]), _vector(velocity),
-            self._offsets(ref), self.rows.max_offset)
+        return _binding_rows(normals, bounds, _vector(velocity), offsets,
+                             self.rows.max_offset)
 
     def offsets(self, X, U, ref):
         """The multiplier estimates (N, K) [m/s] after an iteration that
@@ -458,10 +488,10 @@ class ClearanceModel:
         capped at ``rows.max_offset`` (zero where no row can bind)."""
         if ref.get("clearance_far", False):
             return np.zeros((U.shape[0], self.rows.count))
+        normals, bounds, offsets = self._rows(ref, U.shape[0])
         velocity = self._point_velocity(X[:U.shape[0]], U, False)[0]
-        return _compiled_slack(ref["clearance_normals"][0],
-                               ref["clearance_bounds"], _vector(velocity),
-                               self._offsets(ref), self.rows.max_offset)
+        return _compiled_slack(normals, bounds, _vector(velocity), offsets,
+                               self.rows.max_offset)
 
     def with_offsets(self, reference, offsets):
         """`reference` with the estimates `offsets` (N, K) of the last

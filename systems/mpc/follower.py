@@ -90,7 +90,8 @@ class WarmStart:
         self.generation = 0  # stamp of the Jacobians' refresh (cache key)
         self.steps_since_refresh = 0
         self.solver = {}  # the backend's own: multipliers, factor, rho
-        self.clearance_active = None  # rows binding at the last refresh
+        # Rows binding at the last refresh (None with a refresh every step).
+        self.clearance_active = None
         # The clearance rows' multiplier estimates (N, K) [m/s] of the
         # last plan, unshifted (`ClearanceModel.offsets`).
         self.clearance_offsets = None
@@ -411,6 +412,9 @@ class FollowerMpc(LeafSystem):
             recorder.problems.append((x0.copy(), dict(params),
                                       dict(reference), plan.copy()))
         start = time.perf_counter()
+        if np.shape(plan) != (self.qp.n + 1,):  # the kernels index unchecked
+            raise ValueError(f"plan must have shape ({self.qp.n + 1},) "
+                             f"([flag, z]), got {np.shape(plan)}")
         X, U = self._guess(plan, x0, reference)
         refresh = warm.jacobians is None or \
             warm.steps_since_refresh >= self.jacobian_interval
@@ -425,6 +429,8 @@ class FollowerMpc(LeafSystem):
                     bool((active != warm.clearance_active).any())
                 if refresh:
                     warm.clearance_active = active
+            else:  # nothing kept to compare should the interval grow again
+                warm.clearance_active = None
         self.qp.linearize(x0, X, U, params, reference, refresh, warm)
         linearized = time.perf_counter()
         X[0] = x0

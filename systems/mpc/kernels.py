@@ -489,7 +489,9 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     factor must be that of the same ``free``): the fixed inputs enter as
     known defects B_X u_X and gradients Hxu_X u_X, Huu_FX u_X; then one
     backward sweep for the affine terms and one forward sweep. Returns
-    (dx (N+1, nx), du (N, nu))."""
+    (dx (N+1, nx), du (N, nu)). Every input free goes to
+    `_free_riccati_solve`, a copy of these sweeps without the tests of
+    ``free``: an edit of the sweeps here belongs there too."""
     P, Quu_inv, Qux, K = factor
     N, nx, nu = Bd.shape
     all_free = True

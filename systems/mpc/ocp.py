@@ -21,8 +21,10 @@ A prediction model provides, for stacked stages (arrays of shape (M, ...)):
 ``dynamics(x, u, p)``; ``dynamics_jacobians(x, u, p) -> (A, B)``;
 ``rk4(x, u, p, h, jacobians) -> (x_next, Ad, Bd)`` (compiled: one RK4 step
 with its exact sensitivities, `kernels.rk4_wave`);
-``stage_residuals(x, u, ref, jacobians=True) -> (r, Jx, Ju)`` (Jx, Ju
-empty without ``jacobians``);
+``stage_residuals(x, u, ref, jacobians=True, extra_rows=0) -> (r, Jx,
+Ju)`` (Jx, Ju empty without ``jacobians``; ``extra_rows`` rows more at
+the end, r unset and the Jacobians zero there, for a wrapper such as
+`clearance.ClearanceModel` to fill);
 ``terminal_residuals(x, ref) -> (r, Jx)``; and the input constraint
 ``input_matrix (nc, nu), input_lower (nc,), input_upper (nc,)``.
 """

@@ -274,7 +274,10 @@ class RiccatiBackend:
     #: start the hand-offs come in runs (about 100 of the team's first 500
     #: full-RTI steps) whose QPs cycle again; one iteration settles the QP
     #: whose shifted guess is right (team, first 500 full-RTI steps: p95
-    #: 4.0 -> 2.8 ms, 30 more hand-offs, the same solutions to 1e-12).
+    #: 4.0 -> 2.8 ms, 30 more hand-offs, the same solutions to 1e-12). A QP
+    #: that 2-5 iterations would settle goes to the interior point then: the
+    #: same solution when its polish settles (exact), Clarabel's (about
+    #: 1e-8) when not; the iteration counts and `path` differ.
     RETRY_ITERATIONS = 1
 
     #: Relative distance (1 + |bound|) within which a row of the fallback's
