@@ -2,13 +2,14 @@
 Python they replaced, on inputs recorded from closed-loop runs."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
 from bearing_formation.diagrams.build import build
-from bearing_formation.diagrams.library import get_scenario
+from bearing_formation.diagrams.library import get_scenario, load_scenario
 from bearing_formation.systems.mpc import follower_inputs
 from bearing_formation.systems.mpc.quadrotor_follower import (
     QuadrotorFollowerMpc,
@@ -18,7 +19,10 @@ from bearing_formation.systems.mpc.unicycle_follower import (
     approach_offset,
     bearing_inversion,
 )
+from bearing_formation.systems.bearing import rotation_z
 from bearing_formation.systems.tracking import wrap_angle
+
+SCENARIOS = Path(__file__).parents[1] / "examples" / "scenarios"
 
 
 # ---- the Python the kernels replaced (session 5's code) ---------------
@@ -127,13 +131,23 @@ def python_unicycle_problem(mpc, pose, bearing, message, distance,
 
 
 def python_leader_update(mpc, leader, message, holding, bearing, distance,
-                         heading):
-    """The low-pass branch of `update_extra_state`."""
-    initialised, velocity, course, rate = leader[0], leader[1:4], \
-        float(leader[4]), float(leader[5])
+                         pose):
+    """`update_extra_state` (both branches: the low-pass filter and the
+    noisy link's fusion)."""
+    initialised, velocity, course, rate, position = leader[0], \
+        leader[1:4], float(leader[4]), float(leader[5]), leader[6:9]
     tau, h = mpc.leader_velocity_filter, mpc.period
+    seen = None
+    if mpc.fusion is not None:
+        seen = pose[0:3] + distance * (rotation_z(pose[3]) @ bearing)
     if not initialised:
-        velocity = message[0:3].copy()
+        if seen is None:
+            velocity = message[0:3].copy()
+        else:
+            position, velocity = seen, np.zeros(3)
+    elif seen is not None:
+        position, velocity = mpc.fusion.update(position, velocity, seen,
+                                               message[0:3])
     else:
         velocity = velocity + h / (tau + h) * (message[0:3] - velocity)
     vx, vy, _ = velocity.tolist()
@@ -145,10 +159,11 @@ def python_leader_update(mpc, leader, message, holding, bearing, distance,
         course = new_course
     else:
         rate = 0.0
-    out = leader.copy()
+    out = np.empty(9)
     out[0], out[1:4], out[4], out[5] = 1.0, velocity, course, rate
+    out[6:9] = position
     holds = not holding and approach_offset(
-        bearing, distance, heading, mpc.desired_bearing,
+        bearing, distance, float(pose[3]), mpc.desired_bearing,
         course) < APPROACH_RADII[0]
     return out, holds
 
@@ -156,7 +171,7 @@ def python_leader_update(mpc, leader, message, holding, bearing, distance,
 # ---- recorded inputs -----------------------------------------------------
 def _record(name, duration):
     """Every MPC's inputs at each step of `duration` s of `name`."""
-    built = build(get_scenario(name))
+    built = build(load_scenario(name))
     records = {key: [] for key in built.mpcs}
     for key, mpc in built.mpcs.items():
         def read_inputs(context, discrete, mpc=mpc, log=records[key],
@@ -186,8 +201,11 @@ def _record(name, duration):
     return built, records
 
 
-@pytest.fixture(scope="module", params=[("team", 0.25),
-                                        ("team-obstacles", 0.15)])
+# team-noise: the unicycles' fusion of the noisy link; six-agents: the
+# neighbours' states in the clearance rows.
+@pytest.fixture(scope="module", params=[
+    ("team", 0.25), ("team-obstacles", 0.15), ("team-noise", 0.12),
+    (str(SCENARIOS / "six-agents.yaml"), 0.07)])
 def recorded(request):
     return _record(*request.param)
 
@@ -214,6 +232,17 @@ def _problems(mpc, r):
     args = (r["own"], r["bearing"], message, r["distance"], r["leader"][5],
             r["holding"], r["neighbours"])
     return mpc.problem(*args), python_unicycle_problem(mpc, *args)
+
+
+def test_the_recordings_cover_the_branches(recorded):
+    built, records = recorded
+    name = built.scenario.name
+    fusion = [key for key, mpc in built.mpcs.items()
+              if getattr(mpc, "fusion", None) is not None]
+    neighbours = [key for key in records
+                  if records[key][0]["neighbours"] is not None]
+    assert bool(fusion) == (name == "team-noise")
+    assert bool(neighbours) == (name == "six-agents")
 
 
 def test_problems_equal_the_python_they_replaced(recorded):
@@ -245,12 +274,12 @@ def test_estimators_equal_the_python_they_replaced(recorded):
                                             r["estimate"]),
                     rtol=0, atol=1e-12)
             else:
-                args = (r["leader"], r["message"], r["holding"],
-                        r["bearing"], r["distance"], float(r["own"][3]))
-                new, holds = follower_inputs.unicycle_leader_update(
-                    args[0], args[1], np.zeros(0), mpc.period,
-                    mpc._filter_weight, *args[2:], mpc.desired_bearing)
-                old, old_holds = python_leader_update(mpc, *args)
+                new, holds = mpc.leader_update(
+                    r["leader"], r["holding"], r["own"], r["message"],
+                    r["distance"], r["bearing"])
+                old, old_holds = python_leader_update(
+                    mpc, r["leader"], r["message"], r["holding"],
+                    r["bearing"], r["distance"], r["own"])
                 np.testing.assert_allclose(new, old, rtol=0, atol=1e-12)
                 assert holds == old_holds
 
@@ -266,8 +295,9 @@ def test_a_non_finite_deficit_leaves_the_estimate():
 
 
 def test_a_fused_step_reads_what_the_two_calls_read():
-    """`read_inputs` (the compiled path) against `update_extra_state` then
-    `read_problem` on the same context."""
+    """`read_inputs` against `update_extra_state` then `read_problem` on
+    the same context: the plumbing only (both run the same kernels; the
+    tests above compare those with the Python they replaced)."""
     built = build(get_scenario("team"))
     simulator = Simulator(built.diagram)
     simulator.Initialize()
@@ -286,3 +316,31 @@ def test_a_fused_step_reads_what_the_two_calls_read():
         for i in range(fused.num_groups()):
             np.testing.assert_allclose(fused.get_value(i), split.get_value(i),
                                        rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("bad", ["state", "bearing", "message",
+                                 "neighbour_states"])
+def test_problem_checks_its_arrays_for_the_kernels(bad):
+    """The kernels index without bounds checks: `problem` checks the
+    shapes first (quadrotor 12/3/13, unicycle 4/3/5, 6 per neighbour)."""
+    from bearing_formation.systems.mpc.clearance import (
+        ClearanceRows,
+        KnownBody,
+    )
+    from bearing_formation.systems.mpc.unicycle_follower import (
+        UnicycleFollowerMpc,
+    )
+    rows = ClearanceRows(neighbours=(KnownBody("other", 0.2),))
+    for mpc, sizes in ((QuadrotorFollowerMpc(clearance=rows), (12, 3, 13)),
+                       (UnicycleFollowerMpc(clearance=rows), (4, 3, 5))):
+        good = dict(state=np.zeros(sizes[0]),
+                    bearing=np.array([1.0, 0.0, 0.0]),
+                    message=np.zeros(sizes[2]), neighbour_states=np.ones(6))
+        good["state"][2] = 1.0
+        mpc.problem(good["state"], good["bearing"], good["message"], 1.0,
+                    neighbour_states=good["neighbour_states"])
+        args = dict(good, **{bad: np.zeros(good[bad].size + 1)})
+        name = "pose" if bad == "state" and sizes[0] == 4 else bad
+        with pytest.raises(ValueError, match=name):
+            mpc.problem(args["state"], args["bearing"], args["message"], 1.0,
+                        neighbour_states=args["neighbour_states"])

@@ -114,7 +114,8 @@ class ClearanceRows:
             (leader.name,) if leader is not None else ()) + tuple(
             n.name for n in self.neighbours)
         self.count = len(self.bodies)
-        self._body_radii = np.array([body.radius for body in (
+        #: Radii of the moving bodies (the leader, then the neighbours).
+        self.body_radii = np.array([body.radius for body in (
             (leader,) if leader is not None else ()) + self.neighbours],
             dtype=float)
 
@@ -144,15 +145,20 @@ class ClearanceRows:
         the norm of `metric` (the weights of its tracking term), until the
         point velocity ``jacobian @ value`` meets each condition n_i . q'
         >= b_i (one pass over the rows; exact for one binding row)."""
-        metric = np.asarray(metric, dtype=float)
-        # A zero weight leaves its entry free: the move goes along it (the
-        # limit of a vanishing weight), not a division by zero.
-        metric = np.maximum(metric, 1e-9 * max(float(metric.max(initial=0.0)),
-                                               1.0))
         return _project(np.asarray(normals, dtype=float),
                         np.asarray(bounds, dtype=float),
                         np.array(value, dtype=float),
-                        np.asarray(jacobian, dtype=float), metric)
+                        np.asarray(jacobian, dtype=float),
+                        ClearanceRows.metric(metric))
+
+    @staticmethod
+    def metric(weights):
+        """`project`'s metric from the tracking `weights`."""
+        metric = np.asarray(weights, dtype=float)
+        # A zero weight leaves its entry free: the move goes along it (the
+        # limit of a vanishing weight), not a division by zero.
+        return np.maximum(metric, 1e-9 * max(float(metric.max(initial=0.0)),
+                                             1.0))
 
     def barrier(self, point, leader_position=None, leader_velocity=None,
                 neighbour_states=None):
@@ -162,16 +168,20 @@ class ClearanceRows:
                                                  leader_velocity,
                                                  neighbour_states))
 
+    def obstacle_rows(self, point):
+        """(normals (F, 3), gaps (F,)) of the obstacles at the point q (a
+        float array): their signed distances' gradients, and the distances
+        less ``radius``."""
+        fixed = [obstacle.signed_distance_gradient(point)
+                 for obstacle in self.obstacles]
+        return (np.array([n for _, n in fixed], dtype=float),
+                np.array([d - self.radius for d, _ in fixed]))
+
     def _barrier_arguments(self, point, leader_position=None,
                            leader_velocity=None, neighbour_states=None):
         point = _vector(point)
-        if self.obstacles:
-            fixed = [obstacle.signed_distance_gradient(point)
-                     for obstacle in self.obstacles]
-            fixed_normals = np.array([n for _, n in fixed], dtype=float)
-            fixed_gaps = np.array([d - self.radius for d, _ in fixed])
-        else:
-            fixed_normals, fixed_gaps = _NO_NORMALS, _NO_VALUES
+        fixed_normals, fixed_gaps = self.obstacle_rows(point) \
+            if self.obstacles else (_NO_NORMALS, _NO_VALUES)
         if self.leader is None:
             leader_position = leader_velocity = _NO_VALUES
         elif np.shape(leader_position) != (3,) or \
@@ -184,7 +194,7 @@ class ClearanceRows:
             neighbour_states = _NO_VALUES
         return (point, fixed_normals, fixed_gaps, _vector(leader_position),
                 _vector(leader_velocity), _vector(neighbour_states).ravel(),
-                self.radius, self._body_radii, self.clearance, self.rate)
+                self.radius, self.body_radii, self.clearance, self.rate)
 
 
 _ZERO3 = np.zeros(3)

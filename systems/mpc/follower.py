@@ -210,6 +210,31 @@ class FollowerMpc(LeafSystem):
                              f"non-negative, got {gain!r}")
         self.bearing_velocity_gain = float(gain)
 
+    def problem_arrays(self, entries, neighbour_states=None):
+        """The float arrays of the (name, value, size) `entries` (the
+        arguments of a public `problem`), then `neighbour_states` (6 per
+        neighbour of the clearance rows, or None); raises a ValueError
+        naming a value of another shape (the kernels index unchecked)."""
+        arrays = []
+        for name, value, size in entries:
+            array = np.asarray(value, dtype=float)
+            if array.shape != (size,):
+                raise ValueError(f"{self.get_name()}: {name} must have "
+                                 f"{size} entries, got {value!r}")
+            arrays.append(array)
+        rows = self.clearance
+        if neighbour_states is not None and rows is not None and \
+                rows.neighbours:
+            neighbour_states = np.asarray(neighbour_states,
+                                          dtype=float).ravel()
+            if neighbour_states.size != 6 * len(rows.neighbours):
+                raise ValueError(
+                    f"{self.get_name()}: neighbour_states must have 6 "
+                    f"entries per neighbour ({len(rows.neighbours)}), got "
+                    f"{neighbour_states!r}")
+        arrays.append(neighbour_states)
+        return arrays
+
     def check_distance(self, distance):
         if not distance > 0 or not np.isfinite(distance):
             raise RuntimeError(

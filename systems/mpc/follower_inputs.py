@@ -38,28 +38,12 @@ _NO_ROWS = (False, False, np.zeros((0, 3)), np.zeros(0), np.zeros(0), 0.0,
             np.zeros(0), 0.0, 0.0)
 
 
-def obstacle_rows(rows, point):
-    """(normals (F, 3), gaps (F,)) of the obstacles of `rows` at `point`
-    (as `ClearanceRows.reference` computes them)."""
-    fixed = [obstacle.signed_distance_gradient(point)
-             for obstacle in rows.obstacles]
-    return (np.array([n for _, n in fixed], dtype=float),
-            np.array([d - rows.radius for d, _ in fixed]))
-
-
-def velocity_metric(weights):
-    """`ClearanceRows.project`'s metric from tracking `weights` (a zero
-    weight raised to 1e-9 of the largest, at least 1e-9)."""
-    metric = np.asarray(weights, dtype=float)
-    return np.maximum(metric, 1e-9 * max(float(metric.max(initial=0.0)),
-                                         1.0))
-
-
 def clearance_arguments(rows, fixed=None, neighbour_states=None):
     """The packed `clearance` argument of the kernels for the
     `ClearanceRows` `rows` (None: no rows): `fixed`, the obstacles'
-    (normals (F, 3), gaps (F,)) at this step's point (None: no
-    obstacles), and the neighbours' states."""
+    (normals (F, 3), gaps (F,)) at this step's point
+    (`ClearanceRows.obstacle_rows`; None: no obstacles), and the
+    neighbours' states."""
     if rows is None:
         return _NO_ROWS
     if rows.obstacles:
@@ -70,7 +54,7 @@ def clearance_arguments(rows, fixed=None, neighbour_states=None):
         neighbour_states is None else \
         np.asarray(neighbour_states, dtype=float).ravel()
     return (True, rows.leader is not None, normals, gaps, neighbours,
-            rows.radius, rows._body_radii, rows.clearance, rows.rate)
+            rows.radius, rows.body_radii, rows.clearance, rows.rate)
 
 
 @njit(cache=True)

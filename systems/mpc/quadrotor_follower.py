@@ -6,13 +6,12 @@ import numpy as np
 from numba import njit
 
 from bearing_formation.systems.bearing import normalized_desired_bearing
+from bearing_formation.systems.mpc.clearance import ClearanceRows
 from bearing_formation.systems.mpc.follower import FollowerMpc, diagonal_weights
 from bearing_formation.systems.mpc.follower_inputs import (
     clearance_arguments,
     disturbance_update,
-    obstacle_rows,
     quadrotor_problem,
-    velocity_metric,
 )
 from bearing_formation.systems.mpc.kernels import (
     RK4_CHUNK,
@@ -57,9 +56,6 @@ TUNED_WEIGHTS["T"] = [1.0e6, 1.0e6]
 
 #: Default roll/pitch limit of the follower's plan [rad].
 MAX_TILT = 0.6
-
-_EYE3 = np.eye(3)
-
 
 @njit(cache=True, inline="always")
 def _derivatives(x, u, leader_velocity, d, constants, f, A, B, jacobians):
@@ -443,7 +439,7 @@ class QuadrotorFollowerMpc(FollowerMpc):
                 "neighbour_states", 6 * len(self.clearance.neighbours))
         self.declare_command_output()
         self._desired_row = self.desired_bearing[None]
-        self._velocity_metric = velocity_metric(self.weights["D"][0:3])
+        self._velocity_metric = ClearanceRows.metric(self.weights["D"][0:3])
         self._inertia = np.asarray(self.model.params.inertia, dtype=float)
         self._mass = self.model.params.mass
         p = self.model.params
@@ -500,15 +496,25 @@ class QuadrotorFollowerMpc(FollowerMpc):
 
     def problem(self, state, bearing, message, distance,
                 neighbour_states=None):
-        """(x0, params, reference) from the input values (one compiled
-        call: `quadrotor_problem`)."""
+        """(x0, params, reference) from the input values: `state` (12),
+        `bearing` (3), `message` (MESSAGE_SIZE), `distance` and, with
+        neighbours among the clearance rows, their states (6 each)."""
+        state, bearing, message, neighbour_states = self.problem_arrays(
+            (("state", state, 12), ("bearing", bearing, 3),
+             ("message", message, MESSAGE_SIZE)), neighbour_states)
+        return self._problem(state, bearing, message, distance,
+                             neighbour_states)
+
+    def _problem(self, state, bearing, message, distance, neighbour_states):
+        """`problem` from the input ports' values (one compiled call:
+        `quadrotor_problem`)."""
         self.check_distance(distance)
         state = np.ascontiguousarray(state, dtype=float)
         bearing = np.ascontiguousarray(bearing, dtype=float)
         message = np.ascontiguousarray(message, dtype=float)
         rows = self.clearance
         fixed = None if rows is None or not rows.obstacles else \
-            obstacle_rows(rows, state[0:3])
+            rows.obstacle_rows(state[0:3])
         x0, velocity_reference, normals, bounds, far = quadrotor_problem(
             state, bearing, message, distance, self.desired_bearing,
             self.bearing_velocity_gain, self.GUIDANCE_SPEED, self.qp.N,
@@ -532,7 +538,7 @@ class QuadrotorFollowerMpc(FollowerMpc):
         neighbours = None if self._neighbour_port is None else \
             self._neighbour_port.Eval(context)
         ports = self._problem_ports
-        return self.problem(ports[0].Eval(context) if state is None
+        return self._problem(ports[0].Eval(context) if state is None
                             else state, self.bearing_input(context),
                             ports[2].Eval(context),
                             float(ports[3].Eval(context)[0]), neighbours)

@@ -51,6 +51,7 @@ from numba import njit
 from bearing_formation.systems.bearing import normalized_desired_bearing, rotation_z
 from bearing_formation.systems.checks import require_positive
 from bearing_formation.systems.mpc import follower_inputs
+from bearing_formation.systems.mpc.clearance import ClearanceRows
 from bearing_formation.systems.mpc.follower import FollowerMpc, diagonal_weights
 from bearing_formation.systems.mpc.kernels import (
     RK4_CHUNK,
@@ -489,8 +490,7 @@ class UnicycleFollowerMpc(FollowerMpc):
         self._kernels = follower_inputs
         self._filter_weight = self.period / (self.leader_velocity_filter
                                              + self.period)
-        self._command_metric = follower_inputs.velocity_metric(
-            self.weights["M"])
+        self._command_metric = ClearanceRows.metric(self.weights["M"])
         self._point_speed_limit = 0.0
         if self.clearance is not None:
             # |q'| <= v + l |w| <= r w_max (1 + 2 l / d) within the wheel
@@ -504,10 +504,14 @@ class UnicycleFollowerMpc(FollowerMpc):
                 holding=False, neighbour_states=None):
         """(x0, params, reference); `course_rate` is the estimated rate of
         the leader's course, `holding` the latch of the approach (see
-        `update_extra_state`)."""
+        `update_extra_state`). `pose` (4), `bearing` (3), `message`
+        (MESSAGE_SIZE) and, with neighbours among the clearance rows, their
+        states (6 each)."""
+        pose, bearing, message, neighbour_states = self.problem_arrays(
+            (("pose", pose, 4), ("bearing", bearing, 3),
+             ("message", message, MESSAGE_SIZE)), neighbour_states)
         leader = np.zeros(6)
-        leader[1:4], leader[5] = np.asarray(message, dtype=float)[0:3], \
-            course_rate
+        leader[1:4], leader[5] = message[0:3], course_rate
         return self._problem(pose, bearing, message, distance, leader,
                              holding, neighbour_states)
 
@@ -525,7 +529,7 @@ class UnicycleFollowerMpc(FollowerMpc):
         fixed = None
         if rows is not None and rows.obstacles:
             theta, look_ahead = float(pose[3]), rows.look_ahead
-            fixed = inputs.obstacle_rows(rows, np.array([
+            fixed = rows.obstacle_rows(np.array([
                 pose[0] + look_ahead * math.cos(theta),
                 pose[1] + look_ahead * math.sin(theta),
                 pose[2] + look_ahead * 0.0]))
@@ -607,6 +611,18 @@ class UnicycleFollowerMpc(FollowerMpc):
         values = context.get_discrete_state()
         leader = values.get_value(self._leader_index)
         holding = bool(values.get_value(self._holding_index)[0])
+        new, holds = self.leader_update(leader, holding, pose, message,
+                                        distance, bearing)
+        discrete_state.set_value(self._leader_index, new)
+        if holds:
+            discrete_state.set_value(self._holding_index, [1.0])
+        return leader, holding
+
+    def leader_update(self, leader, holding, pose, message, distance,
+                      bearing):
+        """(the new leader estimate, whether the approach hands over now)
+        from the last estimate `leader` (`_leader_index`'s layout), the
+        approach's latch `holding` and the inputs' values."""
         fused = _LOW_PASS
         if self.fusion is not None:
             seen = pose[0:3] + distance * (rotation_z(pose[3]) @ bearing)
@@ -616,13 +632,9 @@ class UnicycleFollowerMpc(FollowerMpc):
             else:
                 fused = np.concatenate(self.fusion.update(
                     leader[6:9], leader[1:4], seen, message[0:3]))
-        new, holds = self._kernels.unicycle_leader_update(
+        return self._kernels.unicycle_leader_update(
             leader, message, fused, self.period, self._filter_weight,
             holding, bearing, distance, float(pose[3]), self.desired_bearing)
-        discrete_state.set_value(self._leader_index, new)
-        if holds:
-            discrete_state.set_value(self._holding_index, [1.0])
-        return leader, holding
 
     def initial_input(self, reference):
         """The inversion's (v, w), scaled into the wheel limits."""
