@@ -71,6 +71,43 @@ def test_a_used_context_set_back_and_initialized_reproduces_the_run():
         np.testing.assert_array_equal(value, stats[name])
 
 
+def test_a_context_cloned_mid_run_and_set_back_repeats_the_run():
+    """Drake's copies of a follower's `WarmStart` are the object itself
+    (a step stores a new one): a clone taken mid-run keeps its warm start
+    while the original runs on, and set back to it the run repeats."""
+    from pydrake.systems.analysis import InitializeParams
+    built = build(get_scenario("team"))
+    original = _simulator(built, 0)
+    original.AdvanceTo(0.1)
+    snapshot = original.get_context().Clone()
+    mpc = built.mpcs["ugv_1"]
+
+    def warm(context):
+        return mpc.GetMyContextFromRoot(context).get_abstract_state(
+            0).get_value()
+    kept = warm(snapshot)
+    entries = dict(vars(kept), solver=dict(kept.solver))
+    original.AdvanceTo(0.2)
+    assert warm(original.get_context()) is not kept
+    assert warm(snapshot) is kept
+    for key, value in entries.items():
+        assert getattr(kept, key) is value or key == "solver", key
+    assert kept.solver.keys() == entries["solver"].keys()
+    assert all(kept.solver[k] is v for k, v in entries["solver"].items())
+    poses, stats = _poses(built, original.get_context()), \
+        _statistics(built, original.get_context())
+    # Set back to the clone (not initialised: the warm starts kept).
+    original.get_mutable_context().SetTimeStateAndParametersFrom(snapshot)
+    original.Initialize(
+        InitializeParams(suppress_initialization_events=True))
+    original.AdvanceTo(0.2)
+    np.testing.assert_array_equal(_poses(built, original.get_context()),
+                                  poses)
+    for name, value in _statistics(built, original.get_context()).items():
+        np.testing.assert_array_equal(value, stats[name])
+    assert stats["ugv_1"][0] == 200
+
+
 def test_drake_random_simulation_per_seed_gives_the_formation_run():
     """One diagram, Drake's own Monte Carlo entry point, the CLI's seeds."""
     from pydrake.systems.analysis import RandomSimulation

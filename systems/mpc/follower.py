@@ -80,9 +80,11 @@ def diagonal_weights(defaults, overrides, name):
 class WarmStart:
     """What one real-time iteration hands the next (abstract state).
 
-    Its arrays are never written in place: every step stores new ones. So
-    a copy (Drake copies abstract state when it clones a context or applies
-    an update) can share them, and copying costs microseconds."""
+    Never changed once in a Context: a step works on `next()`, a new
+    `WarmStart` sharing the arrays (they are never written in place: every
+    step stores new ones), and stores that. So Drake's copies (two per
+    unrestricted update, one per context clone) can be the object itself:
+    a deep copy costs 2 us of a 1-ms step, 2 % of the team's run."""
 
     def __init__(self):
         self.duals = None  # the QP's constraint duals (OSQP), unshifted
@@ -96,6 +98,10 @@ class WarmStart:
         self.clearance_offsets = None
 
     def __deepcopy__(self, memo):
+        return self
+
+    def next(self):
+        """A copy the next step may change (its ``solver`` dict too)."""
         other = WarmStart.__new__(WarmStart)
         other.__dict__.update(self.__dict__)
         other.solver = dict(self.solver)
@@ -511,19 +517,24 @@ class FollowerMpc(LeafSystem):
             x0, params, reference = self.read_inputs(context, discrete)
         finally:
             self._bearing_override = None
-        warm = state.get_mutable_abstract_state(
-            self._warm_start_index).get_mutable_value()
+        warm_state = state.get_mutable_abstract_state(self._warm_start_index)
+        warm = warm_state.get_value().next()
+        warm_state.set_value(warm)
         forced = self.forced_failure_probability > 0 and \
             self._draw_port.HasValue(context) and \
             self._draw_port.Eval(context)[0] < self.forced_failure_probability
         command, new_plan, solved, iterations = self.step(
             x0, params, reference, plan, warm, forced)
-        solves, failures, consecutive, _ = values.get_value(
-            self._statistics_index).tolist()
+        # The scratch state starts as the context's: updated in place.
+        statistics = discrete.get_mutable_value(self._statistics_index)
+        statistics[0] += 1.0
+        statistics[3] = iterations
         if solved:
-            consecutive = 0.0
+            statistics[2] = 0.0
         else:
-            failures, consecutive = failures + 1, consecutive + 1
+            statistics[1] += 1.0
+            statistics[2] += 1.0
+            consecutive = statistics[2]
             if faults is None:
                 faults = values.get_value(self._fault_index).copy()
             faults[4] += forced
@@ -531,16 +542,13 @@ class FollowerMpc(LeafSystem):
             if consecutive % self.max_consecutive_fallbacks == 0:
                 # No cascade on a stale plan: start the next step cold.
                 new_plan = np.zeros_like(new_plan)
-                state.get_mutable_abstract_state(
-                    self._warm_start_index).set_value(WarmStart())
+                warm_state.set_value(WarmStart())
                 faults[6] += 1
         if faults is not None:
             discrete.set_value(self._fault_index, faults)
         discrete.set_value(self._command_index,
                            self.applied_command(command, discrete))
         discrete.set_value(self._plan_index, new_plan)
-        discrete.set_value(self._statistics_index, np.array(
-            [solves + 1.0, failures, consecutive, iterations]))
         if self.clearance is not None:
             slack = self.model.slack(*self.qp.split(new_plan[1:]),
                                      reference)
