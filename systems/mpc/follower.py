@@ -550,13 +550,14 @@ class FollowerMpc(LeafSystem):
                            self.applied_command(command, discrete))
         discrete.set_value(self._plan_index, new_plan)
         if self.clearance is not None:
-            slack = self.model.slack(*self.qp.split(new_plan[1:]),
-                                     reference)
-            last, largest, steps = values.get_value(
-                self._slack_index).tolist()
-            if slack != 0.0 or last != 0.0:  # else unchanged
-                discrete.set_value(self._slack_index, np.array([
-                    slack, max(largest, slack), steps + (slack > 1e-6)]))
+            # Far rows: no slack (`ClearanceModel.slack`), without the split.
+            slack = 0.0 if reference["clearance_far"] else self.model.slack(
+                *self.qp.split(new_plan[1:]), reference)
+            slacks = discrete.get_mutable_value(self._slack_index)
+            if slack != 0.0 or slacks[0] != 0.0:  # else unchanged
+                slacks[1] = max(slacks[1], slack)
+                slacks[2] += slack > 1e-6
+                slacks[0] = slack
 
     def statistics(self, context):
         """The `summary.json` entry from this system's `context` (solves,
