@@ -208,7 +208,9 @@ def test_report_lists_clearance_and_collisions(tmp_path):
 
 # ---- the followers' clearance rows ------------------------------------
 
-def test_clearance_rows_jacobians_match_finite_differences():
+def _unicycle_rows_problem():
+    """A unicycle's model with a pillar's and the leader's rows, a plan of
+    3 stages driving at the pillar and its reference."""
     from bearing_formation.systems.mpc.clearance import (
         ClearanceModel, ClearanceRows, KnownBody, unicycle_point_velocity)
     from bearing_formation.systems.mpc.unicycle_follower import (
@@ -217,18 +219,23 @@ def test_clearance_rows_jacobians_match_finite_differences():
                          leader=KnownBody("leader", 0.3), look_ahead=0.1)
     model = ClearanceModel(UnicycleFollowerModel(), rows,
                            unicycle_point_velocity(0.1), [3], [0, 1])
+    ref = rows.reference(3, 0.001, np.array([1.7, 0.05, 0.0]),
+                         leader_position=np.array([1.5, 0.3, 2.0]),
+                         leader_velocity=np.array([0.1, 0.0, 0.0]))
+    X = np.array([[0.6, 0.6, 0.52, 0.05]] * 4)
+    U = np.array([[0.3, 0.2], [0.1, -0.5], [0.35, 1.0]])
+    ref.update({"bearing": X[:3, :3], "input_reference": np.zeros((1, 2)),
+                "leader_heading": np.zeros((1, 1)),
+                "reverse_bearing": np.zeros((1, 3)),
+                "bearing_scale": np.ones((1, 1))})
+    return model, X, U, ref
+
+
+def test_clearance_rows_jacobians_match_finite_differences():
+    model, X, u, ref = _unicycle_rows_problem()
     assert model.nr == 8 + 2
-    point = np.array([1.7, 0.05, 0.0])
-    ref = rows.reference(3, 0.001, point, leader_position=np.array(
-        [1.5, 0.3, 2.0]), leader_velocity=np.array([0.1, 0.0, 0.0]))
     # Driving at the pillar at 0.3 m/s: its row binds, the leader's not.
-    x = np.array([[0.6, 0.6, 0.52, 0.05]] * 3)
-    u = np.array([[0.3, 0.2]] * 3)
-    base = {"bearing": x[:, :3], "input_reference": np.zeros((1, 2)),
-            "leader_heading": np.zeros((1, 1)),
-            "reverse_bearing": np.zeros((1, 3)),
-            "bearing_scale": np.ones((1, 1))}
-    ref.update(base)
+    x = X[:3]
     r, Jx, Ju = model.stage_residuals(x, u, ref)
     assert r[0, 8] > 0.0 and r[0, 9] == 0.0
     np.testing.assert_allclose(model.slack(np.vstack([x, x[:1]]), u, ref),
@@ -281,29 +288,6 @@ def test_rows_far_from_binding_are_skipped_exactly():
         np.testing.assert_array_equal(a, b)
     assert model.slack(np.vstack([x, x[:1]]), u, skipped) == 0.0
     assert not model.active_rows(np.vstack([x, x[:1]]), u, skipped).any()
-
-
-def _unicycle_rows_problem():
-    """A unicycle's model with a pillar's and the leader's rows, a plan of
-    3 stages driving at the pillar and its reference."""
-    from bearing_formation.systems.mpc.clearance import (
-        ClearanceModel, ClearanceRows, KnownBody, unicycle_point_velocity)
-    from bearing_formation.systems.mpc.unicycle_follower import (
-        UnicycleFollowerModel)
-    rows = ClearanceRows([ObstacleSpec(**PILLAR)], radius=0.14,
-                         leader=KnownBody("leader", 0.3), look_ahead=0.1)
-    model = ClearanceModel(UnicycleFollowerModel(), rows,
-                           unicycle_point_velocity(0.1), [3], [0, 1])
-    ref = rows.reference(3, 0.001, np.array([1.7, 0.05, 0.0]),
-                         leader_position=np.array([1.5, 0.3, 2.0]),
-                         leader_velocity=np.array([0.1, 0.0, 0.0]))
-    X = np.array([[0.6, 0.6, 0.52, 0.05]] * 4)
-    U = np.array([[0.3, 0.2], [0.1, -0.5], [0.35, 1.0]])
-    ref.update({"bearing": X[:3, :3], "input_reference": np.zeros((1, 2)),
-                "leader_heading": np.zeros((1, 1)),
-                "reverse_bearing": np.zeros((1, 3)),
-                "bearing_scale": np.ones((1, 1))})
-    return model, X, U, ref
 
 
 def test_binding_rows_and_offsets_follow_the_residual_formula():

@@ -164,10 +164,7 @@ class DrakeQpBackend:
         if solver not in ("drake-osqp", "clarabel"):
             raise ValueError(f"solver must be 'drake-osqp' or 'clarabel', "
                              f"got {solver!r}")
-        if isinstance(stages_per_block, bool) or not isinstance(
-                stages_per_block, int) or stages_per_block < 1:
-            raise ValueError(f"stages_per_block must be a positive integer, "
-                             f"got {stages_per_block!r}")
+        _check_stages_per_block(stages_per_block)
         self.qp = qp
         nx, nu, N = qp.model.nx, qp.model.nu, qp.N
         self._n_eq = n_eq = (N + 1) * nx  # rows and columns of the states
@@ -402,6 +399,12 @@ class DrakeQpBackend:
                            status=str(result.get_solution_result()))
 
 
+def _check_stages_per_block(value):
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"stages_per_block must be a positive integer, "
+                         f"got {value!r}")
+
+
 def _stages(values, k0, k1, N):
     """Per-stage entries (first axis N) of stages k0..k1-1; held ones (and
     flags such as ``clearance_far``) whole."""
@@ -470,10 +473,7 @@ class NlpBackend:
         if solver not in NLP_SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(NLP_SOLVERS)}"
                              f"; got {solver!r}")
-        if isinstance(stages_per_block, bool) or not isinstance(
-                stages_per_block, int) or stages_per_block < 1:
-            raise ValueError(f"stages_per_block must be a positive integer, "
-                             f"got {stages_per_block!r}")
+        _check_stages_per_block(stages_per_block)
         self.qp = qp
         model, N, nx, nu = qp.model, qp.N, qp.model.nx, qp.model.nu
         self.params = self.reference = None
