@@ -2,6 +2,7 @@
 Python they replaced, on inputs recorded from closed-loop runs."""
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -171,7 +172,12 @@ def python_leader_update(mpc, leader, message, holding, bearing, distance,
 # ---- recorded inputs -----------------------------------------------------
 def _record(name, duration):
     """Every MPC's inputs at each step of `duration` s of `name`."""
-    built = build(load_scenario(name))
+    with warnings.catch_warnings():
+        # six-agents.yaml's bearings are written to 2 digits (normalised,
+        # with a warning that tests/test_scenario_files.py checks).
+        warnings.filterwarnings("ignore", ".*desired bearing .* normalised",
+                                UserWarning)
+        built = build(load_scenario(name))
     records = {key: [] for key in built.mpcs}
     for key, mpc in built.mpcs.items():
         def read_inputs(context, discrete, mpc=mpc, log=records[key],
