@@ -480,10 +480,9 @@ class FollowerMpc(LeafSystem):
             warm.duals = result.y
             solved, iterations = True, int(result.iterations)
         if self.clearance is not None:  # the multiplier update
-            X_new, U_new = self.qp.split(new_plan[1:])
-            warm.clearance_offsets = self.model.offsets(X_new, U_new,
-                                                        reference) \
-                if solved else reference["clearance_offsets"]
+            warm.clearance_offsets = self.model.offsets(
+                *self.qp.split(new_plan[1:]), reference) if solved else \
+                reference["clearance_offsets"]
         if recorder is not None:
             done = time.perf_counter()
             recorder.step_times.append(done - start)
