@@ -1,0 +1,253 @@
+"""The follower OCP in single-shooting form for Drake's NLP solvers.
+
+The states are eliminated through the exact RK4 rollout from x_0, so the
+unknowns are the N x nu inputs alone::
+
+    min_U  sum_k 1/2 ||r_k(x_k, u_k)||^2_W + 1/2 ||r_N(x_N)||^2_WN
+    s.t.   lc <= C u_k <= uc,   x_0 = x_hat, x_{k+1} = RK4(x_k, u_k),
+
+the same optimum as the multiple-shooting program of `NlpBackend`. Cost
+and gradient come in doubles from compiled code: the rollout with its
+sensitivities (the models' RK4 kernels, one stage at a time) and the
+adjoint sweep (`kernels.adjoint_sweep`), handed to Drake as one AutoDiff
+scalar (see `SingleShootingBackend`).
+"""
+
+import numpy as np
+import scipy.sparse as sparse
+from numba import njit
+from pydrake.autodiffutils import AutoDiffXd, ExtractValue
+from pydrake.solvers import (
+    IpoptSolver,
+    MathematicalProgram,
+    SnoptSolver,
+    SolverOptions,
+)
+
+from bearing_formation.systems.mpc import quadrotor_follower, unicycle_follower
+from bearing_formation.systems.mpc.kernels import (
+    adjoint_sweep,
+    rk4_buffers,
+    rk4_wave,
+    stage,
+)
+from bearing_formation.systems.mpc.result import SolveResult, SolverFailure
+
+
+@njit(cache=True)
+def _quadrotor_rollout(x0, U, leader_velocity, distance, constants, h,
+                       starts, columns, jacobians):
+    """X (N+1, nx) from x0 and the inputs U, with Ad, Bd (the model's
+    `_rk4` one stage at a time, its buffers allocated once)."""
+    N, nx = U.shape[0], x0.size
+    X = np.empty((N + 1, nx))
+    X[0] = x0
+    buffers = rk4_buffers(X[:N], U.shape[1], jacobians)
+    points, f, A, B = buffers[3], buffers[4], buffers[5], buffers[6]
+    for k in range(N):
+        points[0] = X[k]
+        for i in range(4):
+            quadrotor_follower._derivatives(
+                points[0], U[k], stage(leader_velocity, k),
+                stage(distance, k), constants, f[0], A[0], B[0], jacobians)
+            rk4_wave(i, h, X, k, 1, buffers, starts, columns, jacobians)
+        X[k + 1] = buffers[0][k]
+    return X, buffers[1], buffers[2]
+
+
+@njit(cache=True)
+def _unicycle_rollout(x0, U, leader_velocity, distance, h, starts, columns,
+                      jacobians):
+    """`_quadrotor_rollout` for the unicycle model."""
+    N, nx = U.shape[0], x0.size
+    X = np.empty((N + 1, nx))
+    X[0] = x0
+    buffers = rk4_buffers(X[:N], U.shape[1], jacobians)
+    points, f, A, B = buffers[3], buffers[4], buffers[5], buffers[6]
+    for k in range(N):
+        points[0] = X[k]
+        for i in range(4):
+            unicycle_follower._derivatives(
+                points[0], U[k], stage(leader_velocity, k),
+                stage(distance, k), f[0], A[0], B[0], jacobians)
+            rk4_wave(i, h, X, k, 1, buffers, starts, columns, jacobians)
+        X[k + 1] = buffers[0][k]
+    return X, buffers[1], buffers[2]
+
+
+def rollout_function(model):
+    """rollout(x0, U, params, h, jacobians) -> (X (N+1, nx), Ad, Bd) for a
+    prediction model: compiled for the follower models (a wrapper such as
+    `ClearanceModel` passes its model's ``rk4`` through), else one
+    ``model.rk4`` call a stage."""
+    base = getattr(model.rk4, "__self__", model)
+
+    def arrays(x0, U, params):
+        return (np.ascontiguousarray(x0, dtype=float),
+                np.ascontiguousarray(U, dtype=float),
+                np.ascontiguousarray(params["leader_velocity"], dtype=float),
+                np.ascontiguousarray(params["distance"][:, 0], dtype=float))
+
+    if isinstance(base, quadrotor_follower.QuadrotorFollowerModel):
+        def rollout(x0, U, params, h, jacobians):
+            return _quadrotor_rollout(*arrays(x0, U, params),
+                                      base._constants, h, *base._A_rows,
+                                      jacobians)
+        return rollout
+    if isinstance(base, unicycle_follower.UnicycleFollowerModel):
+        def rollout(x0, U, params, h, jacobians):
+            return _unicycle_rollout(*arrays(x0, U, params), h,
+                                     *base._A_rows, jacobians)
+        return rollout
+
+    def rollout(x0, U, params, h, jacobians):
+        N, nx = U.shape[0], np.size(x0)
+        X = np.empty((N + 1, nx))
+        X[0] = x0
+        Ad, Bd = [], []
+        for k in range(N):
+            p = {key: (v[k:k + 1] if v.shape[0] > 1 else v)
+                 for key, v in params.items()}
+            x_next, A, B = model.rk4(X[k:k + 1], U[k:k + 1], p, h, jacobians)
+            X[k + 1] = x_next[0]
+            Ad.append(A)
+            Bd.append(B)
+        return (X, np.concatenate(Ad), np.concatenate(Bd)) if jacobians \
+            else (X, None, None)
+    return rollout
+
+
+def stage_hessian_blocks(Ad, Bd, Jx, Ju, W, JN, WN):
+    """The diagonal blocks H_kk (N, nu, nu) of the single-shooting
+    Gauss-Newton Hessian in the inputs: Ju_k^T W Ju_k + Bd_k^T P_{k+1}
+    Bd_k, P the states' cost-to-go, P_N = JN^T WN JN, P_k = Jx_k^T W Jx_k
+    + Ad_k^T P_{k+1} Ad_k (u_k moves x_{k+1} onwards only)."""
+    N = Bd.shape[0]
+    Q = np.einsum("kri,r,krj->kij", Jx, W, Jx)
+    H = np.einsum("kri,r,krj->kij", Ju, W, Ju)
+    P = JN.T @ (WN[:, None] * JN)
+    for k in range(N - 1, -1, -1):
+        H[k] += Bd[k].T @ P @ Bd[k]
+        P = Q[k] + Ad[k].T @ P @ Ad[k]
+    return H
+
+
+class SingleShootingBackend:
+    """The follower OCP in single-shooting form (module docstring) as one
+    `MathematicalProgram` built once, solved to convergence every step by
+    IPOPT or SNOPT, warm-started from the shifted plan's inputs.
+
+    The unknowns are scaled deviations v of the inputs from that plan,
+    u_k = u_ref,k + D_k v_k, D_k diagonal: 1/sqrt of the diagonal of H_kk,
+    the diagonal blocks of the Gauss-Newton Hessian at the guess
+    (`stage_hessian_blocks`), so that the quasi-Newton Hessians start near
+    the cost's curvature (a whitening of each stage's block instead: the
+    same iterations). The input constraint stays one sparse linear
+    constraint (C D_k per stage). One Python cost over all inputs: Drake's
+    IPOPT and SNOPT evaluate a cost on AutoDiff inputs (the identity over
+    its variables) only, so it reads their values, computes cost and
+    gradient in doubles and returns one `AutoDiffXd(value, gradient)`.
+    """
+
+    DEFAULT_OPTIONS = {"ipopt": {"print_level": 0, "spral_scaling": "none",
+                                 "spral_nemin": 2},
+                       "snopt": {}}
+    SCALINGS = ("diagonal", "none")
+
+    def __init__(self, qp, solver="ipopt", scaling="diagonal", options=None):
+        if solver not in ("ipopt", "snopt"):
+            raise ValueError(f"solver must be 'ipopt' or 'snopt', got "
+                             f"{solver!r}")
+        if scaling not in self.SCALINGS:
+            raise ValueError(f"scaling must be one of "
+                             f"{', '.join(self.SCALINGS)}; got {scaling!r}")
+        self.qp, self.scaling = qp, scaling
+        model, N, nu = qp.model, qp.N, qp.model.nu
+        self._rollout = rollout_function(model)
+        self.x0 = self.params = self.reference = None
+        self.U_ref = np.zeros((N, nu))
+        self._C = np.asarray(model.input_matrix, dtype=float)
+        self._bounds = (np.tile(model.input_lower, N),
+                        np.tile(model.input_upper, N))
+        self.D = np.ones((N, nu))
+        self.evaluations = 0
+        self.prog = MathematicalProgram()
+        self.v = self.prog.NewContinuousVariables(N * nu, "v")
+        self.inputs = self.prog.AddLinearConstraint(
+            self._input_matrix(), *self._bounds, self.v)
+        self.prog.AddCost(self._cost, self.v)
+        self.solver = SnoptSolver() if solver == "snopt" else IpoptSolver()
+        self.options = SolverOptions()
+        for name, value in dict(self.DEFAULT_OPTIONS[solver],
+                                **(options or {})).items():
+            self.options.SetOption(self.solver.solver_id(), name, value)
+
+    def _input_matrix(self):
+        """C D_k per stage, block diagonal (CSC)."""
+        return sparse.block_diag([self._C * d for d in self.D],
+                                 format="csc")
+
+    def inputs_of(self, v):
+        return self.U_ref + np.reshape(v, self.D.shape) * self.D
+
+    def evaluate(self, U, gradient=True):
+        """(cost, dcost/dU (N, nu) or None, X) of the inputs U."""
+        qp, model = self.qp, self.qp.model
+        X, Ad, Bd = self._rollout(self.x0, U, self.params, qp.h, gradient)
+        r, Jx, Ju = model.stage_residuals(X[:-1], U, self.reference,
+                                          gradient)
+        rN, JN = model.terminal_residuals(X[-1], self.reference)
+        Wr, WrN = qp.W * r, qp.WN * rN
+        cost = 0.5 * (np.sum(r * Wr) + rN @ WrN)
+        if not gradient:
+            return cost, None, X
+        lin_x = np.empty((qp.N + 1, model.nx))
+        lin_x[:-1] = np.einsum("kr,krn->kn", Wr, Jx)
+        lin_x[-1] = JN.T @ WrN
+        lin_u = np.einsum("kr,krn->kn", Wr, Ju)
+        return cost, adjoint_sweep(Ad, Bd, lin_x, lin_u), X
+
+    def _cost(self, v):
+        self.evaluations += 1
+        if v.dtype == float:
+            return float(self.evaluate(self.inputs_of(v), False)[0])
+        # Drake passes the identity as the derivatives (checked by the
+        # tests): the gradient in v is the chain rule through S alone.
+        cost, grad, _ = self.evaluate(self.inputs_of(ExtractValue(v).ravel()))
+        return AutoDiffXd(cost, (grad * self.D).ravel())
+
+    def _scale(self, U):
+        """D at the inputs U (see the class docstring)."""
+        qp, model = self.qp, self.qp.model
+        if self.scaling == "none":
+            return np.ones((qp.N, model.nu))
+        X, Ad, Bd = self._rollout(self.x0, U, self.params, qp.h, True)
+        _, Jx, Ju = model.stage_residuals(X[:-1], U, self.reference)
+        _, JN = model.terminal_residuals(X[-1], self.reference)
+        H = stage_hessian_blocks(Ad, Bd, Jx, Ju, qp.W, JN, qp.WN)
+        d = np.einsum("kii->ki", H)
+        return 1.0 / np.sqrt(np.maximum(d, 1e-6 * max(d.max(), 1.0)))
+
+    def solve(self, z_guess, y_guess, x0, params, reference):
+        qp = self.qp
+        self.x0 = np.asarray(x0, dtype=float)
+        self.params, self.reference = params, reference
+        self.evaluations = 0
+        try:
+            self.U_ref = qp.split(np.asarray(z_guess, dtype=float))[1].copy()
+            self.D = self._scale(self.U_ref)
+            applied = (self.U_ref @ self._C.T).ravel()
+            self.inputs.evaluator().UpdateCoefficients(
+                self._input_matrix(), self._bounds[0] - applied,
+                self._bounds[1] - applied)
+            result = self.solver.Solve(self.prog, np.zeros(self.v.size),
+                                       self.options)
+            U = self.inputs_of(result.GetSolution(self.v))
+            X = self._rollout(self.x0, U, params, qp.h, False)[0]
+        except (RuntimeError, np.linalg.LinAlgError) as error:
+            raise SolverFailure(f"{self.solver.solver_id().name()}: "
+                                f"{error}") from error
+        return SolveResult(z=qp.stack(X, U), y=None,
+                           success=result.is_success(),
+                           iterations=self.evaluations,
+                           status=str(result.get_solution_result()))
