@@ -132,6 +132,18 @@ def stage_hessian_blocks(Ad, Bd, Jx, Ju, W, JN, WN):
     return H
 
 
+def _input_box(C, lower, upper):
+    """(lower, upper) (nu,) on the inputs from rows of C with one nonzero
+    each (c u_j in [l, u]), intersected; infinite where no row bounds."""
+    box = np.full((2, C.shape[1]), np.inf)
+    box[0] = -np.inf
+    for row, l, u in zip(C, lower, upper):
+        j = np.flatnonzero(row)[0]
+        lo, hi = sorted((l / row[j], u / row[j]))
+        box[0, j], box[1, j] = max(box[0, j], lo), min(box[1, j], hi)
+    return box[0], box[1]
+
+
 class SingleShootingBackend:
     """The follower OCP in single-shooting form (module docstring) as one
     `MathematicalProgram` built once, solved to convergence every step by
@@ -152,7 +164,7 @@ class SingleShootingBackend:
     DEFAULT_OPTIONS = {"ipopt": {"print_level": 0, "spral_scaling": "none",
                                  "spral_nemin": 2},
                        "snopt": {}}
-    SCALINGS = ("diagonal", "none")
+    SCALINGS = ("diagonal", "inputs", "none")
 
     def __init__(self, qp, solver="ipopt", scaling="diagonal", options=None):
         if solver not in ("ipopt", "snopt"):
@@ -166,15 +178,25 @@ class SingleShootingBackend:
         self._rollout = rollout_function(model)
         self.x0 = self.params = self.reference = None
         self.U_ref = np.zeros((N, nu))
-        self._C = np.asarray(model.input_matrix, dtype=float)
-        self._bounds = (np.tile(model.input_lower, N),
-                        np.tile(model.input_upper, N))
+        C = np.asarray(model.input_matrix, dtype=float)
+        lower = np.asarray(model.input_lower, dtype=float)
+        upper = np.asarray(model.input_upper, dtype=float)
+        # Rows on one input are bounds (IPOPT keeps them out of its KKT
+        # matrix); the others general rows.
+        single = np.count_nonzero(C, axis=1) == 1
+        self._box = _input_box(C[single], lower[single], upper[single])
+        self._C = C[~single]
+        self._bounds = (np.tile(lower[~single], N),
+                        np.tile(upper[~single], N))
         self.D = np.ones((N, nu))
         self.evaluations = 0
         self.prog = MathematicalProgram()
         self.v = self.prog.NewContinuousVariables(N * nu, "v")
+        self.box = self.prog.AddBoundingBoxConstraint(
+            np.full(N * nu, -np.inf), np.full(N * nu, np.inf), self.v)
         self.inputs = self.prog.AddLinearConstraint(
-            self._input_matrix(), *self._bounds, self.v)
+            self._input_matrix(), *self._bounds, self.v) \
+            if self._C.shape[0] else None
         self.prog.AddCost(self._cost, self.v)
         self.solver = SnoptSolver() if solver == "snopt" else IpoptSolver()
         self.options = SolverOptions()
@@ -224,8 +246,11 @@ class SingleShootingBackend:
         X, Ad, Bd = self._rollout(self.x0, U, self.params, qp.h, True)
         _, Jx, Ju = model.stage_residuals(X[:-1], U, self.reference)
         _, JN = model.terminal_residuals(X[-1], self.reference)
-        H = stage_hessian_blocks(Ad, Bd, Jx, Ju, qp.W, JN, qp.WN)
-        d = np.einsum("kii->ki", H)
+        if self.scaling == "inputs":
+            d = np.einsum("kri,r,kri->ki", Ju, qp.W, Ju)
+        else:
+            H = stage_hessian_blocks(Ad, Bd, Jx, Ju, qp.W, JN, qp.WN)
+            d = np.einsum("kii->ki", H)
         return 1.0 / np.sqrt(np.maximum(d, 1e-6 * max(d.max(), 1.0)))
 
     def solve(self, z_guess, y_guess, x0, params, reference):
@@ -236,10 +261,14 @@ class SingleShootingBackend:
         try:
             self.U_ref = qp.split(np.asarray(z_guess, dtype=float))[1].copy()
             self.D = self._scale(self.U_ref)
-            applied = (self.U_ref @ self._C.T).ravel()
-            self.inputs.evaluator().UpdateCoefficients(
-                self._input_matrix(), self._bounds[0] - applied,
-                self._bounds[1] - applied)
+            self.box.evaluator().set_bounds(
+                ((self._box[0] - self.U_ref) / self.D).ravel(),
+                ((self._box[1] - self.U_ref) / self.D).ravel())
+            if self.inputs is not None:
+                applied = (self.U_ref @ self._C.T).ravel()
+                self.inputs.evaluator().UpdateCoefficients(
+                    self._input_matrix(), self._bounds[0] - applied,
+                    self._bounds[1] - applied)
             result = self.solver.Solve(self.prog, np.zeros(self.v.size),
                                        self.options)
             U = self.inputs_of(result.GetSolution(self.v))
