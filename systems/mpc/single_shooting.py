@@ -150,26 +150,63 @@ class SingleShootingBackend:
     IPOPT or SNOPT, warm-started from the shifted plan's inputs.
 
     The unknowns are scaled deviations v of the inputs from that plan,
-    u_k = u_ref,k + D_k v_k, D_k diagonal: 1/sqrt of the diagonal of H_kk,
-    the diagonal blocks of the Gauss-Newton Hessian at the guess
-    (`stage_hessian_blocks`), so that the quasi-Newton Hessians start near
-    the cost's curvature (a whitening of each stage's block instead: the
-    same iterations). The input constraint stays one sparse linear
-    constraint (C D_k per stage). One Python cost over all inputs: Drake's
-    IPOPT and SNOPT evaluate a cost on AutoDiff inputs (the identity over
-    its variables) only, so it reads their values, computes cost and
-    gradient in doubles and returns one `AutoDiffXd(value, gradient)`.
+    u_k = u_ref,k + D_k v_k, D_k diagonal, so that the quasi-Newton
+    Hessians start near the cost's curvature: ``scaling`` "inputs" (IPOPT's
+    default) 1/sqrt of the diagonal of the inputs' own weights (Ju^T W
+    Ju): the Hessian in v is then the identity plus the states' part, of
+    low rank (on recorded uav-uav steps its eigenvalues are 1 to 316, 18
+    of them above 1.5); "diagonal" (SNOPT's) 1/sqrt of the diagonal of the
+    Gauss-Newton Hessian H_kk (`stage_hessian_blocks`; eigenvalues 0.1 to
+    45); "none". Whitening each stage's block, or the 10-30 largest
+    eigen-directions of the whole Hessian (with auxiliary variables, to
+    keep the rows sparse), did not reduce IPOPT's iterations: its
+    barrier's path sets them. Rows of the input constraint on one input
+    are bounds on v, the others one sparse linear constraint (C D_k per
+    stage); as bounds through the rotor rows' inverse the Hessian in v
+    was so badly conditioned that IPOPT took 104 iterations instead of 17.
+
+    One Python cost over all inputs: Drake's IPOPT and SNOPT evaluate a
+    cost on AutoDiff inputs (the identity over its variables) only, so it
+    reads their values, computes cost and gradient in doubles and returns
+    one `AutoDiffXd(value, gradient)`: about 0.2 ms of our work an
+    evaluation, 0.1 ms reading the values and 0.5 ms of Drake's conversion
+    of the 320 x 320 identity into Python objects. Failures (the solver's
+    or Drake's) raise `SolverFailure`; the iterations reported are the
+    cost's evaluations with their gradient.
     """
 
-    DEFAULT_OPTIONS = {"ipopt": {"print_level": 0, "spral_scaling": "none",
-                                 "spral_nemin": 2},
-                       "snopt": {}}
+    #: Options a solver gets unless ``options`` say otherwise (measured on
+    #: recorded uav-uav steps, see the README). IPOPT: SPRAL as in
+    #: `NlpBackend`; the problem scaled already (IPOPT's gradient scaling
+    #: would make the scaled Hessian about 1/100 instead of the identity the
+    #: limited-memory Hessian starts from); 20 pairs of that Hessian (its 6
+    #: by default: 23 evaluations instead of 19); the start, the shifted
+    #: plan, pushed 1e-6 into the bounds instead of 1e-2 (17.5 instead of
+    #: 20); tol 1e-7 on this scaling leaves the solutions as close to the
+    #: exact ones as the multiple-shooting program's. SNOPT: the linear
+    #: rows feasible to 1e-9 (at 1e-6, after SNOPT's own scaling, the rotor
+    #: limits were violated by 2e-5 and the inputs 1e-2 from the optimum),
+    #: optimality 1e-8.
+    DEFAULT_OPTIONS = {
+        "ipopt": {"print_level": 0, "spral_scaling": "none",
+                  "spral_nemin": 2, "nlp_scaling_method": "none",
+                  "limited_memory_initialization": "constant",
+                  "limited_memory_init_val": 1.0,
+                  "limited_memory_max_history": 20, "tol": 1e-7,
+                  "bound_push": 1e-6, "bound_frac": 1e-6,
+                  "slack_bound_push": 1e-6, "slack_bound_frac": 1e-6},
+        "snopt": {"Minor feasibility tolerance": 1e-9,
+                  "Major optimality tolerance": 1e-8}}
+    #: The scaling D each solver starts from (see the class docstring).
+    DEFAULT_SCALING = {"ipopt": "inputs", "snopt": "diagonal"}
     SCALINGS = ("diagonal", "inputs", "none")
 
-    def __init__(self, qp, solver="ipopt", scaling="diagonal", options=None):
+    def __init__(self, qp, solver="ipopt", scaling=None, options=None):
         if solver not in ("ipopt", "snopt"):
             raise ValueError(f"solver must be 'ipopt' or 'snopt', got "
                              f"{solver!r}")
+        if scaling is None and solver in self.DEFAULT_SCALING:
+            scaling = self.DEFAULT_SCALING[solver]
         if scaling not in self.SCALINGS:
             raise ValueError(f"scaling must be one of "
                              f"{', '.join(self.SCALINGS)}; got {scaling!r}")
@@ -189,6 +226,7 @@ class SingleShootingBackend:
         self._bounds = (np.tile(lower[~single], N),
                         np.tile(upper[~single], N))
         self.D = np.ones((N, nu))
+        self._pattern = None
         self.evaluations = 0
         self.prog = MathematicalProgram()
         self.v = self.prog.NewContinuousVariables(N * nu, "v")
@@ -205,9 +243,16 @@ class SingleShootingBackend:
             self.options.SetOption(self.solver.solver_id(), name, value)
 
     def _input_matrix(self):
-        """C D_k per stage, block diagonal (CSC)."""
-        return sparse.block_diag([self._C * d for d in self.D],
-                                 format="csc")
+        """C D_k per stage, block diagonal (CSC; its pattern fixed, the
+        values rescaled)."""
+        if self._pattern is None:
+            self._pattern = sparse.block_diag([self._C] * self.qp.N,
+                                              format="csc")
+            self._columns = np.repeat(np.arange(self._pattern.shape[1]),
+                                      np.diff(self._pattern.indptr))
+        matrix = self._pattern.copy()
+        matrix.data *= self.D.ravel()[self._columns]
+        return matrix
 
     def inputs_of(self, v):
         return self.U_ref + np.reshape(v, self.D.shape) * self.D
@@ -272,10 +317,13 @@ class SingleShootingBackend:
             result = self.solver.Solve(self.prog, np.zeros(self.v.size),
                                        self.options)
             U = self.inputs_of(result.GetSolution(self.v))
-            X = self._rollout(self.x0, U, params, qp.h, False)[0]
+            cost, _, X = self.evaluate(U, False)
         except (RuntimeError, np.linalg.LinAlgError) as error:
             raise SolverFailure(f"{self.solver.solver_id().name()}: "
                                 f"{error}") from error
+        if not np.isfinite(cost):  # SNOPT reports success on a NaN cost
+            raise SolverFailure(f"{self.solver.solver_id().name()}: "
+                                f"non-finite cost {cost}")
         return SolveResult(z=qp.stack(X, U), y=None,
                            success=result.is_success(),
                            iterations=self.evaluations,

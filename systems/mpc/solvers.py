@@ -14,10 +14,14 @@
   one sparse equality, the matrices only when they changed), solved by
   Drake's `OsqpSolver` (scaled variables, polished) or `ClarabelSolver`.
   The reference path for the QP.
-* ``ipopt``, ``snopt``: the full nonlinear program (RK4 defects as
-  nonlinear constraints, the least-squares cost as written), built once as
-  a `MathematicalProgram` in scaled deviations from the shifted plan and
-  solved to convergence every step (`NlpBackend`).
+* ``ipopt``, ``snopt``: the full nonlinear program, built once as a
+  `MathematicalProgram` and solved to convergence every step, warm-started
+  from the shifted plan: in single-shooting form, the inputs its only
+  unknowns, cost and gradient from compiled code
+  (`single_shooting.SingleShootingBackend`, what ``--mpc-solver`` runs);
+  `NlpBackend`, the multiple-shooting form (RK4 defects as nonlinear
+  constraints), is the reference it is checked against (4-6 times
+  slower).
 """
 
 
@@ -648,6 +652,10 @@ def make_backend(qp, solver):
     if solver in ("drake-osqp", "clarabel"):
         return DrakeQpBackend(qp, solver)
     if solver in NLP_SOLVERS:
-        return NlpBackend(qp, solver)
+        # Imported here: the module imports the models, which import this.
+        from bearing_formation.systems.mpc.single_shooting import (
+            SingleShootingBackend,
+        )
+        return SingleShootingBackend(qp, solver)
     raise ValueError(f"solver must be one of {', '.join(SOLVERS)}; "
                      f"got {solver!r}")
