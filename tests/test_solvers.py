@@ -13,6 +13,12 @@ from bearing_formation.systems.mpc.quadrotor_follower import (
     QuadrotorFollowerMpc,
 )
 from bearing_formation.systems.mpc.result import SolverFailure
+from bearing_formation.systems.mpc.single_shooting import (
+    SingleShootingBackend,
+    _input_box,
+    rollout_function,
+    stage_hessian_blocks,
+)
 from bearing_formation.systems.mpc.solvers import (
     DrakeQpBackend,
     NlpBackend,
@@ -273,3 +279,133 @@ def test_nlp_backend_steps_a_scenario_with_its_clearance_rows():
     run = built.simulate(0.002)
     assert run.mpc_stats["uav_follower"]["solves"] == 2
     assert run.mpc_stats["uav_follower"]["failures"] == 0
+
+
+@pytest.mark.parametrize("solver", NLP)
+@pytest.mark.parametrize("make", [_quadrotor, _unicycle])
+def test_single_shooting_reaches_the_converged_sqp(solver, make):
+    # The same optimum as the multiple-shooting program, to the solvers'
+    # tolerances (see SingleShootingBackend.DEFAULT_OPTIONS).
+    mpc, problem = make()
+    X, U = _converged_sqp(mpc, problem)
+    x0, params, reference = problem
+    qp = mpc.qp
+    nlp = SingleShootingBackend(qp, solver)
+    X_guess, U_guess = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    result = nlp.solve(qp.stack(X_guess, U_guess), None, x0, params,
+                       reference)
+    assert result.success
+    assert result.iterations > 0
+    X_ss, U_ss = qp.split(result.z)
+    atol = 1e-5 if solver == "ipopt" else 1e-4
+    np.testing.assert_allclose(U_ss, U, atol=atol)
+    np.testing.assert_allclose(X_ss, X, atol=atol)
+    assert qp.cost(X_ss, U_ss, reference) == pytest.approx(
+        qp.cost(X, U, reference), rel=1e-6)
+    # The states are the exact rollout of the inputs from x0.
+    np.testing.assert_array_equal(X_ss[0], x0)
+    np.testing.assert_allclose(
+        X_ss[1:], qp.model.rk4(X_ss[:-1], U_ss, params, qp.h, False)[0],
+        rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("make", [_quadrotor, _unicycle])
+def test_compiled_rollout_is_the_models_rk4(make):
+    mpc, (x0, params, reference) = make(horizon=6)
+    qp = mpc.qp
+    rng = np.random.default_rng(5)
+    U = mpc._guess(np.zeros(qp.n + 1), x0, reference)[1] + \
+        0.1 * rng.normal(size=(qp.N, qp.model.nu))
+    X, Ad, Bd = rollout_function(qp.model)(x0, U, params, qp.h, True)
+    x_next, Ad_ref, Bd_ref = qp.model.rk4(X[:-1], U, params, qp.h, True)
+    np.testing.assert_array_equal(X[0], x0)
+    np.testing.assert_allclose(X[1:], x_next, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(Ad, Ad_ref, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(Bd, Bd_ref, rtol=0, atol=1e-14)
+    # Any other model: one model.rk4 call a stage, the same numbers.
+    class Other:
+        def rk4(self, *args):
+            return qp.model.rk4(*args)
+    X2, Ad2, Bd2 = rollout_function(Other())(x0, U, params, qp.h, True)
+    np.testing.assert_allclose(X2, X, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(Ad2, Ad, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(Bd2, Bd, rtol=0, atol=1e-14)
+    assert rollout_function(Other())(x0, U, params, qp.h, False)[1] is None
+
+
+@pytest.mark.parametrize("scaling", SingleShootingBackend.SCALINGS)
+def test_single_shooting_cost_and_gradient(scaling):
+    # The Drake evaluator: the cost of the rolled-out plan, its AutoDiff
+    # gradient the adjoint sweep's, chained through the scaling.
+    mpc, (x0, params, reference) = _quadrotor(horizon=6)
+    qp = mpc.qp
+    nlp = SingleShootingBackend(qp, "ipopt", scaling=scaling)
+    nlp.x0, nlp.params, nlp.reference = x0, params, reference
+    rng = np.random.default_rng(4)
+    nlp.U_ref = mpc._guess(np.zeros(qp.n + 1), x0, reference)[1] + \
+        0.1 * rng.normal(size=(qp.N, qp.model.nu))
+    nlp.D = nlp._scale(nlp.U_ref)
+    evaluator = nlp.prog.GetAllCosts()[0].evaluator()
+    v = 0.1 * rng.normal(size=nlp.v.size)
+    U = nlp.inputs_of(v)
+    X, _, _ = rollout_function(qp.model)(x0, U, params, qp.h, False)
+    assert float(evaluator.Eval(v)[0]) == pytest.approx(
+        qp.cost(X, U, reference), rel=1e-12)
+    gradient = ExtractGradient(evaluator.Eval(InitializeAutoDiff(v)))[0]
+    numeric = np.array([
+        (float(evaluator.Eval(v + e)[0]) - float(evaluator.Eval(v - e)[0]))
+        / 2e-6 for e in 1e-6 * np.eye(v.size)])
+    np.testing.assert_allclose(gradient, numeric,
+                               atol=1e-5 * (1 + np.abs(numeric).max()))
+
+
+def test_stage_hessian_blocks_are_the_gauss_newton_hessians():
+    mpc, (x0, params, reference) = _quadrotor(horizon=5)
+    qp = mpc.qp
+    N, nx, nu = qp.N, qp.model.nx, qp.model.nu
+    U = mpc._guess(np.zeros(qp.n + 1), x0, reference)[1]
+    X, Ad, Bd = rollout_function(qp.model)(x0, U, params, qp.h, True)
+    _, Jx, Ju = qp.model.stage_residuals(X[:-1], U, reference)
+    _, JN = qp.model.terminal_residuals(X[-1], reference)
+    # J^T W J with J the residuals' Jacobian in the inputs (rolled out).
+    G = np.zeros((N + 1, nx, N * nu))
+    for k in range(N):
+        G[k + 1] = Ad[k] @ G[k]
+        G[k + 1][:, k * nu:(k + 1) * nu] += Bd[k]
+    H = np.zeros((N * nu, N * nu))
+    for k in range(N):
+        J = Jx[k] @ G[k]
+        J[:, k * nu:(k + 1) * nu] += Ju[k]
+        H += J.T @ (qp.W[:, None] * J)
+    J = JN @ G[N]
+    H += J.T @ (qp.WN[:, None] * J)
+    blocks = stage_hessian_blocks(Ad, Bd, Jx, Ju, qp.W, JN, qp.WN)
+    for k in range(N):
+        np.testing.assert_allclose(
+            blocks[k], H[k * nu:(k + 1) * nu, k * nu:(k + 1) * nu],
+            rtol=1e-10, atol=1e-10 * np.abs(H).max())
+
+
+def test_single_rows_become_input_bounds():
+    C = np.array([[2.0, 0.0], [0.0, -4.0], [1.0, 0.0]])
+    lower, upper = _input_box(C, np.array([-2.0, -8.0, -0.5]),
+                              np.array([4.0, np.inf, 3.0]))
+    # 2 u_0 in [-2, 4] and u_0 in [-0.5, 3]; -4 u_1 in [-8, inf).
+    np.testing.assert_array_equal(lower, [-0.5, -np.inf])
+    np.testing.assert_array_equal(upper, [2.0, 2.0])
+    mpc, _ = _quadrotor(horizon=3)
+    nlp = SingleShootingBackend(mpc.qp, "ipopt")
+    # The quadrotor's box on tau_x, tau_y and T: bounds; the rotor rows:
+    # the linear constraint.
+    assert nlp._C.shape == (4, 4)
+    np.testing.assert_array_equal(nlp._box[0], [-1, -1, -np.inf, 6])
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"solver": "cplex"}, "cplex"),
+    ({"scaling": "cholesky"}, "cholesky"),
+])
+def test_bad_single_shooting_settings_raise(kwargs, match):
+    mpc, _ = _quadrotor(horizon=4)
+    with pytest.raises(ValueError, match=match):
+        SingleShootingBackend(mpc.qp, **kwargs)

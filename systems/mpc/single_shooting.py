@@ -178,20 +178,18 @@ class SingleShootingBackend:
     #: Options a solver gets unless ``options`` say otherwise (measured on
     #: recorded uav-uav steps, see the README). IPOPT: SPRAL as in
     #: `NlpBackend`; the problem scaled already (IPOPT's gradient scaling
-    #: would make the scaled Hessian about 1/100 instead of the identity the
-    #: limited-memory Hessian starts from); 20 pairs of that Hessian (its 6
-    #: by default: 23 evaluations instead of 19); the start, the shifted
-    #: plan, pushed 1e-6 into the bounds instead of 1e-2 (17.5 instead of
-    #: 20); tol 1e-7 on this scaling leaves the solutions as close to the
-    #: exact ones as the multiple-shooting program's. SNOPT: the linear
-    #: rows feasible to 1e-9 (at 1e-6, after SNOPT's own scaling, the rotor
-    #: limits were violated by 2e-5 and the inputs 1e-2 from the optimum),
-    #: optimality 1e-8.
+    #: would make the scaled Hessian about 1/100 of the identity); 20 pairs
+    #: in the limited-memory Hessian (6 by default: 65 evaluations instead
+    #: of 24 at the median); the start, the shifted plan, pushed 1e-6 into
+    #: the bounds instead of 1e-2 (17.5 evaluations instead of 20 on the
+    #: first steps); tol 1e-7 on this scaling leaves the solutions as close
+    #: to the exact ones as the multiple-shooting program's (1e-6: 10 %
+    #: faster, 6e-6 off). SNOPT: the linear rows feasible to 1e-9 (at 1e-6,
+    #: after SNOPT's own scaling, the rotor limits were violated by 2e-5
+    #: and the inputs 1e-2 from the optimum), optimality 1e-8.
     DEFAULT_OPTIONS = {
         "ipopt": {"print_level": 0, "spral_scaling": "none",
                   "spral_nemin": 2, "nlp_scaling_method": "none",
-                  "limited_memory_initialization": "constant",
-                  "limited_memory_init_val": 1.0,
                   "limited_memory_max_history": 20, "tol": 1e-7,
                   "bound_push": 1e-6, "bound_frac": 1e-6,
                   "slack_bound_push": 1e-6, "slack_bound_frac": 1e-6},
