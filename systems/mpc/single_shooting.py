@@ -157,10 +157,14 @@ class SingleShootingBackend:
     low rank (on recorded uav-uav steps its eigenvalues are 1 to 316, 18
     of them above 1.5); "diagonal" (SNOPT's) 1/sqrt of the diagonal of the
     Gauss-Newton Hessian H_kk (`stage_hessian_blocks`; eigenvalues 0.1 to
-    45); "none". Whitening each stage's block, or the 10-30 largest
-    eigen-directions of the whole Hessian (with auxiliary variables, to
-    keep the rows sparse), did not reduce IPOPT's iterations: its
-    barrier's path sets them. Rows of the input constraint on one input
+    45); "none". Whitening each stage's block did not reduce the
+    iterations. Whitening the 20 largest eigen-directions of the whole
+    Hessian as well (U - U_ref = D (I + V M V^T) v, w = V^T v extra
+    unknowns so that the rows stay sparse but for r dense columns) did on
+    the run's hard second half (IPOPT 11 evaluations instead of 34, SNOPT
+    13 instead of 95; none on the first steps), but the dense columns and
+    rows made each SPRAL factorisation 5 ms and each SNOPT iteration 5 ms:
+    290 and 160 ms a step. Rows of the input constraint on one input
     are bounds on v, the others one sparse linear constraint (C D_k per
     stage); as bounds through the rotor rows' inverse the Hessian in v
     was so badly conditioned that IPOPT took 104 iterations instead of 17.
