@@ -150,24 +150,34 @@ def test_unknown_drake_qp_solver_raises():
 
 @pytest.mark.parametrize("solver", NLP)
 @pytest.mark.parametrize("make", [_quadrotor, _unicycle])
-def test_nlp_backends_reach_the_converged_sqp(solver, make):
+@pytest.mark.parametrize("backend", [NlpBackend, SingleShootingBackend])
+def test_nlp_backends_reach_the_converged_sqp(solver, make, backend):
     mpc, problem = make()
     X, U = _converged_sqp(mpc, problem)
     x0, params, reference = problem
     qp = mpc.qp
-    nlp = NlpBackend(qp, solver)
+    nlp = backend(qp, solver)
     X_guess, U_guess = mpc._guess(np.zeros(qp.n + 1), x0, reference)
     result = nlp.solve(qp.stack(X_guess, U_guess), None, x0, params,
                        reference)
     assert result.success
     X_nlp, U_nlp = qp.split(result.z)
-    # IPOPT stops at a KKT error of 1e-8, SNOPT at a relative optimality
-    # of 1e-6 (on inputs of order 1 to 15: torques, thrust, speeds).
-    atol = 1e-5 if solver == "ipopt" else 1e-3
+    # IPOPT stops at a KKT error of 1e-8 (1e-7 in the single-shooting
+    # program's scaling), SNOPT at a relative optimality of 1e-6 (1e-8 and
+    # its rows feasible to 1e-9 there), on inputs of order 1 to 15
+    # (torques, thrust, speeds).
+    single = backend is SingleShootingBackend
+    atol = 1e-5 if solver == "ipopt" else (1e-4 if single else 1e-3)
     np.testing.assert_allclose(U_nlp, U, atol=atol)
     np.testing.assert_allclose(X_nlp, X, atol=atol)
     assert qp.cost(X_nlp, U_nlp, reference) == pytest.approx(
         qp.cost(X, U, reference), rel=1e-6)
+    if single:  # the states: the exact rollout of the inputs from x0
+        assert result.iterations > 0
+        np.testing.assert_array_equal(X_nlp[0], x0)
+        np.testing.assert_allclose(
+            X_nlp[1:], qp.model.rk4(X_nlp[:-1], U_nlp, params, qp.h,
+                                    False)[0], rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("solver", NLP)
@@ -279,34 +289,6 @@ def test_nlp_backend_steps_a_scenario_with_its_clearance_rows():
     run = built.simulate(0.002)
     assert run.mpc_stats["uav_follower"]["solves"] == 2
     assert run.mpc_stats["uav_follower"]["failures"] == 0
-
-
-@pytest.mark.parametrize("solver", NLP)
-@pytest.mark.parametrize("make", [_quadrotor, _unicycle])
-def test_single_shooting_reaches_the_converged_sqp(solver, make):
-    # The same optimum as the multiple-shooting program, to the solvers'
-    # tolerances (see SingleShootingBackend.DEFAULT_OPTIONS).
-    mpc, problem = make()
-    X, U = _converged_sqp(mpc, problem)
-    x0, params, reference = problem
-    qp = mpc.qp
-    nlp = SingleShootingBackend(qp, solver)
-    X_guess, U_guess = mpc._guess(np.zeros(qp.n + 1), x0, reference)
-    result = nlp.solve(qp.stack(X_guess, U_guess), None, x0, params,
-                       reference)
-    assert result.success
-    assert result.iterations > 0
-    X_ss, U_ss = qp.split(result.z)
-    atol = 1e-5 if solver == "ipopt" else 1e-4
-    np.testing.assert_allclose(U_ss, U, atol=atol)
-    np.testing.assert_allclose(X_ss, X, atol=atol)
-    assert qp.cost(X_ss, U_ss, reference) == pytest.approx(
-        qp.cost(X, U, reference), rel=1e-6)
-    # The states are the exact rollout of the inputs from x0.
-    np.testing.assert_array_equal(X_ss[0], x0)
-    np.testing.assert_allclose(
-        X_ss[1:], qp.model.rk4(X_ss[:-1], U_ss, params, qp.h, False)[0],
-        rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("make", [_quadrotor, _unicycle])

@@ -34,11 +34,16 @@ from bearing_formation.systems.mpc.kernels import (
 from bearing_formation.systems.mpc.result import SolveResult, SolverFailure
 
 
+#: Models with a compiled rollout (`_rollout`'s ``kind``).
+_QUADROTOR, _UNICYCLE = 0, 1
+
+
 @njit(cache=True)
-def _quadrotor_rollout(x0, U, leader_velocity, distance, constants, h,
-                       starts, columns, jacobians):
-    """X (N+1, nx) from x0 and the inputs U, with Ad, Bd (the model's
-    `_rk4` one stage at a time, its buffers allocated once)."""
+def _rollout(kind, x0, U, leader_velocity, distance, constants, h, starts,
+             columns, jacobians):
+    """X (N+1, nx) from x0 and the inputs U, with Ad, Bd: the model's RK4
+    (`kernels.rk4_wave` around its compiled derivatives, as its `_rk4`)
+    one stage at a time, the buffers allocated once."""
     N, nx = U.shape[0], x0.size
     X = np.empty((N + 1, nx))
     X[0] = x0
@@ -47,29 +52,15 @@ def _quadrotor_rollout(x0, U, leader_velocity, distance, constants, h,
     for k in range(N):
         points[0] = X[k]
         for i in range(4):
-            quadrotor_follower._derivatives(
-                points[0], U[k], stage(leader_velocity, k),
-                stage(distance, k), constants, f[0], A[0], B[0], jacobians)
-            rk4_wave(i, h, X, k, 1, buffers, starts, columns, jacobians)
-        X[k + 1] = buffers[0][k]
-    return X, buffers[1], buffers[2]
-
-
-@njit(cache=True)
-def _unicycle_rollout(x0, U, leader_velocity, distance, h, starts, columns,
-                      jacobians):
-    """`_quadrotor_rollout` for the unicycle model."""
-    N, nx = U.shape[0], x0.size
-    X = np.empty((N + 1, nx))
-    X[0] = x0
-    buffers = rk4_buffers(X[:N], U.shape[1], jacobians)
-    points, f, A, B = buffers[3], buffers[4], buffers[5], buffers[6]
-    for k in range(N):
-        points[0] = X[k]
-        for i in range(4):
-            unicycle_follower._derivatives(
-                points[0], U[k], stage(leader_velocity, k),
-                stage(distance, k), f[0], A[0], B[0], jacobians)
+            if kind == _QUADROTOR:
+                quadrotor_follower._derivatives(
+                    points[0], U[k], stage(leader_velocity, k),
+                    stage(distance, k), constants, f[0], A[0], B[0],
+                    jacobians)
+            else:
+                unicycle_follower._derivatives(
+                    points[0], U[k], stage(leader_velocity, k),
+                    stage(distance, k), f[0], A[0], B[0], jacobians)
             rk4_wave(i, h, X, k, 1, buffers, starts, columns, jacobians)
         X[k + 1] = buffers[0][k]
     return X, buffers[1], buffers[2]
@@ -88,16 +79,15 @@ def rollout_function(model):
                 np.ascontiguousarray(params["leader_velocity"], dtype=float),
                 np.ascontiguousarray(params["distance"][:, 0], dtype=float))
 
-    if isinstance(base, quadrotor_follower.QuadrotorFollowerModel):
+    kinds = ((quadrotor_follower.QuadrotorFollowerModel, _QUADROTOR),
+             (unicycle_follower.UnicycleFollowerModel, _UNICYCLE))
+    kind = next((k for cls, k in kinds if isinstance(base, cls)), None)
+    if kind is not None:
+        constants = base._constants if kind == _QUADROTOR else np.zeros(0)
+
         def rollout(x0, U, params, h, jacobians):
-            return _quadrotor_rollout(*arrays(x0, U, params),
-                                      base._constants, h, *base._A_rows,
-                                      jacobians)
-        return rollout
-    if isinstance(base, unicycle_follower.UnicycleFollowerModel):
-        def rollout(x0, U, params, h, jacobians):
-            return _unicycle_rollout(*arrays(x0, U, params), h,
-                                     *base._A_rows, jacobians)
+            return _rollout(kind, *arrays(x0, U, params), constants, h,
+                            *base._A_rows, jacobians)
         return rollout
 
     def rollout(x0, U, params, h, jacobians):
