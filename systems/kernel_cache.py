@@ -21,7 +21,7 @@ _ROOT = os.path.dirname(os.path.abspath(__file__))
 KERNEL_FILES = tuple(os.path.join(_ROOT, *name.split("/")) for name in (
     "quadrotor.py", "tracking.py", "mpc/kernels.py", "mpc/clearance.py",
     "mpc/follower_inputs.py", "mpc/quadrotor_follower.py",
-    "mpc/unicycle_follower.py"))
+    "mpc/rk4_generated.py", "mpc/unicycle_follower.py"))
 _checked = False
 
 

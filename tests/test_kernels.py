@@ -348,6 +348,24 @@ def test_compiled_rk4_is_the_chain_rule_through_the_four_stages(kind):
     assert np.all(B[:, ~model.B_pattern] == 0.0)
 
 
+def test_generated_rk4_sensitivities_are_up_to_date():
+    # The committed module is what the generator writes from the models'
+    # current patterns (run `python -m
+    # bearing_formation.systems.mpc.generate_rk4` after changing one).
+    from bearing_formation.systems.mpc import generate_rk4
+    with open(generate_rk4.OUTPUT) as file:
+        assert file.read() == generate_rk4.generated_source()
+
+
+def test_generated_sensitivity_source_covers_the_pattern_only():
+    from bearing_formation.systems.mpc.generate_rk4 import sensitivity_source
+    pattern = np.array([[1, 0], [1, 1]], dtype=bool)
+    source = sensitivity_source("f", pattern, 1)
+    # The products over the nonzeros, none over the structural zero.
+    assert "a0_0 = w[0]" in source and "a1_0 = w[3]" in source
+    assert "a1_1 = w[4]" in source and "a0_1" not in source
+
+
 def test_gauss_newton_blocks_are_the_dense_products():
     from bearing_formation.systems.mpc.kernels import (
         gauss_newton, pattern_rows)

@@ -20,7 +20,7 @@ A prediction model provides, for stacked stages (arrays of shape (M, ...)):
 ``residual_u_pattern (nr, nu)``, ``terminal_x_pattern (nr_terminal, nx)``;
 ``dynamics(x, u, p)``; ``dynamics_jacobians(x, u, p) -> (A, B)``;
 ``rk4(x, u, p, h, jacobians) -> (x_next, Ad, Bd)`` (compiled: one RK4 step
-with its exact sensitivities, `kernels.rk4_wave`);
+with its exact sensitivities, `rk4_generated`);
 ``stage_residuals(x, u, ref, jacobians=True, extra_rows=0) -> (r, Jx,
 Ju)`` (Jx, Ju empty without ``jacobians``; ``extra_rows`` rows more at
 the end, r unset and the Jacobians zero there, for a wrapper such as
@@ -376,9 +376,9 @@ class MultipleShootingQp:
 def flop_counts(qp):
     """Floating-point operations of one full real-time iteration of `qp`
     (Jacobians refreshed, one Riccati factorisation, one solve), in MFLOP,
-    by part: ``sensitivities`` (the RK4 chain rule through the four stages:
-    the products A_i J_{i-1} dense by BLAS from nx = `kernels.BLAS_SIZE`,
-    over the structural nonzeros of the continuous Jacobian A below),
+    by part: ``sensitivities`` (the RK4 chain rule through the four stages,
+    `rk4_generated`: the products A_i J_{i-1} over the structural nonzeros
+    of the continuous Jacobian A),
     ``gauss_newton`` (J^T W J and J^T W r over the residual rows'
     nonzeros), ``factor`` (`kernels.riccati_factor`: the congruence
     [B A]^T P [B A], dense by BLAS from `BLAS_SIZE`, over the nonzeros of
@@ -392,7 +392,7 @@ def flop_counts(qp):
     nx, nu = model.nx, model.nu
     nz = nx + nu
     dense = nx >= BLAS_SIZE
-    nnz_A = nx * nx if dense else int(np.count_nonzero(model.A_pattern))
+    nnz_A = int(np.count_nonzero(model.A_pattern))
     # J_i = [A_i | B_i] + c h A_i J_{i-1} (3 products, 3 updates) and
     # h/6 (J_1 + 2 J_2 + 2 J_3 + J_4) + I.
     sensitivities = 3 * (2 * nnz_A * nz + 2 * nx * nz) + 8 * nx * nz

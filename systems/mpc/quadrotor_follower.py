@@ -14,13 +14,10 @@ from bearing_formation.systems.mpc.follower_inputs import (
     quadrotor_problem,
 )
 from bearing_formation.systems.mpc.kernels import (
-    RK4_CHUNK,
-    pattern_rows,
-    rk4_buffers,
-    rk4_wave,
     stage,
     stage_arrays,
 )
+from bearing_formation.systems.mpc.rk4_generated import quadrotor_sensitivity
 from bearing_formation.systems.quadrotor import QuadrotorParams
 
 # Prediction state x = [g (3), v (3), w (3), rpy (3)]; input u = [tau, T].
@@ -187,24 +184,37 @@ def _dynamics_jacobians(x, u, leader_velocity, distance, constants):
 
 
 @njit(cache=True)
-def _rk4(x, u, leader_velocity, distance, constants, h, starts, columns,
-         jacobians):
-    """One RK4 step of every stage: (x_next, Ad, Bd) (see
-    `kernels.rk4_wave`)."""
-    buffers = rk4_buffers(x, u.shape[1], jacobians)
-    points, f, A, B = buffers[3], buffers[4], buffers[5], buffers[6]
-    for first in range(0, x.shape[0], RK4_CHUNK):
-        count = min(RK4_CHUNK, x.shape[0] - first)
-        points[:count] = x[first:first + count]
+def _rk4(x, u, leader_velocity, distance, constants, h, jacobians):
+    """One RK4 step of every stage: (x_next, Ad, Bd), the sensitivities by
+    `rk4_generated.quadrotor_sensitivity` (empty without ``jacobians``)."""
+    M, nx, nu = x.shape[0], 12, 4
+    K = M if jacobians else 0
+    x_next, Ad, Bd = np.empty((M, nx)), np.empty((K, nx, nx)), \
+        np.empty((K, nx, nu))
+    # [A | B], J_1 and J_3, J_2 and their weighted sum, one after the
+    # other (`rk4_generated`).
+    work = np.zeros(4 * nx * (nx + nu))
+    F = work[:nx * (nx + nu)].reshape(nx, nx + nu)
+    A, B = F[:, :nx], F[:, nx:]
+    point, f, k_sum = np.empty(nx), np.empty(nx), np.empty(nx)
+    for k in range(M):
+        v, d, uk = stage(leader_velocity, k), stage(distance, k), u[k]
+        for j in range(nx):
+            point[j] = x[k, j]
         for i in range(4):
-            for s in range(count):
-                k, a = first + s, s if jacobians else 0
-                _derivatives(points[s], u[k], stage(leader_velocity, k),
-                             stage(distance, k), constants, f[s], A[a], B[a],
-                             jacobians)
-            rk4_wave(i, h, x, first, count, buffers, starts, columns,
-                     jacobians)
-    return buffers[0], buffers[1], buffers[2]
+            _derivatives(point, uk, v, d, constants, f, A, B, jacobians)
+            # k_1 + 2 k_2 + 2 k_3 + k_4 and the next point (by hand: a
+            # call with these arrays costs more than its arithmetic).
+            c = 0.5 * h if i < 2 else h
+            weight = 1.0 if i == 0 or i == 3 else 2.0
+            for j in range(nx):
+                k_sum[j] = (k_sum[j] if i > 0 else 0.0) + weight * f[j]
+                point[j] = x[k, j] + c * f[j]
+            if jacobians:
+                quadrotor_sensitivity(i, h, work, Ad, Bd, k)
+        for j in range(nx):
+            x_next[k, j] = x[k, j] + (h / 6.0) * k_sum[j]
+    return x_next, Ad, Bd
 
 
 @njit(cache=True)
@@ -333,7 +343,6 @@ class QuadrotorFollowerModel:
         A[RPY, W] = True
         A[RPY, RPY.start:RPY.start + 2] = True
         self.A_pattern = A
-        self._A_rows = pattern_rows(A)
         B = np.zeros((12, 4), dtype=bool)
         B[V, 3] = True
         B[W, 0:3] = np.eye(3, dtype=bool)
@@ -355,8 +364,7 @@ class QuadrotorFollowerModel:
         """One RK4 step of length h per stage: (x_next, Ad, Bd), Ad and Bd
         the exact Jacobians of the discrete map (empty without
         ``jacobians``)."""
-        return _rk4(*stage_arrays(x, u, p), self._constants, h,
-                    *self._A_rows, jacobians)
+        return _rk4(*stage_arrays(x, u, p), self._constants, h, jacobians)
 
     def stage_residuals(self, x, u, ref, jacobians=True, extra_rows=0):
         """r = [g* - g, v_ref - v, w_l - w, rpy_l - rpy, act_l - u,
