@@ -126,12 +126,12 @@ def test_solver_backends_and_a_skipped_one(report, monkeypatch):
 
 def test_flops_of_the_full_rti(report):
     # The estimate: about 0.8 MFLOP for the Riccati factorisation
-    # of nx = 12, nu = 4, N = 80, the sensitivities about the same; the
-    # kernels do their products dense by BLAS (`ocp.flop_counts`): the
-    # factor's congruence 0.86 of its 1.02, the sensitivities 1.32.
+    # of nx = 12, nu = 4, N = 80, the sensitivities about the same
+    # (`ocp.flop_counts`): the factor dense by BLAS, its congruence 0.86 of
+    # its 1.02; the sensitivities over A's 66 structural nonzeros, 0.72.
     quadrotor = report["flops"]["quadrotor"]
     assert 0.8 < quadrotor["factor_mflop"] < 1.1
-    assert 0.8 < quadrotor["sensitivities_mflop"] < 1.4
+    assert 0.6 < quadrotor["sensitivities_mflop"] < 0.8
     assert quadrotor["solve_mflop"] < quadrotor["factor_mflop"]
     for kind, (nx, nu) in (("quadrotor", (12, 4)), ("unicycle", (4, 2))):
         row = report["flops"][kind]
