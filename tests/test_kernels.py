@@ -366,6 +366,35 @@ def test_generated_sensitivity_source_covers_the_pattern_only():
     assert "a1_1 = w[4]" in source and "a0_1" not in source
 
 
+def test_generated_sensitivity_is_the_chain_rule_for_any_pattern():
+    # The generator on a pattern no model has: the four evaluations give
+    # [Ad | Bd] = [I | 0] + h/6 (J_1 + 2 J_2 + 2 J_3 + J_4).
+    from bearing_formation.systems.mpc.generate_rk4 import (
+        DECORATOR, sensitivity_source)
+    rng = np.random.default_rng(7)
+    nx, nu, h = 5, 2, 0.05
+    pattern = rng.random((nx, nx)) < 0.5
+    pattern[-1] = False  # a row without nonzeros
+    namespace = {}
+    exec("from numba import njit\n" + sensitivity_source(
+        "f", pattern, nu).replace(DECORATOR, "@njit"), namespace)
+    w = np.zeros(4 * nx * (nx + nu))
+    Ad, Bd = np.zeros((2, nx, nx)), np.zeros((2, nx, nu))
+    J, S = None, np.zeros((nx, nx + nu))
+    for i, (c, weight) in enumerate(((0, 1), (h / 2, 2), (h / 2, 2), (h, 1))):
+        A = np.where(pattern, rng.normal(size=(nx, nx)), 0.0)
+        F = np.hstack([A, rng.normal(size=(nx, nu))])
+        w[:F.size] = F.ravel()
+        namespace["f"](i, h, w, Ad, Bd, 1)
+        J = F if J is None else F + c * A @ J
+        S += weight * J
+    np.testing.assert_allclose(Ad[1], np.eye(nx) + h / 6 * S[:, :nx],
+                               rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(Bd[1], h / 6 * S[:, nx:], rtol=1e-14,
+                               atol=1e-15)
+    assert not Ad[0].any() and not Bd[0].any()  # only stage k written
+
+
 def test_gauss_newton_blocks_are_the_dense_products():
     from bearing_formation.systems.mpc.kernels import (
         gauss_newton, pattern_rows)
