@@ -397,7 +397,7 @@ def test_generated_sensitivity_is_the_chain_rule_for_any_pattern():
 
 def test_gauss_newton_blocks_are_the_dense_products():
     from bearing_formation.systems.mpc.kernels import (
-        gauss_newton, pattern_rows)
+        gauss_newton, pattern_products)
     rng = np.random.default_rng(8)
     M, nr, nx, nu = 5, 6, 4, 2
     x_pattern = rng.random((nr, nx)) < 0.5
@@ -407,9 +407,8 @@ def test_gauss_newton_blocks_are_the_dense_products():
     r = rng.normal(size=(M, nr))
     W = rng.random(nr)
     W[2] = 0.0  # a row of weight zero (an undirected edge's K, off)
-    gx, gu, Hxx, Hxu, Huu = gauss_newton(
-        Jx, Ju, r, W, *pattern_rows(x_pattern), *pattern_rows(u_pattern),
-        True)
+    products = pattern_products(x_pattern, u_pattern, W)
+    gx, gu, Hxx, Hxu, Huu = gauss_newton(Jx, Ju, r, W, products, True)
     J = np.concatenate([Jx, Ju], axis=2)
     WJ = W[None, :, None] * J
     H = J.transpose(0, 2, 1) @ WJ
@@ -419,9 +418,7 @@ def test_gauss_newton_blocks_are_the_dense_products():
     np.testing.assert_allclose(Hxx, H[:, :nx, :nx], atol=1e-14)
     np.testing.assert_allclose(Hxu, H[:, :nx, nx:], atol=1e-14)
     np.testing.assert_allclose(Huu, H[:, nx:, nx:], atol=1e-14)
-    gradient_only = gauss_newton(
-        Jx, Ju, r, W, *pattern_rows(x_pattern), *pattern_rows(u_pattern),
-        False)
+    gradient_only = gauss_newton(Jx, Ju, r, W, products, False)
     np.testing.assert_array_equal(gradient_only[0], gx)
     assert gradient_only[2].shape[0] == 0
 
@@ -488,7 +485,7 @@ def test_linearized_vectors_are_gauss_newton_then_the_qp_vectors(hessian):
     """The fused call equals its parts: `gauss_newton` of the stages and of
     the terminal rows, then `qp_vectors`, bit for bit."""
     from bearing_formation.systems.mpc.kernels import (
-        gauss_newton, linearized_vectors, pattern_rows, qp_vectors)
+        gauss_newton, linearized_vectors, pattern_products, qp_vectors)
     rng = np.random.default_rng(4)
     M, nr, nt, nx, nu, nc = 5, 6, 3, 4, 2, 3
     x_pattern = rng.random((nr, nx)) < 0.6
@@ -503,17 +500,18 @@ def test_linearized_vectors_are_gauss_newton_then_the_qp_vectors(hessian):
     X_next, x0 = rng.normal(size=(M, nx)), rng.normal(size=nx)
     C = rng.normal(size=(nc, nu))
     lo, hi = -rng.random(nc), rng.random(nc)
-    stage_rows = pattern_rows(x_pattern) + pattern_rows(u_pattern)
-    terminal_rows = pattern_rows(t_pattern) + pattern_rows(
-        np.zeros((nt, 0), dtype=bool))
+    stage_products = pattern_products(x_pattern, u_pattern, W)
+    terminal_products = pattern_products(
+        t_pattern, np.zeros((nt, 0), dtype=bool), WN)
     n, m = (M + 1) * nx + M * nu, (M + 1) * nx + M * nc
     q, lower, upper = np.zeros(n), np.zeros(m), np.zeros(m)
     z, Hxx, Hxu, Huu, HN = linearized_vectors(
-        x0, X, U, X_next, r, Jx, Ju, rN, JN, W, WN, stage_rows,
-        terminal_rows, hessian, C, lo, hi, q, lower, upper)
-    gx, gu, *H = gauss_newton(Jx, Ju, r, W, *stage_rows, hessian)
+        x0, X, U, X_next, r, Jx, Ju, rN, JN, W, WN, stage_products,
+        terminal_products, hessian, C, lo, hi, q, lower, upper)
+    gx, gu, *H = gauss_newton(Jx, Ju, r, W, stage_products, hessian)
     gN, _, HN_ref, _, _ = gauss_newton(JN[None], np.zeros((1, nt, 0)),
-                                       rN[None], WN, *terminal_rows, hessian)
+                                       rN[None], WN, terminal_products,
+                                       hessian)
     q2, lower2, upper2 = np.zeros(n), np.zeros(m), np.zeros(m)
     z2 = qp_vectors(x0, X, U, X_next, gx, gu, gN[0], C, lo, hi, q2, lower2,
                     upper2)

@@ -35,52 +35,60 @@ def stage(values, k):
     return values[k] if values.shape[0] > 1 else values[0]
 
 
-def pattern_rows(pattern):
-    """(starts (n + 1,), columns) of a boolean matrix's nonzeros by row
-    (compressed rows), for the compiled sparse products."""
-    pattern = np.asarray(pattern, dtype=bool)
-    starts = np.concatenate([[0], np.cumsum(pattern.sum(axis=1))])
-    return starts.astype(np.int64), np.nonzero(pattern)[1].astype(np.int64)
+def pattern_products(x_pattern, u_pattern, weights):
+    """The products Gauss-Newton forms over the residual rows' structural
+    nonzeros (boolean x_pattern (nr, nx), u_pattern (nr, nu)), as int64
+    lists for `gauss_newton`: [row, column] of gx and of gu, [row, a, b] of
+    Hxx, Hxu and Huu, in row order, rows of zero weight (nr,) left out.
+    One flat loop a list: loops over each row's few nonzeros cost a
+    mispredicted branch each."""
+    x_pattern = np.asarray(x_pattern, dtype=bool)
+    u_pattern = np.asarray(u_pattern, dtype=bool)
+    lists = ([], [], [], [], [])
+    for q in np.nonzero(np.asarray(weights) != 0.0)[0]:
+        xs, us = np.nonzero(x_pattern[q])[0], np.nonzero(u_pattern[q])[0]
+        for lst, entries in zip(lists, (
+                [(q, c) for c in xs], [(q, c) for c in us],
+                [(q, a, b) for a in xs for b in xs],
+                [(q, a, b) for a in xs for b in us],
+                [(q, a, b) for a in us for b in us])):
+            lst += entries
+    return tuple(np.array(lst, dtype=np.int64).reshape(-1, width)
+                 for lst, width in zip(lists, (2, 2, 3, 3, 3)))
 
 
 @njit(cache=True)
-def gauss_newton(Jx, Ju, r, W, x_starts, x_columns, u_starts, u_columns,
-                 hessian):
+def gauss_newton(Jx, Ju, r, W, products, hessian):
     """The Gauss-Newton blocks of the stage costs 1/2 sum_r W_r r_r^2:
     g = J^T W r per stage (gx (M, nx), gu (M, nu)) and, with ``hessian``,
     H = J^T W J (Hxx (M, nx, nx), Hxu (M, nx, nu), Huu (M, nu, nu); none
-    without), over each residual row's structural nonzeros (compressed
-    rows of the x and u patterns)."""
+    without), over the residual rows' structural nonzeros
+    (`pattern_products` of W's rows: a row of zero weight adds nothing)."""
     M, nr, nx = Jx.shape
     nu = Ju.shape[2]
     K = M if hessian else 0
     gx, gu = np.zeros((M, nx)), np.zeros((M, nu))
     Hxx, Hxu = np.zeros((K, nx, nx)), np.zeros((K, nx, nu))
     Huu = np.zeros((K, nu, nu))
+    x_list, u_list, xx_list, xu_list, uu_list = products
     for k in range(M):
-        for q in range(nr):
-            w = W[q]
-            if w == 0.0:
-                continue
-            for n in range(x_starts[q], x_starts[q + 1]):
-                gx[k, x_columns[n]] += r[k, q] * (w * Jx[k, q, x_columns[n]])
-            for n in range(u_starts[q], u_starts[q + 1]):
-                gu[k, u_columns[n]] += r[k, q] * (w * Ju[k, q, u_columns[n]])
-            if not hessian:
-                continue
-            for n in range(x_starts[q], x_starts[q + 1]):
-                a = x_columns[n]
-                for m in range(x_starts[q], x_starts[q + 1]):
-                    b = x_columns[m]
-                    Hxx[k, a, b] += Jx[k, q, a] * (w * Jx[k, q, b])
-                for m in range(u_starts[q], u_starts[q + 1]):
-                    b = u_columns[m]
-                    Hxu[k, a, b] += Jx[k, q, a] * (w * Ju[k, q, b])
-            for n in range(u_starts[q], u_starts[q + 1]):
-                a = u_columns[n]
-                for m in range(u_starts[q], u_starts[q + 1]):
-                    b = u_columns[m]
-                    Huu[k, a, b] += Ju[k, q, a] * (w * Ju[k, q, b])
+        for n in range(x_list.shape[0]):
+            q, c = x_list[n, 0], x_list[n, 1]
+            gx[k, c] += r[k, q] * (W[q] * Jx[k, q, c])
+        for n in range(u_list.shape[0]):
+            q, c = u_list[n, 0], u_list[n, 1]
+            gu[k, c] += r[k, q] * (W[q] * Ju[k, q, c])
+        if not hessian:
+            continue
+        for n in range(xx_list.shape[0]):
+            q, a, b = xx_list[n, 0], xx_list[n, 1], xx_list[n, 2]
+            Hxx[k, a, b] += Jx[k, q, a] * (W[q] * Jx[k, q, b])
+        for n in range(xu_list.shape[0]):
+            q, a, b = xu_list[n, 0], xu_list[n, 1], xu_list[n, 2]
+            Hxu[k, a, b] += Jx[k, q, a] * (W[q] * Ju[k, q, b])
+        for n in range(uu_list.shape[0]):
+            q, a, b = uu_list[n, 0], uu_list[n, 1], uu_list[n, 2]
+            Huu[k, a, b] += Ju[k, q, a] * (W[q] * Ju[k, q, b])
     return gx, gu, Hxx, Hxu, Huu
 
 
@@ -119,24 +127,21 @@ def qp_vectors(x0, X, U, X_next, gx, gu, gN, C, input_lower, input_upper,
 
 @njit(cache=True)
 def linearized_vectors(x0, X, U, X_next, r, Jx, Ju, rN, JN, W, WN,
-                       stage_rows, terminal_rows, hessian, C, input_lower,
-                       input_upper, q, lower, upper):
+                       stage_products, terminal_products, hessian, C,
+                       input_lower, input_upper, q, lower, upper):
     """`gauss_newton` of the stages and of the terminal residuals (rN, JN
     (nr_terminal, nx)), then `qp_vectors` (q, lower, upper written in
     place), in one call: (z_bar, Hxx, Hxu, Huu, HN (1, nx, nx)), the Hessian
     blocks without stages without ``hessian``."""
-    gx, gu, Hxx, Hxu, Huu = gauss_newton(Jx, Ju, r, W, stage_rows[0],
-                                         stage_rows[1], stage_rows[2],
-                                         stage_rows[3], hessian)
+    gx, gu, Hxx, Hxu, Huu = gauss_newton(Jx, Ju, r, W, stage_products,
+                                         hessian)
     nt, nx = JN.shape
     JN3 = np.empty((1, nt, nx))
     JN3[0] = JN
     r3 = np.empty((1, nt))
     r3[0] = rN
     gN, _, HN, _, _ = gauss_newton(JN3, np.zeros((1, nt, 0)), r3, WN,
-                                   terminal_rows[0], terminal_rows[1],
-                                   terminal_rows[2], terminal_rows[3],
-                                   hessian)
+                                   terminal_products, hessian)
     z = qp_vectors(x0, X, U, X_next, gx, gu, gN[0], C, input_lower,
                    input_upper, q, lower, upper)
     return z, Hxx, Hxu, Huu, HN

@@ -38,7 +38,7 @@ import scipy.sparse as sparse
 from bearing_formation.systems.mpc.kernels import (
     BLAS_SIZE,
     linearized_vectors,
-    pattern_rows,
+    pattern_products,
 )
 
 
@@ -168,11 +168,13 @@ class MultipleShootingQp:
         self.u_offsets = (N + 1) * nx + np.arange(N) * nu
         self._build_hessian_layout()
         self._build_constraint_layout(C)
-        # Compressed rows of the residual Jacobians (`kernels.gauss_newton`).
-        self._stage_rows = pattern_rows(model.residual_x_pattern) + \
-            pattern_rows(model.residual_u_pattern)
-        self._terminal_rows = pattern_rows(model.terminal_x_pattern) + \
-            pattern_rows(np.zeros((model.nr_terminal, 0), dtype=bool))
+        # The residual Jacobians' products (`kernels.gauss_newton`; the
+        # weights are fixed from here on).
+        self._stage_products = pattern_products(
+            model.residual_x_pattern, model.residual_u_pattern, self.W)
+        self._terminal_products = pattern_products(
+            model.terminal_x_pattern,
+            np.zeros((model.nr_terminal, 0), dtype=bool), self.WN)
         self.lower = np.zeros(m)
         self.upper = np.zeros(m)
         self._C = C
@@ -292,7 +294,7 @@ class MultipleShootingQp:
             np.asarray(x0, dtype=float), X, U, X_next, r, Jx, Ju,
             np.ascontiguousarray(rN, dtype=float),
             np.ascontiguousarray(JN, dtype=float), self.W, self.WN,
-            self._stage_rows, self._terminal_rows, refresh, self._C,
+            self._stage_products, self._terminal_products, refresh, self._C,
             *self._input_limits, self.q, self.lower, self.upper)
         if refresh:
             self._jacobians = Jacobians(Ad, Bd, Jx, Ju, JN, Hxx, Hxu, Huu,
