@@ -20,7 +20,7 @@ A prediction model provides, for stacked stages (arrays of shape (M, ...)):
 ``residual_u_pattern (nr, nu)``, ``terminal_x_pattern (nr_terminal, nx)``;
 ``dynamics(x, u, p)``; ``dynamics_jacobians(x, u, p) -> (A, B)``;
 ``rk4(x, u, p, h, jacobians) -> (x_next, Ad, Bd)`` (compiled: one RK4 step
-with its exact sensitivities, `kernels.rk4_wave`);
+with its exact sensitivities, `rk4_generated`);
 ``stage_residuals(x, u, ref, jacobians=True, extra_rows=0) -> (r, Jx,
 Ju)`` (Jx, Ju empty without ``jacobians``; ``extra_rows`` rows more at
 the end, r unset and the Jacobians zero there, for a wrapper such as
@@ -38,7 +38,7 @@ import scipy.sparse as sparse
 from bearing_formation.systems.mpc.kernels import (
     BLAS_SIZE,
     linearized_vectors,
-    pattern_rows,
+    pattern_products,
 )
 
 
@@ -168,11 +168,13 @@ class MultipleShootingQp:
         self.u_offsets = (N + 1) * nx + np.arange(N) * nu
         self._build_hessian_layout()
         self._build_constraint_layout(C)
-        # Compressed rows of the residual Jacobians (`kernels.gauss_newton`).
-        self._stage_rows = pattern_rows(model.residual_x_pattern) + \
-            pattern_rows(model.residual_u_pattern)
-        self._terminal_rows = pattern_rows(model.terminal_x_pattern) + \
-            pattern_rows(np.zeros((model.nr_terminal, 0), dtype=bool))
+        # The residual Jacobians' products (`kernels.gauss_newton`; the
+        # weights are fixed from here on).
+        self._stage_products = pattern_products(
+            model.residual_x_pattern, model.residual_u_pattern, self.W)
+        self._terminal_products = pattern_products(
+            model.terminal_x_pattern,
+            np.zeros((model.nr_terminal, 0), dtype=bool), self.WN)
         self.lower = np.zeros(m)
         self.upper = np.zeros(m)
         self._C = C
@@ -292,7 +294,7 @@ class MultipleShootingQp:
             np.asarray(x0, dtype=float), X, U, X_next, r, Jx, Ju,
             np.ascontiguousarray(rN, dtype=float),
             np.ascontiguousarray(JN, dtype=float), self.W, self.WN,
-            self._stage_rows, self._terminal_rows, refresh, self._C,
+            self._stage_products, self._terminal_products, refresh, self._C,
             *self._input_limits, self.q, self.lower, self.upper)
         if refresh:
             self._jacobians = Jacobians(Ad, Bd, Jx, Ju, JN, Hxx, Hxu, Huu,
@@ -376,9 +378,9 @@ class MultipleShootingQp:
 def flop_counts(qp):
     """Floating-point operations of one full real-time iteration of `qp`
     (Jacobians refreshed, one Riccati factorisation, one solve), in MFLOP,
-    by part: ``sensitivities`` (the RK4 chain rule through the four stages:
-    the products A_i J_{i-1} dense by BLAS from nx = `kernels.BLAS_SIZE`,
-    over the structural nonzeros of the continuous Jacobian A below),
+    by part: ``sensitivities`` (the RK4 chain rule through the four stages,
+    `rk4_generated`: the products A_i J_{i-1} over the structural nonzeros
+    of the continuous Jacobian A),
     ``gauss_newton`` (J^T W J and J^T W r over the residual rows'
     nonzeros), ``factor`` (`kernels.riccati_factor`: the congruence
     [B A]^T P [B A], dense by BLAS from `BLAS_SIZE`, over the nonzeros of
@@ -392,7 +394,7 @@ def flop_counts(qp):
     nx, nu = model.nx, model.nu
     nz = nx + nu
     dense = nx >= BLAS_SIZE
-    nnz_A = nx * nx if dense else int(np.count_nonzero(model.A_pattern))
+    nnz_A = int(np.count_nonzero(model.A_pattern))
     # J_i = [A_i | B_i] + c h A_i J_{i-1} (3 products, 3 updates) and
     # h/6 (J_1 + 2 J_2 + 2 J_3 + J_4) + I.
     sensitivities = 3 * (2 * nnz_A * nz + 2 * nx * nz) + 8 * nx * nz

@@ -25,12 +25,7 @@ from pydrake.solvers import (
 )
 
 from bearing_formation.systems.mpc import quadrotor_follower, unicycle_follower
-from bearing_formation.systems.mpc.kernels import (
-    adjoint_sweep,
-    rk4_buffers,
-    rk4_wave,
-    stage,
-)
+from bearing_formation.systems.mpc.kernels import adjoint_sweep
 from bearing_formation.systems.mpc.result import SolveResult, SolverFailure
 
 
@@ -39,31 +34,36 @@ _QUADROTOR, _UNICYCLE = 0, 1
 
 
 @njit(cache=True)
-def _rollout(kind, x0, U, leader_velocity, distance, constants, h, starts,
-             columns, jacobians):
-    """X (N+1, nx) from x0 and the inputs U, with Ad, Bd: the model's RK4
-    (`kernels.rk4_wave` around its compiled derivatives, as its `_rk4`)
-    one stage at a time, the buffers allocated once."""
-    N, nx = U.shape[0], x0.size
+def _stage_rows(values, k):
+    """Row k of per-stage values as a one-row array, or the one row held
+    over the horizon."""
+    return values[k:k + 1] if values.shape[0] > 1 else values[:1]
+
+
+@njit(cache=True)
+def _rollout(kind, x0, U, leader_velocity, distance, constants, h,
+             jacobians):
+    """X (N+1, nx) from x0 and the inputs U, with Ad, Bd (N, ...; no stages
+    without ``jacobians``): the model's compiled RK4 (`_rk4`, its
+    sensitivities generated) one stage at a time."""
+    N, nx, nu = U.shape[0], x0.size, U.shape[1]
     X = np.empty((N + 1, nx))
     X[0] = x0
-    buffers = rk4_buffers(X[:N], U.shape[1], jacobians)
-    points, f, A, B = buffers[3], buffers[4], buffers[5], buffers[6]
+    K = N if jacobians else 0
+    Ad, Bd = np.empty((K, nx, nx)), np.empty((K, nx, nu))
     for k in range(N):
-        points[0] = X[k]
-        for i in range(4):
-            if kind == _QUADROTOR:
-                quadrotor_follower._derivatives(
-                    points[0], U[k], stage(leader_velocity, k),
-                    stage(distance, k), constants, f[0], A[0], B[0],
-                    jacobians)
-            else:
-                unicycle_follower._derivatives(
-                    points[0], U[k], stage(leader_velocity, k),
-                    stage(distance, k), f[0], A[0], B[0], jacobians)
-            rk4_wave(i, h, X, k, 1, buffers, starts, columns, jacobians)
-        X[k + 1] = buffers[0][k]
-    return X, buffers[1], buffers[2]
+        v, d = _stage_rows(leader_velocity, k), _stage_rows(distance, k)
+        if kind == _QUADROTOR:
+            x_next, A, B = quadrotor_follower._rk4(
+                X[k:k + 1], U[k:k + 1], v, d, constants, h, jacobians)
+        else:
+            x_next, A, B = unicycle_follower._rk4(
+                X[k:k + 1], U[k:k + 1], v, d, h, jacobians)
+        X[k + 1] = x_next[0]
+        if jacobians:
+            Ad[k] = A[0]
+            Bd[k] = B[0]
+    return X, Ad, Bd
 
 
 def rollout_function(model):
@@ -87,7 +87,7 @@ def rollout_function(model):
 
         def rollout(x0, U, params, h, jacobians):
             return _rollout(kind, *arrays(x0, U, params), constants, h,
-                            *base._A_rows, jacobians)
+                            jacobians)
         return rollout
 
     def rollout(x0, U, params, h, jacobians):
