@@ -151,7 +151,7 @@ class MultipleShootingQp:
         self.h = float(step)
         nx, nu = model.nx, model.nu
         self.W = np.asarray(stage_weights, dtype=float) * stage_scale
-        self.WN = np.asarray(terminal_weights, dtype=float)
+        self.WN = np.array(terminal_weights, dtype=float)  # own copy
         if self.W.shape != (model.nr,) or self.WN.shape != (
                 model.nr_terminal,):
             raise ValueError(
@@ -168,8 +168,11 @@ class MultipleShootingQp:
         self.u_offsets = (N + 1) * nx + np.arange(N) * nu
         self._build_hessian_layout()
         self._build_constraint_layout(C)
-        # The residual Jacobians' products (`kernels.gauss_newton`; the
-        # weights are fixed from here on).
+        # The residual Jacobians' products (`kernels.gauss_newton`): the
+        # weights are fixed from here on (a zero weight's rows are left out),
+        # so they are read-only.
+        self.W.setflags(write=False)
+        self.WN.setflags(write=False)
         self._stage_products = pattern_products(
             model.residual_x_pattern, model.residual_u_pattern, self.W)
         self._terminal_products = pattern_products(
