@@ -17,7 +17,7 @@ from pydrake.geometry import (
 )
 from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.systems.primitives import LogVectorOutput
+from pydrake.systems.primitives import LogVectorOutput, Multiplexer
 
 from bearing_formation.diagrams.fault_wiring import plant_faults
 from bearing_formation.diagrams.formation import (
@@ -69,7 +69,8 @@ class AgentHandles:
     plant: object  # the LeafSystem plant (or MultibodyQuadrotor) inside it
     controller: object = None
     command_output: object = None  # the port that drives the agent
-    loggers: dict = dataclasses.field(default_factory=dict)
+    logger: object = None  # its VectorLogSink (add_scenario's log_period)
+    log_rows: dict = None  # AgentLog field -> rows of the logger's vector
     builder: object = None  # the agent's own DiagramBuilder while building
     links: dict = dataclasses.field(default_factory=dict)
     geometry: object = None  # its AgentGeometry (analytic, with a scene)
@@ -240,17 +241,14 @@ class Run:
         self.seed = seed
         self.agents = {}
         for name, handles in built.agents.items():
-            logs = {key: logger.FindLog(context)
-                    for key, logger in handles.loggers.items()}
-            actuator = logs["actuator"].data()
+            log = handles.logger.FindLog(context)
+            data = log.data()
+            rows = {key: data[handles.log_rows[key]].copy()
+                    for key in LOGGED_SIGNALS}
             if handles.spec.kind == "quadrotor":
-                actuator = np.sqrt(np.maximum(actuator, 0.0))
-            self.agents[name] = AgentLog(
-                times=logs["pose"].sample_times().copy(),
-                pose=logs["pose"].data().copy(),
-                velocity=logs["velocity"].data().copy(),
-                actuator=actuator.copy(),
-                command=logs["command"].data().copy())
+                rows["actuator"] = np.sqrt(np.maximum(rows["actuator"], 0.0))
+            self.agents[name] = AgentLog(times=log.sample_times().copy(),
+                                         **rows)
         self.mpc_stats = {
             name: mpc.statistics(mpc.GetMyContextFromRoot(context))
             for name, mpc in built.mpcs.items()}
@@ -289,7 +287,7 @@ def reference_for(scenario, agent):
                              start=spec.start, altitude=altitude)
 
 
-def _add_agent(builder, agent, name, log_period, multibody=None,
+def _add_agent(builder, agent, name, multibody=None,
                colour=None, faults=None):
     """Adds an agent's plant chain; a multibody quadrotor goes into the
     shared plant of `multibody` (MultibodyQuadrotors). `faults`: keyword
@@ -315,18 +313,36 @@ def _add_agent(builder, agent, name, log_period, multibody=None,
         handles = AgentHandles(spec=agent, name=name, system=system,
                                plant=system.GetSubsystemByName("plant"))
     handles.builder = own
-    builder = own
-    if log_period is None:
-        return handles
-    actuator = "wheel_speeds" if agent.kind == "unicycle" \
-        else "rotor_speeds_squared"
-    for key, port in (("pose", "pose"), ("velocity", "velocity"),
-                      ("actuator", actuator)):
-        logger = LogVectorOutput(handles.system.GetOutputPort(port), builder,
-                                 log_period)
-        logger.set_name(f"{name}_{key}_logger")
-        handles.loggers[key] = logger
     return handles
+
+
+#: What an agent's logger records, in order (the `AgentLog` fields).
+LOGGED_SIGNALS = ("pose", "velocity", "actuator", "command")
+
+
+def _add_logger(handles, log_period):
+    """One `VectorLogSink` per agent, of its pose, velocity, actuators and
+    command stacked by a `Multiplexer` (each logger's periodic event costs
+    Drake's dispatch about 4 us a step: one logger instead of four saves
+    5 % of the team's run)."""
+    chain = handles.system
+    actuator = "wheel_speeds" if handles.spec.kind == "unicycle" \
+        else "rotor_speeds_squared"
+    ports = [chain.GetOutputPort("pose"), chain.GetOutputPort("velocity"),
+             chain.GetOutputPort(actuator), handles.command_output]
+    builder = handles.builder
+    mux = builder.AddNamedSystem(f"{handles.name}_logged_signals",
+                                 Multiplexer([p.size() for p in ports]))
+    for k, port in enumerate(ports):
+        builder.Connect(port, mux.get_input_port(k))
+    logger = LogVectorOutput(mux.get_output_port(), builder, log_period)
+    logger.set_name(f"{handles.name}_logger")
+    handles.logger = logger
+    handles.log_rows = {}
+    row = 0
+    for key, port in zip(LOGGED_SIGNALS, ports):
+        handles.log_rows[key] = slice(row, row + port.size())
+        row += port.size()
 
 
 def set_default_state(quadrotor, x):
@@ -486,7 +502,7 @@ def add_scenario(builder, scenario, prefix="", log_period=None,
                          "SceneGraph: pass it as scene_graph= too")
     multibody = _add_multibody(builder, scenario, prefix, plant, scene_graph)
     agents = {agent.name: _add_agent(builder, agent, prefix + agent.name,
-                                     log_period, multibody, agent_colour(k),
+                                     multibody, agent_colour(k),
                                      plant_faults(scenario, agent))
               for k, agent in enumerate(scenario.agents)}
     if scene_graph is not None:
@@ -511,11 +527,7 @@ def add_scenario(builder, scenario, prefix="", log_period=None,
             handles.controller = add_mpc_follower(
                 handles.builder, built, handles, agents[controller.leader])
         if log_period is not None:
-            # What drives the plant: the command its controller sends.
-            logger = LogVectorOutput(handles.command_output, handles.builder,
-                                     log_period)
-            logger.set_name(f"{handles.name}_command_logger")
-            handles.loggers["command"] = logger
+            _add_logger(handles, log_period)
     # One subdiagram per agent, then the links between them.
     for handles in agents.values():
         handles.finish(builder)

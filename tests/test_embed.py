@@ -199,7 +199,7 @@ def test_team_diagram_has_one_subdiagram_per_agent():
     # Its sensor, MPC, message builders and loggers are inside it.
     assert {"uav_follower_mpc", "uav_follower_bearing_sensor",
             "uav_follower_leader_message",
-            "uav_follower_pose_logger"} <= inside
+            "uav_follower_logger"} <= inside
     # The links between agents are inputs named after what they carry.
     inputs = {follower.get_input_port(k).get_name()
               for k in range(follower.num_input_ports())}
