@@ -73,6 +73,7 @@ from bearing_formation.systems.quadrotor import (
     RPY,
     VELOCITY,
     QuadrotorParams,
+    applied_wrench_matrix,
     make_wrench_mapper,
     pose_from_state,
     velocity_from_state,
@@ -202,11 +203,6 @@ def propeller_infos(body_index, params):
                           thrust_ratio=cf, moment_ratio=cf * ctau * spin)
             for (x, y), spin in zip(params.rotor_positions,
                                     params.spin_directions)]
-
-
-def applied_wrench_matrix(params):
-    """[tau_x, tau_y, tau_z, T] = W u^2: the rows of F reordered."""
-    return np.roll(params.force_matrix(), -1, axis=0)
 
 
 def make_multibody_quadrotor_ports(body_index, params=None,

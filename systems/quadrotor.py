@@ -318,6 +318,11 @@ def mapper_clips(params, wrench, tolerance=1e-6):
     return np.any((speeds < -margin) | (speeds > square + margin), axis=0)
 
 
+def applied_wrench_matrix(params):
+    """[tau_x, tau_y, tau_z, T] = W u^2: the rows of F reordered."""
+    return np.roll(params.force_matrix(), -1, axis=0)
+
+
 def make_wrench_mapper(params=None):
     """Wrench [tau_x, tau_y, tau_z, T] -> clipped rotor speeds squared.
 
@@ -365,7 +370,9 @@ def make_quadrotor(params=None, name="quadrotor", initial_state=None,
         - rotor_speeds_squared
 
     ``initial_state`` (12, the plant's layout) is the plant's default state.
-    ``pose`` is the plant's, selected from ``state`` by a ``MatrixGain``.
+    ``pose`` is the plant's, selected from ``state`` by a ``MatrixGain``;
+    ``applied_wrench`` the plant's too, from the rotor speeds squared that
+    reach it by another (`applied_wrench_matrix`).
     ``rotor_efficiency``, a list of (rotor, factor, start), puts a
     `RotorEfficiency` fault between the mapper and the plant (float only;
     ``rotor_speeds_squared`` stays the mapper's command).
@@ -383,6 +390,11 @@ def make_quadrotor(params=None, name="quadrotor", initial_state=None,
         builder.Connect(rotors, worn.get_input_port())
         rotors = worn.get_output_port()
     builder.Connect(rotors, plant.get_input_port(0))
+    # What the rotors produce, in C++ (the plant's `applied_wrench`, a
+    # Python callback, evaluated once a step for the followers' messages).
+    wrench = builder.AddNamedSystem(
+        "applied_wrench", MatrixGain(applied_wrench_matrix(params)))
+    builder.Connect(rotors, wrench.get_input_port())
     builder.ExportInput(mapper.get_input_port(), "wrench")
     builder.ExportInput(plant.GetInputPort("disturbance_force"),
                         "disturbance_force")
@@ -395,8 +407,8 @@ def make_quadrotor(params=None, name="quadrotor", initial_state=None,
     builder.Connect(plant.GetOutputPort("state"), pose.get_input_port())
     builder.ExportOutput(plant.GetOutputPort("state"), "state")
     builder.ExportOutput(pose.get_output_port(), "pose")
-    for port in ("velocity", "applied_wrench"):
-        builder.ExportOutput(plant.GetOutputPort(port), port)
+    builder.ExportOutput(plant.GetOutputPort("velocity"), "velocity")
+    builder.ExportOutput(wrench.get_output_port(), "applied_wrench")
     builder.ExportOutput(mapper.get_output_port(), "rotor_speeds_squared")
     diagram = builder.Build()
     diagram.set_name(name)
