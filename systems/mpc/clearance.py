@@ -330,6 +330,20 @@ def _compiled_slack(normals, bounds, velocity, offsets, cap):
 
 
 @njit(cache=True)
+def _largest_slack(normals, bounds, velocity):
+    """The largest max(0, b - n . q') over the stages and rows (0 without
+    rows): `_compiled_slack`'s maximum with no estimates, without its
+    array (the followers' `_update` asks every step)."""
+    zero = np.zeros((1, normals.shape[0]))
+    largest = 0.0
+    for k in range(velocity.shape[0]):
+        for i in range(normals.shape[0]):
+            largest = max(largest, _row_slack(normals, bounds, zero,
+                                              velocity, k, i))
+    return largest
+
+
+@njit(cache=True)
 def _binding_rows(normals, bounds, velocity, offsets, cap):
     """Whether min(cap, max(0, b + o - n . q')) > 0 at some stage, per row
     (K,)."""
@@ -476,9 +490,7 @@ class ClearanceModel:
             return 0.0
         normals, bounds, _ = self._rows(ref, U.shape[0])
         velocity = self._point_velocity(X[:U.shape[0]], U, False)[0]
-        slack = _compiled_slack(normals, bounds, _vector(velocity),
-                                np.zeros((1, normals.shape[0])), np.inf)
-        return float(slack.max()) if slack.size else 0.0
+        return _largest_slack(normals, bounds, _vector(velocity))
 
     def active_rows(self, X, U, ref):
         """Which rows bind at some stage of the plan (K,) (their residual,
