@@ -505,13 +505,17 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     v = np.empty(nx)
     shifted = np.empty(nx)
     qu = np.empty(nu)
+    held = np.empty(nu)  # the stage's fixed inputs, zero where free
     # Products as sums of rows (axpy): no chain of dependent additions.
+    # No test of ``free`` in the inner loops (held is zero where free: the
+    # same sums, 72 -> 30 us at N = 80 with half the inputs held).
     for k in range(N - 1, -1, -1):
+        for n in range(nu):
+            held[n] = 0.0 if free[k, n] else fixed[k, n]
         for j in range(nx):  # the defect with the held inputs: d + B_X u_X
             total = defects[k, j]
             for n in range(nu):
-                if not free[k, n]:
-                    total += Bd[k, j, n] * fixed[k, n]
+                total += Bd[k, j, n] * held[n]
             shifted[j] = total
         v[:] = p  # v = P (d + B_X u_X) + p (P symmetric: by rows)
         for j in range(nx):
@@ -519,16 +523,17 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
             for i in range(nx):
                 v[i] += P[k + 1, j, i] * c
         for i in range(nu):
-            qu[i] = gu[k, i] if free[k, i] else 0.0
-            if free[k, i]:
-                for n in range(nu):
-                    if not free[k, n]:
-                        qu[i] += Huu[k, i, n] * fixed[k, n]
+            total = gu[k, i]
+            for n in range(nu):
+                total += Huu[k, i, n] * held[n]
+            qu[i] = total
         for j in range(nx):
             c = v[j]
             for i in range(nu):
-                if free[k, i]:
-                    qu[i] += Bd[k, j, i] * c
+                qu[i] += Bd[k, j, i] * c
+        for i in range(nu):
+            if not free[k, i]:
+                qu[i] = 0.0
         for i in range(nu):
             total = 0.0
             for n in range(nu):
@@ -537,8 +542,7 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
         for i in range(nx):  # p = gx + Hxu_X u_X + Qux^T kff + A^T v
             total = gx[k, i]
             for n in range(nu):
-                if not free[k, n]:
-                    total += Hxu[k, i, n] * fixed[k, n]
+                total += Hxu[k, i, n] * held[n]
                 total += Qux[k, n, i] * feedforward[k, n]
             p[i] = total
         for j in range(nx):
@@ -895,6 +899,37 @@ def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut, HT):
 
 #: Guesses of the polytope active set remembered to detect a cycle.
 CYCLE_MEMORY = 4
+#: Held-row patterns whose change of variables the polytope active set
+#: keeps (the quadrotor's stages share a few: 25 -> 2 us an iteration).
+PATTERN_MEMORY = 16
+
+
+@njit(cache=True)
+def _cached_change_of_variables(C, rows, count, scratch, keys, inverses,
+                                out):
+    """`_stage_change_of_variables` into ``out``, the same M^-1 taken
+    from ``inverses`` when its pattern of held rows (a bit mask of the
+    rows, which come in row order) is one of ``keys`` (-1: empty); a new
+    pattern fills an empty slot (none left or more than 62 rows: not
+    kept)."""
+    nu = C.shape[1]
+    key = 0
+    if C.shape[0] <= 62:
+        for j in range(count):
+            key |= np.int64(1) << rows[j]
+        for slot in range(keys.size):
+            if keys[slot] == key:
+                for a in range(nu):
+                    for b in range(nu):
+                        out[a, b] = inverses[slot, a, b]
+                return
+    _stage_change_of_variables(C, rows, count, scratch, out)
+    if C.shape[0] <= 62:
+        for slot in range(keys.size):
+            if keys[slot] == -1:
+                keys[slot] = key
+                inverses[slot] = out
+                return
 
 
 @njit(cache=True)
@@ -953,6 +988,9 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     nc = C.shape[0]
     du = np.zeros((N, nu))
     state = np.zeros((N, nc), dtype=np.int8)  # +1 upper, -1 lower, 0 free
+    trial = np.zeros((N, nc), dtype=np.int8)  # the next guess
+    trial_rows = np.zeros((N, nu), dtype=np.int64)
+    trial_counts = np.zeros(N, dtype=np.int64)
     seen = np.zeros((CYCLE_MEMORY, N, nc), dtype=np.int8)
     rows = np.zeros((N, nu), dtype=np.int64)
     counts = np.zeros(N, dtype=np.int64)
@@ -967,13 +1005,19 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     scratch = (np.zeros((nu, nu)), np.zeros((nu, nu)), np.zeros((nu, nu)),
                np.zeros((1, nu)))
     HT = np.empty((nu, nu))
+    # M^-1 of the held-row patterns met (they depend on C only).
+    pattern_keys = np.full(PATTERN_MEMORY, -1, dtype=np.int64)
+    pattern_inverses = np.empty((PATTERN_MEMORY, nu, nu))
+    # The first guess from the multipliers (warm start) at du = 0; the
+    # next ones from each iterate and the guess it solved (`_next_guess`).
+    for k in range(N):
+        for i in range(nc):
+            state[k, i] = _row_state(C, du, mu, lower, upper, k, i)
+        counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
+                                      scratch[3][0])
     for iteration in range(1, max_iterations + 1):
         all_free = True
         for k in range(N):
-            for i in range(nc):
-                state[k, i] = _row_state(C, du, mu, lower, upper, k, i)
-            counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
-                                          scratch[3][0])
             all_free = all_free and counts[k] == 0
         for back in range(min(iteration - 1, CYCLE_MEMORY)):
             if np.array_equal(seen[back], state):
@@ -997,8 +1041,9 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                     Bt[k], Hxut[k], Huut[k], gut[k] = Bd[k], Hxu[k], \
                         Huu[k], gu[k]
                 else:
-                    _stage_change_of_variables(C, rows[k], counts[k],
-                                               scratch, Minv[k])
+                    _cached_change_of_variables(C, rows[k], counts[k],
+                                                scratch, pattern_keys,
+                                                pattern_inverses, Minv[k])
                     _change_inputs(k, Minv[k], Bd, Hxu, Huu, gu, Bt, Hxut,
                                    Huut, gut, HT)
                 for j in range(nu):
@@ -1023,17 +1068,69 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                     du_new[k, i] = total
                 for j in range(counts[k]):
                     mu_new[k, rows[k, j]] = lam[k, j]
-        same = True
-        for k in range(N):
-            for i in range(nc):
-                if _row_state(C, du_new, mu_new, lower, upper, k,
-                              i) != state[k, i]:
-                    same = False
+        same = _next_guess(C, du_new, mu_new, lower, upper, state, trial,
+                           trial_rows, trial_counts, scratch)
         du, mu = du_new, mu_new
         if same:
             return (dx, du, mu, iteration, True, free_factor,
                     have_free_factor)
+        state, trial = trial, state
+        rows, trial_rows = trial_rows, rows
+        counts, trial_counts = trial_counts, counts
     return dx, du, mu, max_iterations, False, free_factor, have_free_factor
+
+
+@njit(cache=True)
+def _next_guess(C, du, mu, lower, upper, state, guess, rows, counts,
+                scratch):
+    """The next guess of `polytope_active_set_solve` into ``guess`` (its
+    held rows into ``rows`` and ``counts``, dependent ones released) from
+    the iterate (du, mu) of the guess ``state``: a held row stays held
+    while its multiplier has the right sign and is released otherwise; a
+    free row is held at the limit it passes. Returns whether the guess is
+    ``state`` with every row not held within its limits (1e-9 relative:
+    a row released as dependent sits where the held ones put it): then
+    the iterate is a KKT point.
+
+    A held row never jumps to its opposite limit: the rule from the
+    first guess (multiplier plus distance, `_row_state`) does when the
+    multiplier exceeds the limits' width, as the rotor rows' (width 1)
+    do at the thesis' overlapping start, where their guesses then swung
+    between the two limits and cycled (team, first 500 full-RTI steps:
+    109 of 143 QPs cycled; with this rule 2, the rest settled in 2-4
+    iterations). Both rules have the same fixed points: the KKT points."""
+    N, nc = state.shape
+    nu = C.shape[1]
+    same = True
+    for k in range(N):
+        for i in range(nc):
+            value = 0.0
+            for j in range(nu):
+                value += C[i, j] * du[k, j]
+            if state[k, i] > 0:
+                guess[k, i] = 1 if mu[k, i] > 0.0 else 0
+            elif state[k, i] < 0:
+                guess[k, i] = -1 if mu[k, i] < 0.0 else 0
+            elif value > upper[k, i]:
+                guess[k, i] = 1
+            elif value < lower[k, i]:
+                guess[k, i] = -1
+            else:
+                guess[k, i] = 0
+        counts[k] = _independent_rows(C, guess, k, rows[k], scratch[1],
+                                      scratch[3][0])
+        for i in range(nc):
+            if guess[k, i] != state[k, i]:
+                same = False
+            elif same and guess[k, i] == 0:
+                value = 0.0
+                for j in range(nu):
+                    value += C[i, j] * du[k, j]
+                if value > upper[k, i] + 1e-9 * (1.0 + abs(upper[k, i])) \
+                        or value < lower[k, i] - 1e-9 * (
+                            1.0 + abs(lower[k, i])):
+                    same = False
+    return same
 
 
 @njit(cache=True)
