@@ -641,11 +641,17 @@ def _qp_objective(qp):
 
 
 def _cycling_quadrotor_qp():
-    # The leader climbs at 3 m/s: the rotors bind at 20 of 30 stages and
-    # the active set cycles (it returns as soon as a guess comes back).
+    # The leader climbs at 3 m/s: the rotors bind at 20 of 30 stages; the
+    # active set takes 4 iterations (it cycled before held rows were
+    # released instead of sent to their opposite limits); the tests of
+    # the hand-off give it `HAND_OFF_BUDGET`.
     mpc, _, _, _ = _linearized_quadrotor_problem(np.concatenate([
         [2.0, -1.0, 3.0], np.zeros(6), [0, 0, 0, 14.715]]))
     return mpc.qp
+
+
+#: Active-set iterations with which `_cycling_quadrotor_qp` is handed off.
+HAND_OFF_BUDGET = 2
 
 
 def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
@@ -657,6 +663,7 @@ def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
     # The compiled interior point takes it (no fallback needed), and so
     # does make_backend's backend (Clarabel stays unused).
     for backend in (RiccatiBackend(qp), make_backend(qp, "riccati")):
+        backend.POLYTOPE_ITERATIONS = HAND_OFF_BUDGET
         warm = WarmStart()
         result = backend.solve(qp.z_bar, None, warm)
         assert backend.path == {"free": 0, "active": 0, "interior_point": 1,
@@ -683,48 +690,16 @@ def test_riccati_hands_an_unsettled_active_set_to_an_interior_point():
         assert np.count_nonzero(multipliers) > 0
 
 
-def test_after_a_hand_off_the_active_set_gets_one_iteration():
-    """A step after a hand-off tries the active set for RETRY_ITERATIONS
-    (the hand-offs come in runs) and hands the QP on with the same exact
-    solution; a settled step clears the mark."""
+def test_a_qp_handed_off_keeps_the_active_sets_solution():
+    """A QP the active set settles in 4 iterations, given fewer, goes to
+    the interior point, whose polish gives the same exact solution (other
+    counts and path)."""
     from bearing_formation.systems.mpc.riccati import RiccatiBackend
     qp = _cycling_quadrotor_qp()
-    backend, warm = RiccatiBackend(qp), WarmStart()
-    first = backend.solve(qp.z_bar, None, warm)
-    assert warm.solver["handed_off"]
-    calls = []
-    polytope = backend._polytope
-
-    def counted(mu, factor, max_iterations):
-        calls.append(max_iterations)
-        return polytope(mu, factor, max_iterations)
-    backend._polytope = counted
-    again = backend.solve(qp.z_bar, None, warm)
-    assert calls[0] == RiccatiBackend.RETRY_ITERATIONS
-    assert backend.path["interior_point"] == 2 and warm.solver["handed_off"]
-    np.testing.assert_allclose(again.z, first.z, rtol=0, atol=1e-9 * (
-        1.0 + np.abs(first.z).max()))
-    mpc, _, _, _ = _linearized_quadrotor_problem(np.concatenate([
-        [0.05, 0.0, 0.0], np.zeros(6), [0, 0, 0, 14.715]]))
-    settled, warm = RiccatiBackend(mpc.qp), WarmStart()
-    warm.solver = {"handed_off": True}  # no multipliers: all free, settled
-    settled.solve(mpc.qp.z_bar, None, warm)
-    assert settled.path["interior_point"] == 0
-    assert not warm.solver["handed_off"]
-
-
-def test_a_qp_settled_by_more_iterations_keeps_its_solution_after_a_hand_off():
-    """RETRY_ITERATIONS after a hand-off: a QP the active set settles in 4
-    iterations goes to the interior point instead, whose polish gives the
-    same exact solution (other counts and path)."""
-    from bearing_formation.systems.mpc.riccati import RiccatiBackend
-    mpc, _, _, _ = _linearized_quadrotor_problem(np.concatenate([
-        [0.5, 0.0, 1.5], np.zeros(6), [0, 0, 0, 14.715]]))
-    qp = mpc.qp
     solutions, paths = [], []
-    for mark in ({}, {"handed_off": True}):
+    for budget in (RiccatiBackend.POLYTOPE_ITERATIONS, HAND_OFF_BUDGET):
         backend, warm = RiccatiBackend(qp), WarmStart()
-        warm.solver = dict(mark)
+        backend.POLYTOPE_ITERATIONS = budget
         result = backend.solve(qp.z_bar, None, warm)
         assert result.success
         solutions.append(result.z)
@@ -775,6 +750,7 @@ def test_riccati_hands_an_unpolished_interior_point_to_clarabel():
     backend = make_backend(qp, "riccati")
     # An interior point that never polishes (its error never below 0):
     # the QP goes on to Clarabel, whose held rows are polished in turn.
+    backend.POLYTOPE_ITERATIONS = HAND_OFF_BUDGET
     backend.POLISH_TOLERANCE = 0.0
     result = backend.solve(qp.z_bar, None)
     assert backend.path == {"free": 0, "active": 0, "interior_point": 1,
@@ -782,12 +758,13 @@ def test_riccati_hands_an_unpolished_interior_point_to_clarabel():
     assert result.success and result.status == "solved"
     clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
     np.testing.assert_allclose(result.z, clarabel.z, atol=1e-5)
-    # The same exact solution as the interior point's polish.
+    # The same exact solution as the active set's.
     again = make_backend(qp, "riccati").solve(qp.z_bar, None)
     np.testing.assert_allclose(result.z, again.z, atol=1e-12)
     # Without a fallback it is a failed solve.
     from bearing_formation.systems.mpc.riccati import RiccatiBackend
     alone = RiccatiBackend(qp)
+    alone.POLYTOPE_ITERATIONS = HAND_OFF_BUDGET
     alone.POLISH_TOLERANCE = 0.0
     failed = alone.solve(qp.z_bar, None)
     assert not failed.success and alone.path["clarabel"] == 0

@@ -970,8 +970,9 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     the counterpart of `active_set_solve` for limits that are no box in
     any variables (the quadrotor's rotor limits and torque box together).
 
-    Each iteration guesses the held rows from the multipliers mu (N, nc)
-    (warm start) and the current inputs, changes variables per stage to
+    The first guess of the held rows comes from the multipliers mu
+    (N, nc) (warm start), each next one from the iterate and the guess it
+    solved (`_next_guess`); each iteration changes variables per stage to
     w = M_k du_k whose first entries are the held rows
     (`_stage_change_of_variables`), holds those at their limits and
     minimises over the rest by `riccati_solve`; the held entries'

@@ -215,12 +215,10 @@ class RiccatiBackend:
         """`solve` for general limits (the factor kept is the one of the
         unconstrained problem, used while no row binds)."""
         saved, lam, factor = self._warm_start(warm, self.qp.nc)
-        # After a hand-off the next QP is most likely handed off too.
-        budget = self.RETRY_ITERATIONS if saved.get("handed_off") else \
-            self.POLYTOPE_ITERATIONS
         try:
             dX, du, lam, iterations, settled, factor = self._polytope(
-                lam, factor, min(self.max_iterations, budget))
+                lam, factor, min(self.max_iterations,
+                                 self.POLYTOPE_ITERATIONS))
         except np.linalg.LinAlgError:  # a singular Quu: no solution here
             saved.clear()
             return SolveResult(z=z_guess, y=None, success=False,
@@ -233,8 +231,7 @@ class RiccatiBackend:
             if not settled:  # Clarabel's own solution, no multipliers
                 if warm is not None:  # none to shift into the next step
                     warm.solver = {"generation": warm.generation,
-                                   "factor": factor, "multipliers": None,
-                                   "handed_off": True}
+                                   "factor": factor, "multipliers": None}
                 return result
             iterations = result.iterations
         z, _, held = stacked_solution(self.qp.z_bar, dX, du, lam)
@@ -242,7 +239,7 @@ class RiccatiBackend:
             self.path["active" if held else "free"] += 1
         if warm is not None:
             warm.solver = {"generation": warm.generation, "factor": factor,
-                           "multipliers": lam, "handed_off": handed_off}
+                           "multipliers": lam}
         return SolveResult(z=z, y=None, success=True,
                            iterations=int(iterations), status="solved")
 
@@ -263,22 +260,14 @@ class RiccatiBackend:
                 factor if have_factor else None)
 
     #: Iterations of the active set on general limits before the QP goes
-    #: to the interior point: there an iteration (a change of variables
-    #: per stage and a Riccati factor) costs about 0.35 ms, the interior
-    #: point with its polish about 2; on the first 2000 steps of `team`
-    #: every settled solve took at most 4, the unsettled ones ran 3-30
-    #: iterations before the hand-off (3.6 ms median, 11 at most; with
-    #: 5: 1.6 and 2.0, the same QPs handed off).
-    POLYTOPE_ITERATIONS = 5
-    #: The same right after a step handed off: at the thesis' overlapping
-    #: start the hand-offs come in runs (about 100 of the team's first 500
-    #: full-RTI steps) whose QPs cycle again; one iteration settles the QP
-    #: whose shifted guess is right (team, first 500 full-RTI steps: p95
-    #: 4.0 -> 2.8 ms, 30 more hand-offs, the same solutions to 1e-12). A QP
-    #: that 2-5 iterations would settle goes to the interior point then: the
-    #: same solution when its polish settles (exact), Clarabel's (about
-    #: 1e-8) when not; the iteration counts and `path` differ.
-    RETRY_ITERATIONS = 1
+    #: to the interior point (an iteration, a change of variables per
+    #: stage and a Riccati factor, about 0.17 ms; the interior point with
+    #: its polish about 1.6). On the team's first 500 steps at the
+    #: thesis' overlapping start (rotors at their limits over most of the
+    #: horizon), full RTI and the default interval, every QP that settles
+    #: takes at most 7 (`kernels._next_guess`: 1-3 for most), 2 and 5
+    #: cycle (about 9 iterations) and go on.
+    POLYTOPE_ITERATIONS = 8
 
     #: Relative distance (1 + |bound|) within which a row of the fallback's
     #: solution counts as held, for the active set's polish.

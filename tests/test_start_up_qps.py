@@ -1,0 +1,172 @@
+"""The polytope active set at the thesis' overlapping start: held rows
+released instead of sent to their opposite limits (`kernels._next_guess`),
+the change of variables per held-row pattern, and the QPs of the
+quadrotor's start-up solved exactly without the interior point."""
+
+import numpy as np
+import pytest
+
+from bearing_formation.systems.mpc.follower import WarmStart
+from bearing_formation.systems.mpc.kernels import (
+    _cached_change_of_variables,
+    _next_guess,
+    _stage_change_of_variables,
+    polytope_active_set_solve,
+    riccati_factor,
+)
+
+# Two inputs, three rows: a box and their sum (dependent once both held).
+C = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+LOWER = np.array([[0.0, 0.0, -np.inf]])
+UPPER = np.array([[1.0, 1.0, 1.5]])
+
+
+def _scratch(nu):
+    return (np.zeros((nu, nu)), np.zeros((nu, nu)), np.zeros((nu, nu)),
+            np.zeros((1, nu)))
+
+
+def _next(du, mu, state, upper=UPPER):
+    state = np.array([state], dtype=np.int8)
+    guess = np.zeros_like(state)
+    rows = np.zeros((1, 2), dtype=np.int64)
+    counts = np.zeros(1, dtype=np.int64)
+    same = _next_guess(C, np.array([du], dtype=float),
+                       np.array([mu], dtype=float), LOWER, upper, state,
+                       guess, rows, counts, _scratch(2))
+    return same, guess[0].tolist(), counts[0]
+
+
+def test_a_held_row_of_the_wrong_sign_is_released_not_sent_across():
+    # Held at its upper limit with a multiplier far below minus the
+    # limits' width: the first-guess rule (mu + value - lower < 0) would
+    # hold it at the lower limit; the next guess releases it.
+    same, guess, _ = _next([1.0, 0.5], [-5.0, 0.0, 0.0], [1, 0, 0])
+    assert guess == [0, 0, 0] and not same
+    same, guess, _ = _next([0.0, 0.5], [5.0, 0.0, 0.0], [-1, 0, 0])
+    assert guess == [0, 0, 0] and not same
+    # Right signs stay held; a free row past a limit is held there.
+    same, guess, _ = _next([1.0, -0.2], [2.0, 0.0, 0.0], [1, 0, 0])
+    assert guess == [1, -1, 0] and not same
+    same, guess, _ = _next([1.0, 0.3], [2.0, 0.0, 0.0], [1, 0, 0])
+    assert guess == [1, 0, 0] and same
+
+
+def test_a_dependent_row_released_within_its_limits_is_settled():
+    # Both box rows held at 1: the sum row (2) passes its limit (1.5) but
+    # depends on them and is released: the same guess, yet no KKT point.
+    same, guess, count = _next([1.0, 1.0], [1.0, 1.0, 0.0], [1, 1, 0])
+    assert guess == [1, 1, 0] and count == 2 and not same
+    # Held at 0.75 each the sum row meets its limit (rounding puts it a
+    # hair above): released, within 1e-9, the guess reproduced (compared
+    # raw it never would be, and the active set would cycle).
+    same, guess, count = _next([0.75, 0.75 + 1e-15], [1.0, 1.0, 0.0],
+                               [1, 1, 0], upper=np.array([[0.75, 0.75, 1.5]]))
+    assert guess == [1, 1, 0] and count == 2 and same
+
+
+def test_the_change_of_variables_is_the_same_from_the_pattern_memory():
+    rng = np.random.default_rng(4)
+    rotor = rng.normal(size=(4, 4))
+    rows_C = np.vstack([rotor, np.eye(4)[:3]])
+    keys = np.full(3, -1, dtype=np.int64)  # fewer slots than patterns
+    inverses = np.empty((3, 4, 4))
+    patterns = [[0], [0, 2], [1, 2, 3], [0], [4, 5], [0, 2], [1, 6],
+                [0, 1, 2, 3], [0, 2]]
+    for pattern in patterns:
+        rows = np.array(pattern + [0] * (4 - len(pattern)), dtype=np.int64)
+        expected, cached = np.empty((4, 4)), np.empty((4, 4))
+        _stage_change_of_variables(rows_C, rows, len(pattern), _scratch(4),
+                                   expected)
+        _cached_change_of_variables(rows_C, rows, len(pattern), _scratch(4),
+                                    keys, inverses, cached)
+        np.testing.assert_array_equal(cached, expected)
+        # Its first rows' inverse image: the held rows become entries.
+        M = np.linalg.inv(cached)
+        np.testing.assert_allclose(M[:len(pattern)], rows_C[pattern],
+                                   atol=1e-12)
+    assert np.all(keys != -1)
+
+
+@pytest.fixture(scope="module")
+def climbing_qp():
+    """The quadrotor's QP with the leader climbing at 3 m/s: its rotors
+    bind at 20 of 30 stages; the first-guess rule swung rows between
+    their limits and cycled (the QP went to the interior point)."""
+    from test_mpc import _cycling_quadrotor_qp
+    return _cycling_quadrotor_qp()
+
+
+def _kernel_arguments(backend):
+    backend._prepare()
+    return (*backend._blocks, *backend._stage_vectors()[:4], backend.C,
+            *backend._stage_vectors()[4:])
+
+
+def test_the_climbing_qp_settles_by_the_active_set_exactly(climbing_qp):
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
+    from bearing_formation.systems.mpc.solvers import DrakeQpBackend
+    qp = climbing_qp
+    backend, warm = RiccatiBackend(qp), WarmStart()
+    result = backend.solve(qp.z_bar, None, warm)
+    assert result.success
+    assert backend.path == {"free": 0, "active": 1, "interior_point": 0,
+                            "clarabel": 0}
+    # KKT to rounding: feasible, the held rows' multipliers of the right
+    # sign, the gradient through the dynamics minus C^T mu zero.
+    args = _kernel_arguments(backend)
+    Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, C_rows, lower, upper = \
+        args
+    N, nu = gu.shape
+    free = np.ones((N, nu), dtype=bool)
+    dx, du, mu, iterations, converged, _, _ = polytope_active_set_solve(
+        *args, np.zeros((N, C_rows.shape[0])), 30,
+        riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free), True)
+    assert converged and iterations >= 2
+    values = du @ C_rows.T
+    scale = 1.0 + np.abs(values).max()
+    assert np.all(values <= upper + 1e-10 * scale)
+    assert np.all(values >= lower - 1e-10 * scale)
+    at_upper = np.isclose(values, upper, rtol=0, atol=1e-10 * scale)
+    at_lower = np.isclose(values, lower, rtol=0, atol=1e-10 * scale)
+    assert np.all(mu[at_upper] >= 0.0) and np.all(mu[at_lower] <= 0.0)
+    assert np.all(mu[~(at_upper | at_lower)] == 0.0)
+    assert np.count_nonzero(mu) > 0
+    from bearing_formation.systems.mpc.kernels import (_cost_gradients,
+                                                        adjoint_sweep)
+    reduced = adjoint_sweep(Ad, Bd, *_cost_gradients(Hxx, Hxu, Huu, HN, gx,
+                                                     gu, dx, du))
+    gradient_scale = 1.0 + np.abs(reduced).max()
+    np.testing.assert_allclose(reduced + mu @ C_rows, 0.0,
+                               atol=1e-10 * gradient_scale)
+    # The backend's solution is this one, and Clarabel's within its own
+    # accuracy (about 3e-6 here).
+    z = qp.z_bar + np.concatenate([dx.ravel(), du.ravel()])
+    np.testing.assert_array_equal(result.z, z)
+    clarabel = DrakeQpBackend(qp, "clarabel").solve(qp.z_bar, None)
+    np.testing.assert_allclose(result.z, clarabel.z, atol=1e-5)
+
+
+def test_the_climbing_qp_warm_started_from_its_shifted_self_settles(
+        climbing_qp):
+    """Warm-started from its own multipliers it settles at once; from
+    multipliers of the wrong sign on every held row (a guess far off) the
+    next guesses release them and it still settles, to the same
+    solution."""
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
+    backend = RiccatiBackend(climbing_qp)
+    args = _kernel_arguments(backend)
+    N, nc = args[7].shape[0], args[10].shape[0]
+    free = np.ones((N, args[1].shape[2]), dtype=bool)
+    factor = riccati_factor(*args[:6], free)
+    cold = polytope_active_set_solve(*args, np.zeros((N, nc)), 30, factor,
+                                     True)
+    assert cold[4]
+    warm = polytope_active_set_solve(*args, cold[2], 30, factor, True)
+    assert warm[4] and warm[3] == 1
+    np.testing.assert_array_equal(warm[1], cold[1])
+    flipped = polytope_active_set_solve(*args, -1e3 * np.sign(cold[2]), 30,
+                                        factor, True)
+    assert flipped[4]
+    np.testing.assert_allclose(flipped[1], cold[1], rtol=0, atol=1e-12 * (
+        1.0 + np.abs(cold[1]).max()))
