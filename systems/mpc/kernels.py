@@ -431,16 +431,28 @@ def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
     1.4 us of loops over the nonzeros of A and B), loops over M's
     nonzeros below; the stage's scratch is allocated once."""
     N, nx, nu = Bd.shape
+    factor = (np.empty((N + 1, nx, nx)), np.empty((N, nu, nu)),
+              np.empty((N, nu, nx)), np.empty((N, nu, nx)))
+    factor[0][N] = HN
+    riccati_refactor(Ad, Bd, Hxx, Hxu, Huu, free, factor, N - 1)
+    return factor
+
+
+@njit(cache=True)
+def riccati_refactor(Ad, Bd, Hxx, Hxu, Huu, free, factor, top):
+    """`riccati_factor`'s stages ``top`` down to 0, in place into
+    ``factor`` (P, Quu^-1, Qux, K), whose P[top + 1] must be the cost-to-go
+    of the same problem: the recursion runs backwards, so a change of the
+    problem at stages up to ``top`` leaves the later ones as they are."""
+    N, nx, nu = Bd.shape
     nz = nu + nx
-    P = np.empty((N + 1, nx, nx))
-    Quu_inv = np.empty((N, nu, nu))
-    Qux = np.zeros((N, nu, nx))
-    K = np.zeros((N, nu, nx))
+    P, Quu_inv, Qux, K = factor
     M, SM, W = np.empty((nx, nz)), np.empty((nx, nz)), np.empty((nz, nz))
     Quu, L, Linv = np.empty((nu, nu)), np.zeros((nu, nu)), np.zeros((nu, nu))
-    P[N] = HN
-    for k in range(N - 1, -1, -1):
+    for k in range(top, -1, -1):
         S, Q, G, Pk = P[k + 1], Qux[k], K[k], P[k]
+        Q[:] = 0.0
+        G[:] = 0.0
         for n in range(nx):
             for m in range(nu):
                 M[n, m] = Bd[k, n, m] if free[k, m] else 0.0
@@ -478,7 +490,6 @@ def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
                 mean = 0.5 * (Pk[i, j] + Pk[j, i])
                 Pk[i, j] = mean
                 Pk[j, i] = mean
-    return P, Quu_inv, Qux, K
 
 
 @njit(cache=True)
@@ -1006,6 +1017,14 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     scratch = (np.zeros((nu, nu)), np.zeros((nu, nu)), np.zeros((nu, nu)),
                np.zeros((1, nu)))
     HT = np.empty((nu, nu))
+    # The factor of the held rows last solved (`factored_*`), refactored
+    # from the last stage whose rows changed.
+    factor = (np.empty((N + 1, nx, nx)), np.empty((N, nu, nu)),
+              np.empty((N, nu, nx)), np.empty((N, nu, nx)))
+    factor[0][N] = HN
+    have_factor = False
+    factored_rows = np.zeros((N, nu), dtype=np.int64)
+    factored_counts = np.zeros(N, dtype=np.int64)
     # M^-1 of the held-row patterns met (they depend on C only).
     pattern_keys = np.full(PATTERN_MEMORY, -1, dtype=np.int64)
     pattern_inverses = np.empty((PATTERN_MEMORY, nu, nu))
@@ -1036,12 +1055,23 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                                        fixed, gx, gu, gap, defects)
             mu_new = np.zeros((N, nc))
         else:
+            # Stages whose held rows are those of the last factor keep
+            # their variables and, above the last changed one, their
+            # factor (the recursion runs backwards).
+            top = -1
             for k in range(N):
-                if counts[k] == 0:  # M = I: the stage as it is
+                changed = not have_factor or counts[k] != factored_counts[k]
+                for j in range(counts[k]):
+                    changed = changed or rows[k, j] != factored_rows[k, j]
+                if changed:
+                    top = k
+                    factored_counts[k] = counts[k]
+                    factored_rows[k] = rows[k]
+                if changed and counts[k] == 0:  # M = I: the stage as it is
                     Minv[k] = np.eye(nu)
                     Bt[k], Hxut[k], Huut[k], gut[k] = Bd[k], Hxu[k], \
                         Huu[k], gu[k]
-                else:
+                elif changed:
                     _cached_change_of_variables(C, rows[k], counts[k],
                                                 scratch, pattern_keys,
                                                 pattern_inverses, Minv[k])
@@ -1054,7 +1084,8 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                         i = rows[k, j]
                         fixed[k, j] = upper[k, i] if state[k, i] > 0 \
                             else lower[k, i]
-            factor = riccati_factor(Ad, Bt, Hxx, Hxut, Huut, HN, free)
+            riccati_refactor(Ad, Bt, Hxx, Hxut, Huut, free, factor, top)
+            have_factor = True
             dx, w = riccati_solve(Ad, Bt, Hxut, Huut, factor, free, fixed,
                                   gx, gut, gap, defects)
             lam = _held_multipliers(Ad, Bt, Hxx, Hxut, Huut, HN, gx, gut,
