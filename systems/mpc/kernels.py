@@ -1019,9 +1019,9 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     HT = np.empty((nu, nu))
     # The factor of the held rows last solved (`factored_*`), refactored
     # from the last stage whose rows changed.
-    factor = (np.empty((N + 1, nx, nx)), np.empty((N, nu, nu)),
-              np.empty((N, nu, nx)), np.empty((N, nu, nx)))
-    factor[0][N] = HN
+    # (Allocated at the first held row: most calls hold none.)
+    factor = (np.empty((0, nx, nx)), np.empty((0, nu, nu)),
+              np.empty((0, nu, nx)), np.empty((0, nu, nx)))
     have_factor = False
     factored_rows = np.zeros((N, nu), dtype=np.int64)
     factored_counts = np.zeros(N, dtype=np.int64)
@@ -1059,6 +1059,10 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
             # their variables and, above the last changed one, their
             # factor (the recursion runs backwards).
             top = -1
+            if not have_factor:
+                factor = (np.empty((N + 1, nx, nx)), np.empty((N, nu, nu)),
+                          np.empty((N, nu, nx)), np.empty((N, nu, nx)))
+                factor[0][N] = HN
             for k in range(N):
                 changed = not have_factor or counts[k] != factored_counts[k]
                 for j in range(counts[k]):
@@ -1133,12 +1137,15 @@ def _next_guess(C, du, mu, lower, upper, state, guess, rows, counts,
     iterations). Both rules have the same fixed points: the KKT points."""
     N, nc = state.shape
     nu = C.shape[1]
+    values = np.empty(nc)
     same = True
     for k in range(N):
+        held = False
         for i in range(nc):
             value = 0.0
             for j in range(nu):
                 value += C[i, j] * du[k, j]
+            values[i] = value
             if state[k, i] > 0:
                 guess[k, i] = 1 if mu[k, i] > 0.0 else 0
             elif state[k, i] < 0:
@@ -1149,19 +1156,22 @@ def _next_guess(C, du, mu, lower, upper, state, guess, rows, counts,
                 guess[k, i] = -1
             else:
                 guess[k, i] = 0
+            held = held or guess[k, i] != 0
+        if not held:
+            counts[k] = 0
+            for i in range(nc):
+                same = same and state[k, i] == 0
+            continue
         counts[k] = _independent_rows(C, guess, k, rows[k], scratch[1],
                                       scratch[3][0])
         for i in range(nc):
             if guess[k, i] != state[k, i]:
                 same = False
-            elif same and guess[k, i] == 0:
-                value = 0.0
-                for j in range(nu):
-                    value += C[i, j] * du[k, j]
-                if value > upper[k, i] + 1e-9 * (1.0 + abs(upper[k, i])) \
-                        or value < lower[k, i] - 1e-9 * (
-                            1.0 + abs(lower[k, i])):
-                    same = False
+            elif same and guess[k, i] == 0 and (
+                    values[i] > upper[k, i] + 1e-9 * (1.0 + abs(upper[k, i]))
+                    or values[i] < lower[k, i] - 1e-9 * (
+                        1.0 + abs(lower[k, i]))):
+                same = False  # released, beyond its limit
     return same
 
 
