@@ -170,3 +170,29 @@ def test_the_climbing_qp_warm_started_from_its_shifted_self_settles(
     assert flipped[4]
     np.testing.assert_allclose(flipped[1], cold[1], rtol=0, atol=1e-12 * (
         1.0 + np.abs(cold[1]).max()))
+
+
+def test_a_refactor_from_a_stage_is_the_factor_of_the_changed_problem():
+    """`riccati_refactor` from the last changed stage gives the factor of
+    the changed problem bit for bit (the recursion runs backwards)."""
+    from bearing_formation.systems.mpc.kernels import riccati_refactor
+    rng = np.random.default_rng(7)
+    N, nx, nu = 12, 12, 4  # nx >= BLAS_SIZE: the BLAS congruence
+    Ad = np.eye(nx) + 0.05 * rng.normal(size=(N, nx, nx))
+    Bd = 0.05 * rng.normal(size=(N, nx, nu))
+    Hxx = np.array([np.eye(nx)] * N)
+    Hxu = 0.01 * rng.normal(size=(N, nx, nu))
+    Huu = np.array([np.eye(nu)] * N)
+    free = np.ones((N, nu), dtype=bool)
+    factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, 2 * np.eye(nx), free)
+    # Stages 0-5 change: inputs held and other matrices.
+    free[2, 1] = free[5, :2] = False
+    Bd2, Huu2 = Bd.copy(), Huu.copy()
+    Bd2[3] *= 2.0
+    Huu2[4] *= 3.0
+    riccati_refactor(Ad, Bd2, Hxx, Hxu, Huu2, free, factor, 5)
+    expected = riccati_factor(Ad, Bd2, Hxx, Hxu, Huu2, 2 * np.eye(nx), free)
+    for part, whole in zip(factor, expected):
+        np.testing.assert_array_equal(part, whole)
+    # A held input's rows of Qux and K are zero (written over, not left).
+    assert not factor[2][5, :2].any() and not factor[3][2, 1].any()

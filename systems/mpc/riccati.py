@@ -260,13 +260,13 @@ class RiccatiBackend:
                 factor if have_factor else None)
 
     #: Iterations of the active set on general limits before the QP goes
-    #: to the interior point (an iteration, a change of variables per
-    #: stage and a Riccati factor, about 0.17 ms; the interior point with
-    #: its polish about 1.6). On the team's first 500 steps at the
-    #: thesis' overlapping start (rotors at their limits over most of the
-    #: horizon), full RTI and the default interval, every QP that settles
-    #: takes at most 7 (`kernels._next_guess`: 1-3 for most), 2 and 5
-    #: cycle (about 9 iterations) and go on.
+    #: to the interior point (the first iteration with held rows about
+    #: 0.2 ms, each further one about 0.12: only the stages whose held
+    #: rows changed are redone; the interior point with its polish about
+    #: 1.6). On the team's first 500 steps, the thesis' overlapping start
+    #: (rotors at their limits over most of the horizon), every QP that
+    #: settles takes at most 7 (`kernels._next_guess`; 1-3 for most), 2
+    #: (full RTI) and 5 (default interval) cycle and go on.
     POLYTOPE_ITERATIONS = 8
 
     #: Relative distance (1 + |bound|) within which a row of the fallback's
