@@ -519,7 +519,7 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     held = np.empty(nu)  # the stage's fixed inputs, zero where free
     # Products as sums of rows (axpy): no chain of dependent additions.
     # No test of ``free`` in the inner loops (held is zero where free: the
-    # same sums, 72 -> 30 us at N = 80 with half the inputs held).
+    # same sums, 32 -> 28.5 us at N = 80 with half the inputs held).
     for k in range(N - 1, -1, -1):
         for n in range(nu):
             held[n] = 0.0 if free[k, n] else fixed[k, n]
@@ -911,7 +911,8 @@ def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut, HT):
 #: Guesses of the polytope active set remembered to detect a cycle.
 CYCLE_MEMORY = 4
 #: Held-row patterns whose change of variables the polytope active set
-#: keeps (the quadrotor's stages share a few: 25 -> 2 us an iteration).
+#: keeps (the quadrotor's stages share a few: 25-30 -> 13 us for the 80
+#: stages of a start-up QP).
 PATTERN_MEMORY = 16
 
 
