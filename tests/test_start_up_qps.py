@@ -27,13 +27,12 @@ def _scratch(nu):
 
 
 def _next(du, mu, state, upper=UPPER):
-    state = np.array([state], dtype=np.int8)
-    guess = np.zeros_like(state)
+    guess = np.array([state], dtype=np.int8)  # replaced in place
     rows = np.zeros((1, 2), dtype=np.int64)
     counts = np.zeros(1, dtype=np.int64)
     same = _next_guess(C, np.array([du], dtype=float),
-                       np.array([mu], dtype=float), LOWER, upper, state,
-                       guess, rows, counts, _scratch(2))
+                       np.array([mu], dtype=float), LOWER, upper, guess,
+                       rows, counts, _scratch(2), np.zeros(3, dtype=np.int8))
     return same, guess[0].tolist(), counts[0]
 
 

@@ -1001,9 +1001,7 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     nc = C.shape[0]
     du = np.zeros((N, nu))
     state = np.zeros((N, nc), dtype=np.int8)  # +1 upper, -1 lower, 0 free
-    trial = np.zeros((N, nc), dtype=np.int8)  # the next guess
-    trial_rows = np.zeros((N, nu), dtype=np.int64)
-    trial_counts = np.zeros(N, dtype=np.int64)
+    previous = np.zeros(nc, dtype=np.int8)  # a stage's guess, kept
     seen = np.zeros((CYCLE_MEMORY, N, nc), dtype=np.int8)
     rows = np.zeros((N, nu), dtype=np.int64)
     counts = np.zeros(N, dtype=np.int64)
@@ -1105,74 +1103,75 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                     du_new[k, i] = total
                 for j in range(counts[k]):
                     mu_new[k, rows[k, j]] = lam[k, j]
-        same = _next_guess(C, du_new, mu_new, lower, upper, state, trial,
-                           trial_rows, trial_counts, scratch)
+        same = _next_guess(C, du_new, mu_new, lower, upper, state, rows,
+                           counts, scratch, previous)
         du, mu = du_new, mu_new
         if same:
             return (dx, du, mu, iteration, True, free_factor,
                     have_free_factor)
-        state, trial = trial, state
-        rows, trial_rows = trial_rows, rows
-        counts, trial_counts = trial_counts, counts
     return dx, du, mu, max_iterations, False, free_factor, have_free_factor
 
 
 @njit(cache=True)
-def _next_guess(C, du, mu, lower, upper, state, guess, rows, counts,
-                scratch):
-    """The next guess of `polytope_active_set_solve` into ``guess`` (its
-    held rows into ``rows`` and ``counts``, dependent ones released) from
-    the iterate (du, mu) of the guess ``state``: a held row stays held
-    while its multiplier has the right sign and is released otherwise; a
-    free row is held at the limit it passes. Returns whether the guess is
-    ``state`` with every row not held within its limits (1e-9 relative:
-    a row released as dependent sits where the held ones put it): then
-    the iterate is a KKT point.
+def _next_guess(C, du, mu, lower, upper, state, rows, counts, scratch,
+                previous):
+    """The next guess of `polytope_active_set_solve` in place of the
+    guess ``state`` (its held rows into ``rows`` and ``counts``, dependent
+    ones released) from the iterate (du, mu) of ``state``: a held row
+    stays held while its multiplier has the right sign and is released
+    otherwise; a free row is held at the limit it passes. Returns whether
+    the guess is the one before with every row not held within its
+    limits (1e-9 relative: a row released as dependent sits where the
+    held ones put it): then the iterate is a KKT point. ``previous``
+    (nc,): scratch.
 
-    A held row never jumps to its opposite limit: the rule from the
-    first guess (multiplier plus distance, `_row_state`) does when the
+    A held row never jumps to its opposite limit: the rule of the first
+    guess (multiplier plus distance, `_row_state`) does when the
     multiplier exceeds the limits' width, as the rotor rows' (width 1)
     do at the thesis' overlapping start, where their guesses then swung
     between the two limits and cycled (team, first 500 full-RTI steps:
-    109 of 143 QPs cycled; with this rule 2, the rest settled in 2-4
-    iterations). Both rules have the same fixed points: the KKT points."""
+    143 QPs cycled or ran out of iterations; with this rule 2, the rest
+    settled in 1-7 iterations, most in 2-3). Both rules have the same
+    fixed points: the KKT points."""
     N, nc = state.shape
     nu = C.shape[1]
-    values = np.empty(nc)
     same = True
     for k in range(N):
         held = False
         for i in range(nc):
+            previous[i] = state[k, i]
             value = 0.0
             for j in range(nu):
                 value += C[i, j] * du[k, j]
-            values[i] = value
-            if state[k, i] > 0:
-                guess[k, i] = 1 if mu[k, i] > 0.0 else 0
-            elif state[k, i] < 0:
-                guess[k, i] = -1 if mu[k, i] < 0.0 else 0
+            if previous[i] > 0:
+                state[k, i] = 1 if mu[k, i] > 0.0 else 0
+            elif previous[i] < 0:
+                state[k, i] = -1 if mu[k, i] < 0.0 else 0
             elif value > upper[k, i]:
-                guess[k, i] = 1
+                state[k, i] = 1
             elif value < lower[k, i]:
-                guess[k, i] = -1
+                state[k, i] = -1
             else:
-                guess[k, i] = 0
-            held = held or guess[k, i] != 0
+                state[k, i] = 0
+            held = held or state[k, i] != 0
         if not held:
             counts[k] = 0
             for i in range(nc):
-                same = same and state[k, i] == 0
+                same = same and previous[i] == 0
             continue
-        counts[k] = _independent_rows(C, guess, k, rows[k], scratch[1],
+        counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
                                       scratch[3][0])
         for i in range(nc):
-            if guess[k, i] != state[k, i]:
+            if state[k, i] != previous[i]:
                 same = False
-            elif same and guess[k, i] == 0 and (
-                    values[i] > upper[k, i] + 1e-9 * (1.0 + abs(upper[k, i]))
-                    or values[i] < lower[k, i] - 1e-9 * (
-                        1.0 + abs(lower[k, i]))):
-                same = False  # released, beyond its limit
+            elif same and state[k, i] == 0:  # released: within its limits?
+                value = 0.0
+                for j in range(nu):
+                    value += C[i, j] * du[k, j]
+                if value > upper[k, i] + 1e-9 * (1.0 + abs(upper[k, i])) \
+                        or value < lower[k, i] - 1e-9 * (
+                            1.0 + abs(lower[k, i])):
+                    same = False
     return same
 
 
