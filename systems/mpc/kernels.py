@@ -333,16 +333,28 @@ def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
     1.4 us of loops over the nonzeros of A and B), loops over M's
     nonzeros below; the stage's scratch is allocated once."""
     N, nx, nu = Bd.shape
+    factor = (np.empty((N + 1, nx, nx)), np.empty((N, nu, nu)),
+              np.empty((N, nu, nx)), np.empty((N, nu, nx)))
+    factor[0][N] = HN
+    riccati_refactor(Ad, Bd, Hxx, Hxu, Huu, free, factor, N - 1)
+    return factor
+
+
+@njit(cache=True)
+def riccati_refactor(Ad, Bd, Hxx, Hxu, Huu, free, factor, top):
+    """`riccati_factor`'s stages ``top`` down to 0, in place into
+    ``factor`` (P, Quu^-1, Qux, K), whose P[top + 1] must be the cost-to-go
+    of the same problem: the recursion runs backwards, so a change of the
+    problem at stages up to ``top`` leaves the later ones as they are."""
+    N, nx, nu = Bd.shape
     nz = nu + nx
-    P = np.empty((N + 1, nx, nx))
-    Quu_inv = np.empty((N, nu, nu))
-    Qux = np.zeros((N, nu, nx))
-    K = np.zeros((N, nu, nx))
+    P, Quu_inv, Qux, K = factor
     M, SM, W = np.empty((nx, nz)), np.empty((nx, nz)), np.empty((nz, nz))
     Quu, L, Linv = np.empty((nu, nu)), np.zeros((nu, nu)), np.zeros((nu, nu))
-    P[N] = HN
-    for k in range(N - 1, -1, -1):
+    for k in range(top, -1, -1):
         S, Q, G, Pk = P[k + 1], Qux[k], K[k], P[k]
+        Q[:] = 0.0
+        G[:] = 0.0
         for n in range(nx):
             for m in range(nu):
                 M[n, m] = Bd[k, n, m] if free[k, m] else 0.0
@@ -380,7 +392,6 @@ def riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free):
                 mean = 0.5 * (Pk[i, j] + Pk[j, i])
                 Pk[i, j] = mean
                 Pk[j, i] = mean
-    return P, Quu_inv, Qux, K
 
 
 @njit(cache=True)
@@ -407,13 +418,17 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     v = np.empty(nx)
     shifted = np.empty(nx)
     qu = np.empty(nu)
+    held = np.empty(nu)  # the stage's fixed inputs, zero where free
     # Products as sums of rows (axpy): no chain of dependent additions.
+    # No test of ``free`` in the inner loops (held is zero where free: the
+    # same sums, 32 -> 28.5 us at N = 80 with half the inputs held).
     for k in range(N - 1, -1, -1):
+        for n in range(nu):
+            held[n] = 0.0 if free[k, n] else fixed[k, n]
         for j in range(nx):  # the defect with the held inputs: d + B_X u_X
             total = defects[k, j]
             for n in range(nu):
-                if not free[k, n]:
-                    total += Bd[k, j, n] * fixed[k, n]
+                total += Bd[k, j, n] * held[n]
             shifted[j] = total
         v[:] = p  # v = P (d + B_X u_X) + p (P symmetric: by rows)
         for j in range(nx):
@@ -421,16 +436,17 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
             for i in range(nx):
                 v[i] += P[k + 1, j, i] * c
         for i in range(nu):
-            qu[i] = gu[k, i] if free[k, i] else 0.0
-            if free[k, i]:
-                for n in range(nu):
-                    if not free[k, n]:
-                        qu[i] += Huu[k, i, n] * fixed[k, n]
+            total = gu[k, i]
+            for n in range(nu):
+                total += Huu[k, i, n] * held[n]
+            qu[i] = total
         for j in range(nx):
             c = v[j]
             for i in range(nu):
-                if free[k, i]:
-                    qu[i] += Bd[k, j, i] * c
+                qu[i] += Bd[k, j, i] * c
+        for i in range(nu):
+            if not free[k, i]:
+                qu[i] = 0.0
         for i in range(nu):
             total = 0.0
             for n in range(nu):
@@ -439,8 +455,7 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
         for i in range(nx):  # p = gx + Hxu_X u_X + Qux^T kff + A^T v
             total = gx[k, i]
             for n in range(nu):
-                if not free[k, n]:
-                    total += Hxu[k, i, n] * fixed[k, n]
+                total += Hxu[k, i, n] * held[n]
                 total += Qux[k, n, i] * feedforward[k, n]
             p[i] = total
         for j in range(nx):
@@ -797,6 +812,38 @@ def _change_inputs(k, T, Bd, Hxu, Huu, gu, Bt, Hxut, Huut, gut, HT):
 
 #: Guesses of the polytope active set remembered to detect a cycle.
 CYCLE_MEMORY = 4
+#: Held-row patterns whose change of variables the polytope active set
+#: keeps (the quadrotor's stages share a few: 25-30 -> 13 us for the 80
+#: stages of a start-up QP).
+PATTERN_MEMORY = 16
+
+
+@njit(cache=True)
+def _cached_change_of_variables(C, rows, count, scratch, keys, inverses,
+                                out):
+    """`_stage_change_of_variables` into ``out``, the same M^-1 taken
+    from ``inverses`` when its pattern of held rows (a bit mask of the
+    rows, which come in row order) is one of ``keys`` (-1: empty); a new
+    pattern fills an empty slot (none left or more than 62 rows: not
+    kept)."""
+    nu = C.shape[1]
+    key = 0
+    if C.shape[0] <= 62:
+        for j in range(count):
+            key |= np.int64(1) << rows[j]
+        for slot in range(keys.size):
+            if keys[slot] == key:
+                for a in range(nu):
+                    for b in range(nu):
+                        out[a, b] = inverses[slot, a, b]
+                return
+    _stage_change_of_variables(C, rows, count, scratch, out)
+    if C.shape[0] <= 62:
+        for slot in range(keys.size):
+            if keys[slot] == -1:
+                keys[slot] = key
+                inverses[slot] = out
+                return
 
 
 @njit(cache=True)
@@ -837,8 +884,9 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     the counterpart of `active_set_solve` for limits that are no box in
     any variables (the quadrotor's rotor limits and torque box together).
 
-    Each iteration guesses the held rows from the multipliers mu (N, nc)
-    (warm start) and the current inputs, changes variables per stage to
+    The first guess of the held rows comes from the multipliers mu
+    (N, nc) (warm start), each next one from the iterate and the guess it
+    solved (`_next_guess`); each iteration changes variables per stage to
     w = M_k du_k whose first entries are the held rows
     (`_stage_change_of_variables`), holds those at their limits and
     minimises over the rest by `riccati_solve`; the held entries'
@@ -855,6 +903,7 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     nc = C.shape[0]
     du = np.zeros((N, nu))
     state = np.zeros((N, nc), dtype=np.int8)  # +1 upper, -1 lower, 0 free
+    previous = np.zeros(nc, dtype=np.int8)  # a stage's guess, kept
     seen = np.zeros((CYCLE_MEMORY, N, nc), dtype=np.int8)
     rows = np.zeros((N, nu), dtype=np.int64)
     counts = np.zeros(N, dtype=np.int64)
@@ -869,13 +918,27 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     scratch = (np.zeros((nu, nu)), np.zeros((nu, nu)), np.zeros((nu, nu)),
                np.zeros((1, nu)))
     HT = np.empty((nu, nu))
+    # The factor of the held rows last solved (`factored_*`), refactored
+    # from the last stage whose rows changed.
+    # (Allocated at the first held row: most calls hold none.)
+    factor = (np.empty((0, nx, nx)), np.empty((0, nu, nu)),
+              np.empty((0, nu, nx)), np.empty((0, nu, nx)))
+    have_factor = False
+    factored_rows = np.zeros((N, nu), dtype=np.int64)
+    factored_counts = np.zeros(N, dtype=np.int64)
+    # M^-1 of the held-row patterns met (they depend on C only).
+    pattern_keys = np.full(PATTERN_MEMORY, -1, dtype=np.int64)
+    pattern_inverses = np.empty((PATTERN_MEMORY, nu, nu))
+    # The first guess from the multipliers (warm start) at du = 0; the
+    # next ones from each iterate and the guess it solved (`_next_guess`).
+    for k in range(N):
+        for i in range(nc):
+            state[k, i] = _row_state(C, du, mu, lower, upper, k, i)
+        counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
+                                      scratch[3][0])
     for iteration in range(1, max_iterations + 1):
         all_free = True
         for k in range(N):
-            for i in range(nc):
-                state[k, i] = _row_state(C, du, mu, lower, upper, k, i)
-            counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
-                                          scratch[3][0])
             all_free = all_free and counts[k] == 0
         for back in range(min(iteration - 1, CYCLE_MEMORY)):
             if np.array_equal(seen[back], state):
@@ -893,14 +956,30 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                                        fixed, gx, gu, gap, defects)
             mu_new = np.zeros((N, nc))
         else:
+            # Stages whose held rows are those of the last factor keep
+            # their variables and, above the last changed one, their
+            # factor (the recursion runs backwards).
+            top = -1
+            if not have_factor:
+                factor = (np.empty((N + 1, nx, nx)), np.empty((N, nu, nu)),
+                          np.empty((N, nu, nx)), np.empty((N, nu, nx)))
+                factor[0][N] = HN
             for k in range(N):
-                if counts[k] == 0:  # M = I: the stage as it is
+                changed = not have_factor or counts[k] != factored_counts[k]
+                for j in range(counts[k]):
+                    changed = changed or rows[k, j] != factored_rows[k, j]
+                if changed:
+                    top = k
+                    factored_counts[k] = counts[k]
+                    factored_rows[k] = rows[k]
+                if changed and counts[k] == 0:  # M = I: the stage as it is
                     Minv[k] = np.eye(nu)
                     Bt[k], Hxut[k], Huut[k], gut[k] = Bd[k], Hxu[k], \
                         Huu[k], gu[k]
-                else:
-                    _stage_change_of_variables(C, rows[k], counts[k],
-                                               scratch, Minv[k])
+                elif changed:
+                    _cached_change_of_variables(C, rows[k], counts[k],
+                                                scratch, pattern_keys,
+                                                pattern_inverses, Minv[k])
                     _change_inputs(k, Minv[k], Bd, Hxu, Huu, gu, Bt, Hxut,
                                    Huut, gut, HT)
                 for j in range(nu):
@@ -910,7 +989,8 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                         i = rows[k, j]
                         fixed[k, j] = upper[k, i] if state[k, i] > 0 \
                             else lower[k, i]
-            factor = riccati_factor(Ad, Bt, Hxx, Hxut, Huut, HN, free)
+            riccati_refactor(Ad, Bt, Hxx, Hxut, Huut, free, factor, top)
+            have_factor = True
             dx, w = riccati_solve(Ad, Bt, Hxut, Huut, factor, free, fixed,
                                   gx, gut, gap, defects)
             lam = _held_multipliers(Ad, Bt, Hxx, Hxut, Huut, HN, gx, gut,
@@ -925,17 +1005,76 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                     du_new[k, i] = total
                 for j in range(counts[k]):
                     mu_new[k, rows[k, j]] = lam[k, j]
-        same = True
-        for k in range(N):
-            for i in range(nc):
-                if _row_state(C, du_new, mu_new, lower, upper, k,
-                              i) != state[k, i]:
-                    same = False
+        same = _next_guess(C, du_new, mu_new, lower, upper, state, rows,
+                           counts, scratch, previous)
         du, mu = du_new, mu_new
         if same:
             return (dx, du, mu, iteration, True, free_factor,
                     have_free_factor)
     return dx, du, mu, max_iterations, False, free_factor, have_free_factor
+
+
+@njit(cache=True)
+def _next_guess(C, du, mu, lower, upper, state, rows, counts, scratch,
+                previous):
+    """The next guess of `polytope_active_set_solve` in place of the
+    guess ``state`` (its held rows into ``rows`` and ``counts``, dependent
+    ones released) from the iterate (du, mu) of ``state``: a held row
+    stays held while its multiplier has the right sign and is released
+    otherwise; a free row is held at the limit it passes. Returns whether
+    the guess is the one before with every row not held within its
+    limits (1e-9 relative: a row released as dependent sits where the
+    held ones put it): then the iterate is a KKT point. ``previous``
+    (nc,): scratch.
+
+    A held row never jumps to its opposite limit: the rule of the first
+    guess (multiplier plus distance, `_row_state`) does when the
+    multiplier exceeds the limits' width, as the rotor rows' (width 1)
+    do at the thesis' overlapping start, where their guesses then swung
+    between the two limits and cycled (team, first 500 full-RTI steps:
+    143 QPs cycled or ran out of iterations; with this rule 2, the rest
+    settled in 1-7 iterations, most in 2-3). Both rules have the same
+    fixed points: the KKT points."""
+    N, nc = state.shape
+    nu = C.shape[1]
+    same = True
+    for k in range(N):
+        held = False
+        for i in range(nc):
+            previous[i] = state[k, i]
+            value = 0.0
+            for j in range(nu):
+                value += C[i, j] * du[k, j]
+            if previous[i] > 0:
+                state[k, i] = 1 if mu[k, i] > 0.0 else 0
+            elif previous[i] < 0:
+                state[k, i] = -1 if mu[k, i] < 0.0 else 0
+            elif value > upper[k, i]:
+                state[k, i] = 1
+            elif value < lower[k, i]:
+                state[k, i] = -1
+            else:
+                state[k, i] = 0
+            held = held or state[k, i] != 0
+        if not held:
+            counts[k] = 0
+            for i in range(nc):
+                same = same and previous[i] == 0
+            continue
+        counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
+                                      scratch[3][0])
+        for i in range(nc):
+            if state[k, i] != previous[i]:
+                same = False
+            elif same and state[k, i] == 0:  # released: within its limits?
+                value = 0.0
+                for j in range(nu):
+                    value += C[i, j] * du[k, j]
+                if value > upper[k, i] + 1e-9 * (1.0 + abs(upper[k, i])) \
+                        or value < lower[k, i] - 1e-9 * (
+                            1.0 + abs(lower[k, i])):
+                    same = False
+    return same
 
 
 @njit(cache=True)
