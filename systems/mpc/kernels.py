@@ -1039,7 +1039,7 @@ def _next_guess(C, du, mu, lower, upper, state, rows, counts, scratch,
     nu = C.shape[1]
     same = True
     for k in range(N):
-        held = False
+        held, moved = False, False
         for i in range(nc):
             previous[i] = state[k, i]
             value = 0.0
@@ -1056,13 +1056,17 @@ def _next_guess(C, du, mu, lower, upper, state, rows, counts, scratch,
             else:
                 state[k, i] = 0
             held = held or state[k, i] != 0
+            moved = moved or state[k, i] != previous[i]
         if not held:
             counts[k] = 0
             for i in range(nc):
                 same = same and previous[i] == 0
             continue
-        counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
-                                      scratch[3][0])
+        # The rows of an unchanged guess are those it had (the test is
+        # idempotent: ``previous`` is its output).
+        if moved:
+            counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
+                                          scratch[3][0])
         for i in range(nc):
             if state[k, i] != previous[i]:
                 same = False
