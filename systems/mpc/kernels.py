@@ -397,14 +397,7 @@ def riccati_refactor(Ad, Bd, Hxx, Hxu, Huu, free, factor, top):
 @njit(cache=True)
 def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
                   defects):
-    """The minimiser for gradients gx (N+1, nx), gu (N, nu), dx_0 = gap and
-    the defects, with the inputs where ``free`` is False at ``fixed`` (the
-    factor must be that of the same ``free``): the fixed inputs enter as
-    known defects B_X u_X and gradients Hxu_X u_X, Huu_FX u_X; then one
-    backward sweep for the affine terms and one forward sweep. Returns
-    (dx (N+1, nx), du (N, nu)). Every input free goes to
-    `_free_riccati_solve`, a copy of these sweeps without the tests of
-    ``free``: an edit of the sweeps here belongs there too."""
+    """`held_riccati_solve` without the multipliers: (dx, du)."""
     P, Quu_inv, Qux, K = factor
     N, nx, nu = Bd.shape
     all_free = True
@@ -413,8 +406,36 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
             all_free = all_free and free[k, i]
     if all_free:
         return _free_riccati_solve(Ad, Bd, factor, gx, gu, gap, defects)
+    dx, du, _ = held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed,
+                                   gx, gu, gap, defects, False)
+    return dx, du
+
+
+@njit(cache=True)
+def held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
+                       defects, multipliers):
+    """The minimiser for gradients gx (N+1, nx), gu (N, nu), dx_0 = gap and
+    the defects, with the inputs where ``free`` is False at ``fixed`` (the
+    factor must be that of the same ``free``): the fixed inputs enter as
+    known defects B_X u_X and gradients Hxu_X u_X, Huu_FX u_X; then one
+    backward sweep for the affine terms and one forward sweep. With
+    ``multipliers`` the forward sweep also gives the held inputs'
+    multipliers, minus the gradient of the cost in them through the
+    dynamics: the costate lambda_{k+1} = P_{k+1} dx_{k+1} + p_{k+1} (the
+    value function's gradient, p its affine term, kept from the backward
+    sweep) in place of an adjoint sweep over the cost's gradients (the
+    same in exact arithmetic; 19 -> 6 us at N = 80 with most rows held).
+    Returns (dx (N+1, nx), du (N, nu), multipliers (N, nu), zero for the
+    free inputs, or (0, nu) without). `riccati_solve` with every input
+    free goes to `_free_riccati_solve`, a copy of these sweeps without the
+    tests of ``free``: an edit of the sweeps here belongs there too."""
+    P, Quu_inv, Qux, K = factor
+    N, nx, nu = Bd.shape
     feedforward = np.zeros((N, nu))
     p = gx[N].copy()
+    affine = np.empty((N + 1 if multipliers else 0, nx))  # p_k
+    if multipliers:
+        affine[N] = p
     v = np.empty(nx)
     shifted = np.empty(nx)
     qu = np.empty(nu)
@@ -462,8 +483,12 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
             c = v[j]
             for i in range(nx):
                 p[i] += c * Ad[k, j, i]
+        if multipliers:
+            affine[k] = p
     dx = np.empty((N + 1, nx))
     du = np.empty((N, nu))
+    lam = np.zeros((N if multipliers else 0, nu))
+    costate = np.empty(nx)
     dx[0] = gap
     for k in range(N):
         for i in range(nu):
@@ -484,7 +509,38 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
             c = du[k, j]
             for i in range(nx):
                 dx[k + 1, i] += Bd[k, i, j] * c
-    return dx, du
+        if multipliers:
+            _stage_multipliers(Bd, Hxu, Huu, P, gu, free, affine, dx, du, k,
+                               costate, lam)
+    return dx, du, lam
+
+
+@njit(cache=True)
+def _stage_multipliers(Bd, Hxu, Huu, P, gu, free, affine, dx, du, k,
+                       costate, lam):
+    """`held_riccati_solve`'s multipliers of stage k's held inputs (none
+    held: nothing): -(gu + Hxu^T dx_k + Huu du_k + B^T lambda_{k+1})."""
+    nx, nu = Bd.shape[1], Bd.shape[2]
+    held = False
+    for i in range(nu):
+        held = held or not free[k, i]
+    if not held:
+        return
+    for i in range(nx):
+        costate[i] = affine[k + 1, i]
+    for j in range(nx):
+        c = dx[k + 1, j]
+        for i in range(nx):
+            costate[i] += P[k + 1, j, i] * c
+    for i in range(nu):
+        if free[k, i]:
+            continue
+        total = gu[k, i]
+        for j in range(nx):
+            total += Hxu[k, j, i] * dx[k, j] + Bd[k, j, i] * costate[j]
+        for j in range(nu):
+            total += Huu[k, i, j] * du[k, j]
+        lam[k, i] = -total
 
 
 @njit(cache=True)
@@ -991,10 +1047,9 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                             else lower[k, i]
             riccati_refactor(Ad, Bt, Hxx, Hxut, Huut, free, factor, top)
             have_factor = True
-            dx, w = riccati_solve(Ad, Bt, Hxut, Huut, factor, free, fixed,
-                                  gx, gut, gap, defects)
-            lam = _held_multipliers(Ad, Bt, Hxx, Hxut, Huut, HN, gx, gut,
-                                    dx, w, free)
+            dx, w, lam = held_riccati_solve(Ad, Bt, Hxut, Huut, factor,
+                                            free, fixed, gx, gut, gap,
+                                            defects, True)
             du_new = np.empty((N, nu))
             mu_new = np.zeros((N, nc))
             for k in range(N):
