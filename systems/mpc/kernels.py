@@ -268,11 +268,11 @@ def adjoint_sweep(Ad, Bd, lin_x, lin_u):
 
 
 @njit(cache=True)
-def _spd_inverse(Q, out, L, Linv):
-    """out = Q^-1 for a symmetric positive definite Q (Cholesky, Q = L L^T,
-    then L^-T L^-1; L and Linv scratch of Q's shape); raises LinAlgError
-    if a pivot is not positive (Q singular or indefinite)."""
-    n = Q.shape[0]
+def _spd_inverse(Q, out, L, Linv, n):
+    """out = Q^-1 for a symmetric positive definite Q, their leading n x n
+    blocks (Cholesky, Q = L L^T, then L^-T L^-1; L and Linv scratch of Q's
+    shape); raises LinAlgError if a pivot is not positive (Q singular or
+    indefinite)."""
     for j in range(n):
         pivot = Q[j, j]
         for m in range(j):
@@ -351,6 +351,8 @@ def riccati_refactor(Ad, Bd, Hxx, Hxu, Huu, free, factor, top):
     P, Quu_inv, Qux, K = factor
     M, SM, W = np.empty((nx, nz)), np.empty((nx, nz)), np.empty((nz, nz))
     Quu, L, Linv = np.empty((nu, nu)), np.zeros((nu, nu)), np.zeros((nu, nu))
+    inverse = np.empty((nu, nu))  # the free block's
+    inputs = np.empty(nu, dtype=np.int64)  # the free ones
     for k in range(top, -1, -1):
         S, Q, G, Pk = P[k + 1], Qux[k], K[k], P[k]
         Q[:] = 0.0
@@ -368,17 +370,33 @@ def riccati_refactor(Ad, Bd, Hxx, Hxu, Huu, free, factor, top):
             _add_transposed_product(S, M, SM)
             W[:] = 0.0
             _add_transposed_product(M, SM, W)
+        nf = 0
         for m in range(nu):
-            held = not free[k, m]
-            for j in range(nu):
-                Quu[m, j] = (1.0 if m == j else 0.0) if held or not free[
-                    k, j] else Huu[k, m, j] + W[m, j]
-            if not held:
+            if free[k, m]:
+                inputs[nf] = m
+                nf += 1
                 for j in range(nx):
                     Q[m, j] = Hxu[k, j, m] + W[m, nu + j]
-        _spd_inverse(Quu, Quu_inv[k], L, Linv)
-        for m in range(nu):  # K = -Quu^-1 Qux
+        # Quu's block of the free inputs inverted (that of the held ones is
+        # the identity: the same Cholesky factor without its zeros).
+        for a in range(nf):
+            for b in range(nf):
+                m, j = inputs[a], inputs[b]
+                Quu[a, b] = Huu[k, m, j] + W[m, j]
+        if nf == nu:  # the usual stage: no scatter
+            _spd_inverse(Quu, Quu_inv[k], L, Linv, nu)
+        else:
+            _spd_inverse(Quu, inverse, L, Linv, nf)
+            for m in range(nu):
+                for j in range(nu):
+                    Quu_inv[k, m, j] = 1.0 if m == j else 0.0
+            for a in range(nf):
+                for b in range(nf):
+                    Quu_inv[k, inputs[a], inputs[b]] = inverse[a, b]
+        for m in range(nu):  # K = -Quu^-1 Qux (held rows: zero)
             for n in range(nu):
+                if not (free[k, m] and free[k, n]):
+                    continue
                 c = Quu_inv[k, m, n]
                 for j in range(nx):
                     G[m, j] -= c * Q[n, j]
@@ -488,7 +506,7 @@ def held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     dx = np.empty((N + 1, nx))
     du = np.empty((N, nu))
     lam = np.zeros((N if multipliers else 0, nu))
-    costate = np.empty(nx)
+    costate, gradient = np.empty(nx), np.empty(nu)
     dx[0] = gap
     for k in range(N):
         for i in range(nu):
@@ -511,15 +529,17 @@ def held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
                 dx[k + 1, i] += Bd[k, i, j] * c
         if multipliers:
             _stage_multipliers(Bd, Hxu, Huu, P, gu, free, affine, dx, du, k,
-                               costate, lam)
+                               costate, gradient, lam)
     return dx, du, lam
 
 
 @njit(cache=True)
 def _stage_multipliers(Bd, Hxu, Huu, P, gu, free, affine, dx, du, k,
-                       costate, lam):
+                       costate, gradient, lam):
     """`held_riccati_solve`'s multipliers of stage k's held inputs (none
-    held: nothing): -(gu + Hxu^T dx_k + Huu du_k + B^T lambda_{k+1})."""
+    held: nothing): -(gu + Hxu^T dx_k + Huu du_k + B^T lambda_{k+1}), as
+    sums of rows (axpy: no chains of dependent additions; ``costate``
+    (nx,) and ``gradient`` (nu,) scratch)."""
     nx, nu = Bd.shape[1], Bd.shape[2]
     held = False
     for i in range(nu):
@@ -533,14 +553,18 @@ def _stage_multipliers(Bd, Hxu, Huu, P, gu, free, affine, dx, du, k,
         for i in range(nx):
             costate[i] += P[k + 1, j, i] * c
     for i in range(nu):
-        if free[k, i]:
-            continue
-        total = gu[k, i]
-        for j in range(nx):
-            total += Hxu[k, j, i] * dx[k, j] + Bd[k, j, i] * costate[j]
-        for j in range(nu):
-            total += Huu[k, i, j] * du[k, j]
-        lam[k, i] = -total
+        gradient[i] = gu[k, i]
+    for j in range(nx):
+        c, e = dx[k, j], costate[j]
+        for i in range(nu):
+            gradient[i] += Hxu[k, j, i] * c + Bd[k, j, i] * e
+    for j in range(nu):
+        c = du[k, j]
+        for i in range(nu):
+            gradient[i] += Huu[k, i, j] * c
+    for i in range(nu):
+        if not free[k, i]:
+            lam[k, i] = -gradient[i]
 
 
 @njit(cache=True)
