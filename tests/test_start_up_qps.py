@@ -195,3 +195,60 @@ def test_a_refactor_from_a_stage_is_the_factor_of_the_changed_problem():
         np.testing.assert_array_equal(part, whole)
     # A held input's rows of Qux and K are zero (written over, not left).
     assert not factor[2][5, :2].any() and not factor[3][2, 1].any()
+
+
+def test_the_solve_gives_the_held_multipliers_of_the_adjoint_sweep():
+    """`held_riccati_solve`'s multipliers (from the costate P dx + p of its
+    forward sweep) are those of an adjoint sweep over the cost's gradients
+    at its solution, and its solution is `riccati_solve`'s bit for bit."""
+    from bearing_formation.systems.mpc.kernels import (
+        _cost_gradients, adjoint_sweep, held_riccati_solve, riccati_solve)
+    rng = np.random.default_rng(11)
+    N, nx, nu = 15, 12, 4
+    Ad = np.eye(nx) + 0.05 * rng.normal(size=(N, nx, nx))
+    Bd = 0.05 * rng.normal(size=(N, nx, nu))
+    Hxx = np.array([np.eye(nx)] * N)
+    Hxu = 0.01 * rng.normal(size=(N, nx, nu))
+    Huu = np.array([np.eye(nu)] * N)
+    HN = 2 * np.eye(nx)
+    gx, gu = rng.normal(size=(N + 1, nx)), rng.normal(size=(N, nu))
+    gap, defects = rng.normal(size=nx), 0.1 * rng.normal(size=(N, nx))
+    free = rng.random((N, nu)) < 0.4
+    free[3] = True  # a stage with none held
+    fixed = np.where(free, 0.0, rng.normal(size=(N, nu)))
+    factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free)
+    dx, du, lam = held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed,
+                                     gx, gu, gap, defects, True)
+    plain = riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
+                          defects)
+    np.testing.assert_array_equal(dx, plain[0])
+    np.testing.assert_array_equal(du, plain[1])
+    np.testing.assert_array_equal(du[~free], fixed[~free])
+    expected = -adjoint_sweep(Ad, Bd, *_cost_gradients(Hxx, Hxu, Huu, HN, gx,
+                                                        gu, dx, du))
+    expected[free] = 0.0
+    assert np.all(lam[free] == 0.0) and np.abs(lam).max() > 0.1
+    np.testing.assert_allclose(lam, expected, rtol=0,
+                               atol=1e-12 * np.abs(expected).max())
+    # Without them: none.
+    assert held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu,
+                              gap, defects, False)[2].shape == (0, nu)
+
+
+def test_the_box_releases_a_wrong_signed_held_input_not_sent_across():
+    """`_next_box_guess`: a held input whose multiplier has the wrong sign
+    is released (the first-guess rule would send it to its opposite limit
+    once the multiplier exceeds the box's width); a free one past a limit
+    is held there; a guess that reproduces itself is settled."""
+    from bearing_formation.systems.mpc.kernels import _next_box_guess
+    lower, upper = np.array([[-1.0, -1.0, -1.0, -1.0]]), np.ones((1, 4))
+    state = np.array([[1, -1, 0, 0]], dtype=np.int8)
+    w = np.array([[1.0, -1.0, 1.5, 0.2]])
+    lam = np.array([[-5.0, 5.0, 0.0, 0.0]])
+    assert not _next_box_guess(w, lam, lower, upper, state)
+    assert state.tolist() == [[0, 0, 1, 0]]
+    state = np.array([[1, -1, 0, 0]], dtype=np.int8)
+    lam = np.array([[2.0, -3.0, 0.0, 0.0]])
+    w = np.array([[1.0, -1.0, -0.5, 1.0]])  # at its limit: not past it
+    assert _next_box_guess(w, lam, lower, upper, state)
+    assert state.tolist() == [[1, -1, 0, 0]]

@@ -661,70 +661,75 @@ def _cost_gradients(Hxx, Hxu, Huu, HN, gx, gu, dx, w):
 
 
 @njit(cache=True)
-def _held_multipliers(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, dx, w, free):
-    """Multipliers of the held inputs: minus the gradient of the cost in
-    them at (dx, w), through the dynamics (one adjoint sweep); zero for
-    the free ones."""
-    N, nu = w.shape
-    lam = -adjoint_sweep(Ad, Bd, *_cost_gradients(Hxx, Hxu, Huu, HN, gx, gu,
-                                                   dx, w))
-    for k in range(N):
-        for i in range(nu):
-            if free[k, i]:
-                lam[k, i] = 0.0
-    return lam
-
-
-@njit(cache=True)
 def active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, lower,
                      upper, lam, max_iterations, cached_free, cached_factor,
                      have_factor):
     """Primal-dual active set on the box lower <= du <= upper (N, nu):
     guess the held inputs from the multipliers lam (warm start), solve the
     reduced problem by `riccati_solve`, read the held inputs' multipliers
-    off the gradient, repeat until the guess reproduces itself. The factor
-    of ``cached_free`` is reused while the free set equals it. Returns
-    (dx, du, lam, iterations, converged, free, factor)."""
+    off the gradient, repeat until the guess reproduces itself (each next
+    guess by `_next_box_guess`). The factor of ``cached_free`` is reused
+    while the free set equals it. Returns (dx, du, lam, iterations,
+    converged, free, factor)."""
     N, nx, nu = Bd.shape
     w = np.minimum(np.maximum(np.zeros((N, nu)), lower), upper)
     free = np.ones((N, nu), dtype=np.bool_)
     fixed = np.zeros((N, nu))
-    at_upper = np.zeros((N, nu), dtype=np.bool_)
-    at_lower = np.zeros((N, nu), dtype=np.bool_)
+    state = np.zeros((N, nu), dtype=np.int8)  # +1 upper, -1 lower, 0 free
     factor, factor_free = cached_factor, cached_free
     dx = np.zeros((N + 1, nx))
+    for k in range(N):  # the first guess: multiplier plus distance
+        for i in range(nu):
+            state[k, i] = 1 if lam[k, i] + (w[k, i] - upper[k, i]) > 0 else (
+                -1 if lam[k, i] + (w[k, i] - lower[k, i]) < 0 else 0)
     for iteration in range(1, max_iterations + 1):
         all_free = True
         for k in range(N):
             for i in range(nu):
-                at_upper[k, i] = lam[k, i] + (w[k, i] - upper[k, i]) > 0
-                at_lower[k, i] = lam[k, i] + (w[k, i] - lower[k, i]) < 0
-                free[k, i] = not (at_upper[k, i] or at_lower[k, i])
-                fixed[k, i] = upper[k, i] if at_upper[k, i] else (
-                    lower[k, i] if at_lower[k, i] else 0.0)
+                free[k, i] = state[k, i] == 0
+                fixed[k, i] = upper[k, i] if state[k, i] > 0 else (
+                    lower[k, i] if state[k, i] < 0 else 0.0)
                 all_free = all_free and free[k, i]
         if not have_factor or not np.array_equal(free, factor_free):
             factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free)
             factor_free = free.copy()
             have_factor = True
-        dx, w_new = riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx,
-                                  gu, gap, defects)
         if all_free:
+            dx, w_new = riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed,
+                                      gx, gu, gap, defects)
             lam_new = np.zeros((N, nu))
         else:
-            lam_new = _held_multipliers(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
-                                        dx, w_new, free)
-        same = True
-        for k in range(N):
-            for i in range(nu):
-                up = lam_new[k, i] + (w_new[k, i] - upper[k, i]) > 0
-                low = lam_new[k, i] + (w_new[k, i] - lower[k, i]) < 0
-                if up != at_upper[k, i] or low != at_lower[k, i]:
-                    same = False
+            dx, w_new, lam_new = held_riccati_solve(
+                Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap, defects,
+                True)
         w, lam = w_new, lam_new
-        if same:
+        if _next_box_guess(w, lam, lower, upper, state):
             return dx, w, lam, iteration, True, factor_free, factor
     return dx, w, lam, max_iterations, False, factor_free, factor
+
+
+@njit(cache=True)
+def _next_box_guess(w, lam, lower, upper, state):
+    """`_next_guess` for the box: from the iterate (w, lam) of the guess
+    ``state`` (replaced in place) a held input stays held while its
+    multiplier has the right sign and is released otherwise, a free one
+    is held at the limit it passes (never from one limit to the other).
+    Returns whether the guess reproduced itself (a KKT point)."""
+    N, nu = w.shape
+    same = True
+    for k in range(N):
+        for i in range(nu):
+            old = state[k, i]
+            if old > 0:
+                new = 1 if lam[k, i] > 0.0 else 0
+            elif old < 0:
+                new = -1 if lam[k, i] < 0.0 else 0
+            else:
+                new = 1 if w[k, i] > upper[k, i] else (
+                    -1 if w[k, i] < lower[k, i] else 0)
+            same = same and new == old
+            state[k, i] = new
+    return same
 
 
 @njit(cache=True)
