@@ -442,7 +442,8 @@ def held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     dynamics: the costate lambda_{k+1} = P_{k+1} dx_{k+1} + p_{k+1} (the
     value function's gradient, p its affine term, kept from the backward
     sweep) in place of an adjoint sweep over the cost's gradients (the
-    same in exact arithmetic; 19 -> 6 us at N = 80 with most rows held).
+    same in exact arithmetic; at N = 80, nx = 12 with most inputs held
+    14 us against 18 for the adjoint sweep).
     Returns (dx (N+1, nx), du (N, nu), multipliers (N, nu), zero for the
     free inputs, or (0, nu) without). `riccati_solve` with every input
     free goes to `_free_riccati_solve`, a copy of these sweeps without the

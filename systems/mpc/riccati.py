@@ -24,7 +24,9 @@ to the backend's ``fallback`` (Clarabel, from `solvers.make_backend`).
 Primal-dual active set (warm-started from the previous multipliers shifted
 by one stage): guess which limits bind, hold those inputs at their limits,
 minimise over the others, read the multipliers of the held ones off the
-gradient (one adjoint sweep), and repeat until the guess reproduces itself.
+gradient (the costate of the solve's forward sweep), and repeat until the
+guess reproduces itself (a held input whose multiplier has the wrong sign
+released, a free one held at the limit it passes).
 The minimisation over the free inputs is the Riccati recursion with the
 held inputs removed (`kernels.riccati_factor`): O(N) for any active set,
 where eliminating the states gives a dense N nu x N nu Hessian, O(N^2) to
