@@ -443,7 +443,7 @@ def held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     value function's gradient, p its affine term, kept from the backward
     sweep) in place of an adjoint sweep over the cost's gradients (the
     same in exact arithmetic; at N = 80, nx = 12 with most inputs held
-    14 us against 18 for the adjoint sweep).
+    8 us against 18 for the adjoint sweep).
     Returns (dx (N+1, nx), du (N, nu), multipliers (N, nu), zero for the
     free inputs, or (0, nu) without). `riccati_solve` with every input
     free goes to `_free_riccati_solve`, a copy of these sweeps without the
@@ -528,44 +528,33 @@ def held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
             c = du[k, j]
             for i in range(nx):
                 dx[k + 1, i] += Bd[k, i, j] * c
-        if multipliers:
-            _stage_multipliers(Bd, Hxu, Huu, P, gu, free, affine, dx, du, k,
-                               costate, gradient, lam)
+        # The held inputs' multipliers: -(gu + Hxu^T dx_k + Huu du_k +
+        # B^T lambda_{k+1}) as sums of rows (inline: as a helper's call,
+        # reference counts of its arrays, 20 against 12 us at nx = 4).
+        held = False
+        for i in range(nu if multipliers else 0):
+            held = held or not free[k, i]
+        if held:
+            for i in range(nx):
+                costate[i] = affine[k + 1, i]
+            for j in range(nx):
+                c = dx[k + 1, j]
+                for i in range(nx):
+                    costate[i] += P[k + 1, j, i] * c
+            for i in range(nu):
+                gradient[i] = gu[k, i]
+            for j in range(nx):
+                c, e = dx[k, j], costate[j]
+                for i in range(nu):
+                    gradient[i] += Hxu[k, j, i] * c + Bd[k, j, i] * e
+            for j in range(nu):
+                c = du[k, j]
+                for i in range(nu):
+                    gradient[i] += Huu[k, i, j] * c
+            for i in range(nu):
+                if not free[k, i]:
+                    lam[k, i] = -gradient[i]
     return dx, du, lam
-
-
-@njit(cache=True)
-def _stage_multipliers(Bd, Hxu, Huu, P, gu, free, affine, dx, du, k,
-                       costate, gradient, lam):
-    """`held_riccati_solve`'s multipliers of stage k's held inputs (none
-    held: nothing): -(gu + Hxu^T dx_k + Huu du_k + B^T lambda_{k+1}), as
-    sums of rows (axpy: no chains of dependent additions; ``costate``
-    (nx,) and ``gradient`` (nu,) scratch)."""
-    nx, nu = Bd.shape[1], Bd.shape[2]
-    held = False
-    for i in range(nu):
-        held = held or not free[k, i]
-    if not held:
-        return
-    for i in range(nx):
-        costate[i] = affine[k + 1, i]
-    for j in range(nx):
-        c = dx[k + 1, j]
-        for i in range(nx):
-            costate[i] += P[k + 1, j, i] * c
-    for i in range(nu):
-        gradient[i] = gu[k, i]
-    for j in range(nx):
-        c, e = dx[k, j], costate[j]
-        for i in range(nu):
-            gradient[i] += Hxu[k, j, i] * c + Bd[k, j, i] * e
-    for j in range(nu):
-        c = du[k, j]
-        for i in range(nu):
-            gradient[i] += Huu[k, i, j] * c
-    for i in range(nu):
-        if not free[k, i]:
-            lam[k, i] = -gradient[i]
 
 
 @njit(cache=True)
