@@ -263,7 +263,7 @@ class RiccatiBackend:
 
     #: Iterations of the active set on general limits before the QP goes
     #: to the interior point (the first iteration with held rows about
-    #: 0.2 ms, each further one about 0.12: only the stages whose held
+    #: 0.18 ms, each further one about 0.09: only the stages whose held
     #: rows changed are redone; the interior point with its polish about
     #: 1.6). On the team's first 500 steps, the thesis' overlapping start
     #: (rotors at their limits over most of the horizon), every QP that
