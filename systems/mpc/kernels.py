@@ -268,11 +268,11 @@ def adjoint_sweep(Ad, Bd, lin_x, lin_u):
 
 
 @njit(cache=True)
-def _spd_inverse(Q, out, L, Linv):
-    """out = Q^-1 for a symmetric positive definite Q (Cholesky, Q = L L^T,
-    then L^-T L^-1; L and Linv scratch of Q's shape); raises LinAlgError
-    if a pivot is not positive (Q singular or indefinite)."""
-    n = Q.shape[0]
+def _spd_inverse(Q, out, L, Linv, n):
+    """out = Q^-1 for a symmetric positive definite Q, their leading n x n
+    blocks (Cholesky, Q = L L^T, then L^-T L^-1; L and Linv scratch of Q's
+    shape); raises LinAlgError if a pivot is not positive (Q singular or
+    indefinite)."""
     for j in range(n):
         pivot = Q[j, j]
         for m in range(j):
@@ -351,6 +351,8 @@ def riccati_refactor(Ad, Bd, Hxx, Hxu, Huu, free, factor, top):
     P, Quu_inv, Qux, K = factor
     M, SM, W = np.empty((nx, nz)), np.empty((nx, nz)), np.empty((nz, nz))
     Quu, L, Linv = np.empty((nu, nu)), np.zeros((nu, nu)), np.zeros((nu, nu))
+    inverse = np.empty((nu, nu))  # the free block's
+    inputs = np.empty(nu, dtype=np.int64)  # the free ones
     for k in range(top, -1, -1):
         S, Q, G, Pk = P[k + 1], Qux[k], K[k], P[k]
         Q[:] = 0.0
@@ -368,17 +370,33 @@ def riccati_refactor(Ad, Bd, Hxx, Hxu, Huu, free, factor, top):
             _add_transposed_product(S, M, SM)
             W[:] = 0.0
             _add_transposed_product(M, SM, W)
+        nf = 0
         for m in range(nu):
-            held = not free[k, m]
-            for j in range(nu):
-                Quu[m, j] = (1.0 if m == j else 0.0) if held or not free[
-                    k, j] else Huu[k, m, j] + W[m, j]
-            if not held:
+            if free[k, m]:
+                inputs[nf] = m
+                nf += 1
                 for j in range(nx):
                     Q[m, j] = Hxu[k, j, m] + W[m, nu + j]
-        _spd_inverse(Quu, Quu_inv[k], L, Linv)
-        for m in range(nu):  # K = -Quu^-1 Qux
+        # Quu's block of the free inputs inverted (that of the held ones is
+        # the identity: the same Cholesky factor without its zeros).
+        for a in range(nf):
+            for b in range(nf):
+                m, j = inputs[a], inputs[b]
+                Quu[a, b] = Huu[k, m, j] + W[m, j]
+        if nf == nu:  # the usual stage: no scatter
+            _spd_inverse(Quu, Quu_inv[k], L, Linv, nu)
+        else:
+            _spd_inverse(Quu, inverse, L, Linv, nf)
+            for m in range(nu):
+                for j in range(nu):
+                    Quu_inv[k, m, j] = 1.0 if m == j else 0.0
+            for a in range(nf):
+                for b in range(nf):
+                    Quu_inv[k, inputs[a], inputs[b]] = inverse[a, b]
+        for m in range(nu):  # K = -Quu^-1 Qux (held rows: zero)
             for n in range(nu):
+                if not (free[k, m] and free[k, n]):
+                    continue
                 c = Quu_inv[k, m, n]
                 for j in range(nx):
                     G[m, j] -= c * Q[n, j]
@@ -397,14 +415,7 @@ def riccati_refactor(Ad, Bd, Hxx, Hxu, Huu, free, factor, top):
 @njit(cache=True)
 def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
                   defects):
-    """The minimiser for gradients gx (N+1, nx), gu (N, nu), dx_0 = gap and
-    the defects, with the inputs where ``free`` is False at ``fixed`` (the
-    factor must be that of the same ``free``): the fixed inputs enter as
-    known defects B_X u_X and gradients Hxu_X u_X, Huu_FX u_X; then one
-    backward sweep for the affine terms and one forward sweep. Returns
-    (dx (N+1, nx), du (N, nu)). Every input free goes to
-    `_free_riccati_solve`, a copy of these sweeps without the tests of
-    ``free``: an edit of the sweeps here belongs there too."""
+    """`held_riccati_solve` without the multipliers: (dx, du)."""
     P, Quu_inv, Qux, K = factor
     N, nx, nu = Bd.shape
     all_free = True
@@ -413,8 +424,37 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
             all_free = all_free and free[k, i]
     if all_free:
         return _free_riccati_solve(Ad, Bd, factor, gx, gu, gap, defects)
+    dx, du, _ = held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed,
+                                   gx, gu, gap, defects, False)
+    return dx, du
+
+
+@njit(cache=True)
+def held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
+                       defects, multipliers):
+    """The minimiser for gradients gx (N+1, nx), gu (N, nu), dx_0 = gap and
+    the defects, with the inputs where ``free`` is False at ``fixed`` (the
+    factor must be that of the same ``free``): the fixed inputs enter as
+    known defects B_X u_X and gradients Hxu_X u_X, Huu_FX u_X; then one
+    backward sweep for the affine terms and one forward sweep. With
+    ``multipliers`` the forward sweep also gives the held inputs'
+    multipliers, minus the gradient of the cost in them through the
+    dynamics: the costate lambda_{k+1} = P_{k+1} dx_{k+1} + p_{k+1} (the
+    value function's gradient, p its affine term, kept from the backward
+    sweep) in place of an adjoint sweep over the cost's gradients (the
+    same in exact arithmetic; at N = 80, nx = 12 with most inputs held
+    8 us against 18 for the adjoint sweep).
+    Returns (dx (N+1, nx), du (N, nu), multipliers (N, nu), zero for the
+    free inputs, or (0, nu) without). `riccati_solve` with every input
+    free goes to `_free_riccati_solve`, a copy of these sweeps without the
+    tests of ``free``: an edit of the sweeps here belongs there too."""
+    P, Quu_inv, Qux, K = factor
+    N, nx, nu = Bd.shape
     feedforward = np.zeros((N, nu))
     p = gx[N].copy()
+    affine = np.empty((N + 1 if multipliers else 0, nx))  # p_k
+    if multipliers:
+        affine[N] = p
     v = np.empty(nx)
     shifted = np.empty(nx)
     qu = np.empty(nu)
@@ -462,8 +502,12 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
             c = v[j]
             for i in range(nx):
                 p[i] += c * Ad[k, j, i]
+        if multipliers:
+            affine[k] = p
     dx = np.empty((N + 1, nx))
     du = np.empty((N, nu))
+    lam = np.zeros((N if multipliers else 0, nu))
+    costate, gradient = np.empty(nx), np.empty(nu)
     dx[0] = gap
     for k in range(N):
         for i in range(nu):
@@ -484,7 +528,33 @@ def riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
             c = du[k, j]
             for i in range(nx):
                 dx[k + 1, i] += Bd[k, i, j] * c
-    return dx, du
+        # The held inputs' multipliers: -(gu + Hxu^T dx_k + Huu du_k +
+        # B^T lambda_{k+1}) as sums of rows (inline: as a helper's call,
+        # reference counts of its arrays, 20 against 12 us at nx = 4).
+        held = False
+        for i in range(nu if multipliers else 0):
+            held = held or not free[k, i]
+        if held:
+            for i in range(nx):
+                costate[i] = affine[k + 1, i]
+            for j in range(nx):
+                c = dx[k + 1, j]
+                for i in range(nx):
+                    costate[i] += P[k + 1, j, i] * c
+            for i in range(nu):
+                gradient[i] = gu[k, i]
+            for j in range(nx):
+                c, e = dx[k, j], costate[j]
+                for i in range(nu):
+                    gradient[i] += Hxu[k, j, i] * c + Bd[k, j, i] * e
+            for j in range(nu):
+                c = du[k, j]
+                for i in range(nu):
+                    gradient[i] += Huu[k, i, j] * c
+            for i in range(nu):
+                if not free[k, i]:
+                    lam[k, i] = -gradient[i]
+    return dx, du, lam
 
 
 @njit(cache=True)
@@ -581,70 +651,75 @@ def _cost_gradients(Hxx, Hxu, Huu, HN, gx, gu, dx, w):
 
 
 @njit(cache=True)
-def _held_multipliers(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, dx, w, free):
-    """Multipliers of the held inputs: minus the gradient of the cost in
-    them at (dx, w), through the dynamics (one adjoint sweep); zero for
-    the free ones."""
-    N, nu = w.shape
-    lam = -adjoint_sweep(Ad, Bd, *_cost_gradients(Hxx, Hxu, Huu, HN, gx, gu,
-                                                   dx, w))
-    for k in range(N):
-        for i in range(nu):
-            if free[k, i]:
-                lam[k, i] = 0.0
-    return lam
-
-
-@njit(cache=True)
 def active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, lower,
                      upper, lam, max_iterations, cached_free, cached_factor,
                      have_factor):
     """Primal-dual active set on the box lower <= du <= upper (N, nu):
     guess the held inputs from the multipliers lam (warm start), solve the
     reduced problem by `riccati_solve`, read the held inputs' multipliers
-    off the gradient, repeat until the guess reproduces itself. The factor
-    of ``cached_free`` is reused while the free set equals it. Returns
-    (dx, du, lam, iterations, converged, free, factor)."""
+    off the gradient, repeat until the guess reproduces itself (each next
+    guess by `_next_box_guess`). The factor of ``cached_free`` is reused
+    while the free set equals it. Returns (dx, du, lam, iterations,
+    converged, free, factor)."""
     N, nx, nu = Bd.shape
     w = np.minimum(np.maximum(np.zeros((N, nu)), lower), upper)
     free = np.ones((N, nu), dtype=np.bool_)
     fixed = np.zeros((N, nu))
-    at_upper = np.zeros((N, nu), dtype=np.bool_)
-    at_lower = np.zeros((N, nu), dtype=np.bool_)
+    state = np.zeros((N, nu), dtype=np.int8)  # +1 upper, -1 lower, 0 free
     factor, factor_free = cached_factor, cached_free
     dx = np.zeros((N + 1, nx))
+    for k in range(N):  # the first guess: multiplier plus distance
+        for i in range(nu):
+            state[k, i] = 1 if lam[k, i] + (w[k, i] - upper[k, i]) > 0 else (
+                -1 if lam[k, i] + (w[k, i] - lower[k, i]) < 0 else 0)
     for iteration in range(1, max_iterations + 1):
         all_free = True
         for k in range(N):
             for i in range(nu):
-                at_upper[k, i] = lam[k, i] + (w[k, i] - upper[k, i]) > 0
-                at_lower[k, i] = lam[k, i] + (w[k, i] - lower[k, i]) < 0
-                free[k, i] = not (at_upper[k, i] or at_lower[k, i])
-                fixed[k, i] = upper[k, i] if at_upper[k, i] else (
-                    lower[k, i] if at_lower[k, i] else 0.0)
+                free[k, i] = state[k, i] == 0
+                fixed[k, i] = upper[k, i] if state[k, i] > 0 else (
+                    lower[k, i] if state[k, i] < 0 else 0.0)
                 all_free = all_free and free[k, i]
         if not have_factor or not np.array_equal(free, factor_free):
             factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free)
             factor_free = free.copy()
             have_factor = True
-        dx, w_new = riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx,
-                                  gu, gap, defects)
         if all_free:
+            dx, w_new = riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed,
+                                      gx, gu, gap, defects)
             lam_new = np.zeros((N, nu))
         else:
-            lam_new = _held_multipliers(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
-                                        dx, w_new, free)
-        same = True
-        for k in range(N):
-            for i in range(nu):
-                up = lam_new[k, i] + (w_new[k, i] - upper[k, i]) > 0
-                low = lam_new[k, i] + (w_new[k, i] - lower[k, i]) < 0
-                if up != at_upper[k, i] or low != at_lower[k, i]:
-                    same = False
+            dx, w_new, lam_new = held_riccati_solve(
+                Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap, defects,
+                True)
         w, lam = w_new, lam_new
-        if same:
+        if _next_box_guess(w, lam, lower, upper, state):
             return dx, w, lam, iteration, True, factor_free, factor
     return dx, w, lam, max_iterations, False, factor_free, factor
+
+
+@njit(cache=True)
+def _next_box_guess(w, lam, lower, upper, state):
+    """`_next_guess` for the box: from the iterate (w, lam) of the guess
+    ``state`` (replaced in place) a held input stays held while its
+    multiplier has the right sign and is released otherwise, a free one
+    is held at the limit it passes (never from one limit to the other).
+    Returns whether the guess reproduced itself (a KKT point)."""
+    N, nu = w.shape
+    same = True
+    for k in range(N):
+        for i in range(nu):
+            old = state[k, i]
+            if old > 0:
+                new = 1 if lam[k, i] > 0.0 else 0
+            elif old < 0:
+                new = -1 if lam[k, i] < 0.0 else 0
+            else:
+                new = 1 if w[k, i] > upper[k, i] else (
+                    -1 if w[k, i] < lower[k, i] else 0)
+            same = same and new == old
+            state[k, i] = new
+    return same
 
 
 @njit(cache=True)
@@ -991,10 +1066,9 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                             else lower[k, i]
             riccati_refactor(Ad, Bt, Hxx, Hxut, Huut, free, factor, top)
             have_factor = True
-            dx, w = riccati_solve(Ad, Bt, Hxut, Huut, factor, free, fixed,
-                                  gx, gut, gap, defects)
-            lam = _held_multipliers(Ad, Bt, Hxx, Hxut, Huut, HN, gx, gut,
-                                    dx, w, free)
+            dx, w, lam = held_riccati_solve(Ad, Bt, Hxut, Huut, factor,
+                                            free, fixed, gx, gut, gap,
+                                            defects, True)
             du_new = np.empty((N, nu))
             mu_new = np.zeros((N, nc))
             for k in range(N):
@@ -1039,7 +1113,7 @@ def _next_guess(C, du, mu, lower, upper, state, rows, counts, scratch,
     nu = C.shape[1]
     same = True
     for k in range(N):
-        held = False
+        held, moved = False, False
         for i in range(nc):
             previous[i] = state[k, i]
             value = 0.0
@@ -1056,13 +1130,17 @@ def _next_guess(C, du, mu, lower, upper, state, rows, counts, scratch,
             else:
                 state[k, i] = 0
             held = held or state[k, i] != 0
+            moved = moved or state[k, i] != previous[i]
         if not held:
             counts[k] = 0
             for i in range(nc):
                 same = same and previous[i] == 0
             continue
-        counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
-                                      scratch[3][0])
+        # The rows of an unchanged guess are those it had (the test is
+        # idempotent: ``previous`` is its output).
+        if moved:
+            counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
+                                          scratch[3][0])
         for i in range(nc):
             if state[k, i] != previous[i]:
                 same = False
