@@ -531,10 +531,10 @@ def held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
         # The held inputs' multipliers: -(gu + Hxu^T dx_k + Huu du_k +
         # B^T lambda_{k+1}) as sums of rows (inline: as a helper's call,
         # reference counts of its arrays, 20 against 12 us at nx = 4).
-        held = False
+        any_held = False
         for i in range(nu if multipliers else 0):
-            held = held or not free[k, i]
-        if held:
+            any_held = any_held or not free[k, i]
+        if any_held:
             for i in range(nx):
                 costate[i] = affine[k + 1, i]
             for j in range(nx):
@@ -685,8 +685,8 @@ def active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, lower,
             factor_free = free.copy()
             have_factor = True
         if all_free:
-            dx, w_new = riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed,
-                                      gx, gu, gap, defects)
+            dx, w_new = _free_riccati_solve(Ad, Bd, factor, gx, gu, gap,
+                                            defects)
             lam_new = np.zeros((N, nu))
         else:
             dx, w_new, lam_new = held_riccati_solve(
@@ -710,16 +710,25 @@ def _next_box_guess(w, lam, lower, upper, state):
     for k in range(N):
         for i in range(nu):
             old = state[k, i]
-            if old > 0:
-                new = 1 if lam[k, i] > 0.0 else 0
-            elif old < 0:
-                new = -1 if lam[k, i] < 0.0 else 0
-            else:
-                new = 1 if w[k, i] > upper[k, i] else (
-                    -1 if w[k, i] < lower[k, i] else 0)
+            new = _next_state(old, lam[k, i], w[k, i], lower[k, i],
+                              upper[k, i])
             same = same and new == old
             state[k, i] = new
     return same
+
+
+@njit(cache=True, inline="always")
+def _next_state(old, multiplier, value, lower, upper):
+    """The next guess of one row (+1 held at its upper limit, -1 at its
+    lower, 0 free) from the guess ``old`` and its iterate's multiplier and
+    value: a held row stays held while its multiplier has the right sign
+    and is released otherwise, a free one is held at the limit it passes
+    (`_next_guess`, `_next_box_guess`)."""
+    if old > 0:
+        return 1 if multiplier > 0.0 else 0
+    if old < 0:
+        return -1 if multiplier < 0.0 else 0
+    return 1 if value > upper else (-1 if value < lower else 0)
 
 
 @njit(cache=True)
@@ -1026,9 +1035,8 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                 free_factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN,
                                              free)
                 have_free_factor = True
-            free[:] = True
-            dx, du_new = riccati_solve(Ad, Bd, Hxu, Huu, free_factor, free,
-                                       fixed, gx, gu, gap, defects)
+            dx, du_new = _free_riccati_solve(Ad, Bd, free_factor, gx, gu,
+                                             gap, defects)
             mu_new = np.zeros((N, nc))
         else:
             # Stages whose held rows are those of the last factor keep
@@ -1119,16 +1127,8 @@ def _next_guess(C, du, mu, lower, upper, state, rows, counts, scratch,
             value = 0.0
             for j in range(nu):
                 value += C[i, j] * du[k, j]
-            if previous[i] > 0:
-                state[k, i] = 1 if mu[k, i] > 0.0 else 0
-            elif previous[i] < 0:
-                state[k, i] = -1 if mu[k, i] < 0.0 else 0
-            elif value > upper[k, i]:
-                state[k, i] = 1
-            elif value < lower[k, i]:
-                state[k, i] = -1
-            else:
-                state[k, i] = 0
+            state[k, i] = _next_state(previous[i], mu[k, i], value,
+                                      lower[k, i], upper[k, i])
             held = held or state[k, i] != 0
             moved = moved or state[k, i] != previous[i]
         if not held:
