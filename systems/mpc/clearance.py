@@ -489,6 +489,12 @@ class ClearanceModel:
         if ref.get("clearance_far", False):
             return 0.0
         normals, bounds, _ = self._rows(ref, U.shape[0])
+        return self.unchecked_slack(X, U, normals, bounds)
+
+    def unchecked_slack(self, X, U, normals, bounds):
+        """`slack` from the rows' normals (K, 3) and bounds (N or 1, K),
+        their shapes not checked (a follower's `_update`, on the arrays
+        its own problem made: the checks cost 2 us a step)."""
         velocity = self._point_velocity(X[:U.shape[0]], U, False)[0]
         return _largest_slack(normals, bounds, _vector(velocity))
 

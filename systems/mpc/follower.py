@@ -12,6 +12,7 @@ simulators side by side, a context set back and run again). What sits on
 the system is scratch, overwritten before use, and caches keyed to the
 `WarmStart` they were computed from."""
 
+import math
 import os
 from array import array
 import time
@@ -172,6 +173,9 @@ class FollowerMpc(LeafSystem):
         super().__init__()
         require_positive("MPC period", period)
         self.model = model
+        #: The `ClearanceRows` of the model, or None (configuration: looked
+        #: up several times a step).
+        self.clearance = getattr(model, "rows", None)
         if solver == "auto":
             solver = self.DEFAULT_SOLVER
         self.solver_name = solver
@@ -219,16 +223,18 @@ class FollowerMpc(LeafSystem):
 
     def problem_arrays(self, entries, neighbour_states=None):
         """The float arrays of the (name, value, size) `entries` (the
-        arguments of a public `problem`), then `neighbour_states` (6 per
-        neighbour of the clearance rows, or None); raises a ValueError
-        naming a value of another shape (the kernels index unchecked)."""
+        arguments of a public `problem`), contiguous, then
+        `neighbour_states` (6 per neighbour of the clearance rows, or
+        None); raises a ValueError naming a value of another shape (the
+        kernels index unchecked)."""
         arrays = []
         for name, value, size in entries:
             array = np.asarray(value, dtype=float)
             if array.shape != (size,):
                 raise ValueError(f"{self.get_name()}: {name} must have "
                                  f"{size} entries, got {value!r}")
-            arrays.append(array)
+            # A strided view would compile the kernels a second time.
+            arrays.append(np.ascontiguousarray(array))
         rows = self.clearance
         if neighbour_states is not None and rows is not None and \
                 rows.neighbours:
@@ -243,7 +249,8 @@ class FollowerMpc(LeafSystem):
         return arrays
 
     def check_distance(self, distance):
-        if not distance > 0 or not np.isfinite(distance):
+        # Comparisons, not np.isfinite (0.6 us a step): NaN fails both.
+        if not 0.0 < distance < math.inf:
             raise RuntimeError(
                 f"{self.get_name()}: distance input must be positive and "
                 f"finite, got {distance!r}")
@@ -340,11 +347,6 @@ class FollowerMpc(LeafSystem):
         return (ClearanceModel(model, clearance, point_velocity, x_columns,
                                u_columns),
                 np.full(clearance.count, clearance.weight))
-
-    @property
-    def clearance(self):
-        """The `ClearanceRows` of the model, or None."""
-        return getattr(self.model, "rows", None)
 
     # ---- subclasses -------------------------------------------------
     def read_problem(self, context):
@@ -508,14 +510,17 @@ class FollowerMpc(LeafSystem):
 
     def _update(self, context, state):
         discrete = state.get_mutable_discrete_state()
-        values = context.get_discrete_state()
-        plan = values.get_value(self._plan_index)
+        # The scratch state starts as the context's (Drake copies it in):
+        # read and updated in place through its vectors (one pybind11 call
+        # for all of them; a group by index costs a third more each).
+        groups = discrete.get_data()
+        plan = groups[self._plan_index].get_value()
         # The fault counters are read and written only when they can
         # change: a fault input wired, or a failed step.
         faults = None
         if self._age_port.HasValue(context) or \
                 self._valid_port.HasValue(context):
-            faults = values.get_value(self._fault_index).copy()
+            faults = groups[self._fault_index].get_value().copy()
             self._bearing_override = self._handled_bearing(context, plan,
                                                            faults)
         try:
@@ -530,8 +535,7 @@ class FollowerMpc(LeafSystem):
             self._draw_port.Eval(context)[0] < self.forced_failure_probability
         command, new_plan, solved, iterations = self.step(
             x0, params, reference, plan, warm, forced)
-        # The scratch state starts as the context's: updated in place.
-        statistics = discrete.get_mutable_value(self._statistics_index)
+        statistics = groups[self._statistics_index].get_mutable_value()
         statistics[0] += 1.0
         statistics[3] = iterations
         if solved:
@@ -541,7 +545,7 @@ class FollowerMpc(LeafSystem):
             statistics[2] += 1.0
             consecutive = statistics[2]
             if faults is None:
-                faults = values.get_value(self._fault_index).copy()
+                faults = groups[self._fault_index].get_value().copy()
             faults[4] += forced
             faults[5] = max(faults[5], consecutive)
             if consecutive % self.max_consecutive_fallbacks == 0:
@@ -550,15 +554,20 @@ class FollowerMpc(LeafSystem):
                 warm_state.set_value(WarmStart())
                 faults[6] += 1
         if faults is not None:
-            discrete.set_value(self._fault_index, faults)
-        discrete.set_value(self._command_index,
-                           self.applied_command(command, discrete))
-        discrete.set_value(self._plan_index, new_plan)
+            groups[self._fault_index].set_value(faults)
+        groups[self._command_index].set_value(
+            self.applied_command(command, discrete))
+        groups[self._plan_index].set_value(new_plan)
         if self.clearance is not None:
-            # Far rows: no slack (`ClearanceModel.slack`), without the split.
-            slack = 0.0 if reference["clearance_far"] else self.model.slack(
-                *self.qp.split(new_plan[1:]), reference)
-            slacks = discrete.get_mutable_value(self._slack_index)
+            # Far rows: no slack (`ClearanceModel.slack`), without the
+            # split; else the rows' arrays as this step's problem made
+            # them (no shape checks).
+            slack = 0.0 if reference["clearance_far"] else \
+                self.model.unchecked_slack(
+                    *self.qp.split(new_plan[1:]),
+                    reference["clearance_normals"][0],
+                    reference["clearance_bounds"])
+            slacks = groups[self._slack_index].get_mutable_value()
             if slack != 0.0 or slacks[0] != 0.0:  # else unchanged
                 slacks[1] = max(slacks[1], slack)
                 slacks[2] += slack > 1e-6

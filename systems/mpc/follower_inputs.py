@@ -57,6 +57,15 @@ def clearance_arguments(rows, fixed=None, neighbour_states=None):
             rows.radius, rows.body_radii, rows.clearance, rows.rate)
 
 
+def fixed_clearance_arguments(rows):
+    """`clearance_arguments` of `rows` when they are the same every step
+    (no rows, or neither obstacles nor neighbours: kept, 1.5 us a step),
+    else None."""
+    if rows is not None and (rows.obstacles or rows.neighbours):
+        return None
+    return clearance_arguments(rows)
+
+
 @njit(cache=True)
 def quadrotor_problem(state, bearing, message, distance, desired, gain,
                       guidance_speed, horizon, step, clearance, ramp,

@@ -11,6 +11,7 @@ from bearing_formation.systems.mpc.follower import FollowerMpc, diagonal_weights
 from bearing_formation.systems.mpc.follower_inputs import (
     clearance_arguments,
     disturbance_update,
+    fixed_clearance_arguments,
     quadrotor_problem,
 )
 from bearing_formation.systems.mpc.kernels import (
@@ -448,6 +449,10 @@ class QuadrotorFollowerMpc(FollowerMpc):
         self.declare_command_output()
         self._desired_row = self.desired_bearing[None]
         self._velocity_metric = ClearanceRows.metric(self.weights["D"][0:3])
+        rows = self.clearance
+        self._clearance_arguments = fixed_clearance_arguments(rows)
+        self._ramp = -1.0 if rows is None or rows.ramp is None else rows.ramp
+        self._speed_margin = 0.0 if rows is None else rows.SPEED_MARGIN
         self._inertia = np.asarray(self.model.params.inertia, dtype=float)
         self._mass = self.model.params.mass
         p = self.model.params
@@ -514,22 +519,20 @@ class QuadrotorFollowerMpc(FollowerMpc):
                              neighbour_states)
 
     def _problem(self, state, bearing, message, distance, neighbour_states):
-        """`problem` from the input ports' values (one compiled call:
-        `quadrotor_problem`)."""
+        """`problem` from contiguous float arrays (the input ports' values
+        are; one compiled call: `quadrotor_problem`)."""
         self.check_distance(distance)
-        state = np.ascontiguousarray(state, dtype=float)
-        bearing = np.ascontiguousarray(bearing, dtype=float)
-        message = np.ascontiguousarray(message, dtype=float)
         rows = self.clearance
-        fixed = None if rows is None or not rows.obstacles else \
-            rows.obstacle_rows(state[0:3])
+        arguments = self._clearance_arguments
+        if arguments is None:  # obstacles or neighbours: this step's
+            arguments = clearance_arguments(
+                rows, rows.obstacle_rows(state[0:3]) if rows.obstacles
+                else None, neighbour_states)
         x0, velocity_reference, normals, bounds, far = quadrotor_problem(
             state, bearing, message, distance, self.desired_bearing,
             self.bearing_velocity_gain, self.GUIDANCE_SPEED, self.qp.N,
-            self.qp.h, clearance_arguments(rows, fixed, neighbour_states),
-            -1.0 if rows is None or rows.ramp is None else rows.ramp,
-            0.0 if rows is None else rows.SPEED_MARGIN, self._speed_gain,
-            self._velocity_metric)
+            self.qp.h, arguments, self._ramp, self._speed_margin,
+            self._speed_gain, self._velocity_metric)
         params = {"leader_velocity": message[None, 0:3],
                   "distance": np.array([[distance]])}
         reference = {"bearing": self._desired_row,

@@ -501,6 +501,10 @@ class UnicycleFollowerMpc(FollowerMpc):
         self._filter_weight = self.period / (self.leader_velocity_filter
                                              + self.period)
         self._command_metric = ClearanceRows.metric(self.weights["M"])
+        self._clearance_arguments = \
+            follower_inputs.fixed_clearance_arguments(self.clearance)
+        self._look_ahead = 0.0 if self.clearance is None else \
+            self.clearance.look_ahead
         self._point_speed_limit = 0.0
         if self.clearance is not None:
             # |q'| <= v + l |w| <= r w_max (1 + 2 l / d) within the wheel
@@ -520,6 +524,7 @@ class UnicycleFollowerMpc(FollowerMpc):
         pose, bearing, message, neighbour_states = self.problem_arrays(
             (("pose", pose, 4), ("bearing", bearing, 3),
              ("message", message, MESSAGE_SIZE)), neighbour_states)
+        self.check_distance(distance)
         leader = np.zeros(6)
         leader[1:4], leader[5] = message[0:3], course_rate
         return self._problem(pose, bearing, message, distance, leader,
@@ -528,29 +533,29 @@ class UnicycleFollowerMpc(FollowerMpc):
     def _problem(self, pose, bearing, message, distance, leader, holding,
                  neighbour_states):
         """`problem` with the leader's velocity and course rate from the
-        estimate `leader` (`_leader_index`'s layout), one compiled call
-        (`follower_inputs.unicycle_problem`)."""
-        self.check_distance(distance)
+        estimate `leader` (`_leader_index`'s layout), from contiguous float
+        arrays (the input ports' values are) and a checked `distance`; one
+        compiled call (`follower_inputs.unicycle_problem`)."""
         inputs = self._kernels
-        pose = np.ascontiguousarray(pose, dtype=float)
-        bearing = np.ascontiguousarray(bearing, dtype=float)
-        message = np.ascontiguousarray(message, dtype=float)
         rows = self.clearance
-        fixed = None
-        if rows is not None and rows.obstacles:
-            theta, look_ahead = float(pose[3]), rows.look_ahead
-            fixed = rows.obstacle_rows(np.array([
-                pose[0] + look_ahead * math.cos(theta),
-                pose[1] + look_ahead * math.sin(theta),
-                pose[2] + look_ahead * 0.0]))
+        arguments = self._clearance_arguments
+        if arguments is None:  # obstacles or neighbours: this step's
+            fixed = None
+            if rows.obstacles:
+                theta, look_ahead = float(pose[3]), rows.look_ahead
+                fixed = rows.obstacle_rows(np.array([
+                    pose[0] + look_ahead * math.cos(theta),
+                    pose[1] + look_ahead * math.sin(theta),
+                    pose[2] + look_ahead * 0.0]))
+            arguments = inputs.clearance_arguments(rows, fixed,
+                                                   neighbour_states)
         x0, velocity, g_ref, command, scale, headings, normals, bounds, far \
             = inputs.unicycle_problem(
                 pose, bearing, message, distance, leader, holding,
                 self.desired_bearing, self.bearing_velocity_gain, self.qp.N,
-                self.qp.h, self._max_speed, self._half_track,
-                inputs.clearance_arguments(rows, fixed, neighbour_states),
-                0.0 if rows is None else rows.look_ahead,
-                self._point_speed_limit, self._command_metric)
+                self.qp.h, self._max_speed, self._half_track, arguments,
+                self._look_ahead, self._point_speed_limit,
+                self._command_metric)
         N = self.qp.N
         params = {"leader_velocity": velocity,
                   "distance": np.array([[distance]])}
@@ -568,10 +573,9 @@ class UnicycleFollowerMpc(FollowerMpc):
 
     def read_problem(self, context):
         values = context.get_discrete_state()
-        ports = self._problem_ports
+        pose, message, distance, bearing = self._own_inputs(context)
         return self._problem(
-            ports[0].Eval(context), self.bearing_input(context),
-            ports[2].Eval(context), float(ports[3].Eval(context)[0]),
+            pose, bearing, message, distance,
             values.get_value(self._leader_index),
             bool(values.get_value(self._holding_index)[0]),
             None if self._neighbour_port is None else
@@ -604,13 +608,12 @@ class UnicycleFollowerMpc(FollowerMpc):
                               *self._own_inputs(context))
 
     def _own_inputs(self, context):
-        """(pose, message, distance, bearing) from the inputs."""
+        """(pose, message, distance (checked), bearing) from the inputs."""
         ports = self._problem_ports
         distance = float(ports[3].Eval(context)[0])
         self.check_distance(distance)
         return (ports[0].Eval(context), ports[2].Eval(context), distance,
-                np.ascontiguousarray(self.bearing_input(context),
-                                     dtype=float))
+                self.bearing_input(context))
 
     def _estimate_leader(self, context, discrete_state, pose, message,
                          distance, bearing):
