@@ -276,6 +276,11 @@ class FollowerMpc(LeafSystem):
         self._fault_index = self.DeclareDiscreteState(len(FAULT_HANDLING))
         self.DeclareStateOutputPort("fault_handling", self._fault_index)
         self.DeclareStateOutputPort("clearance_slack", self._slack_index)
+        # Plain ints for `_update`'s list of the groups' vectors (a list
+        # indexed by a DiscreteStateIndex costs 0.3 us).
+        self._group_numbers = tuple(int(index) for index in (
+            self._command_index, self._plan_index, self._statistics_index,
+            self._slack_index, self._fault_index))
         return port
 
     # ---- faults (issue 16) --------------------------------------------
@@ -512,15 +517,17 @@ class FollowerMpc(LeafSystem):
         discrete = state.get_mutable_discrete_state()
         # The scratch state starts as the context's (Drake copies it in):
         # read and updated in place through its vectors (one pybind11 call
-        # for all of them; a group by index costs a third more each).
+        # gives them all).
         groups = discrete.get_data()
-        plan = groups[self._plan_index].get_value()
+        command_group, plan_group, statistics_group, slack_group, \
+            fault_group = self._group_numbers
+        plan = groups[plan_group].get_value()
         # The fault counters are read and written only when they can
         # change: a fault input wired, or a failed step.
         faults = None
         if self._age_port.HasValue(context) or \
                 self._valid_port.HasValue(context):
-            faults = groups[self._fault_index].get_value().copy()
+            faults = groups[fault_group].get_value().copy()
             self._bearing_override = self._handled_bearing(context, plan,
                                                            faults)
         try:
@@ -535,7 +542,7 @@ class FollowerMpc(LeafSystem):
             self._draw_port.Eval(context)[0] < self.forced_failure_probability
         command, new_plan, solved, iterations = self.step(
             x0, params, reference, plan, warm, forced)
-        statistics = groups[self._statistics_index].get_mutable_value()
+        statistics = groups[statistics_group].get_mutable_value()
         statistics[0] += 1.0
         statistics[3] = iterations
         if solved:
@@ -545,7 +552,7 @@ class FollowerMpc(LeafSystem):
             statistics[2] += 1.0
             consecutive = statistics[2]
             if faults is None:
-                faults = groups[self._fault_index].get_value().copy()
+                faults = groups[fault_group].get_value().copy()
             faults[4] += forced
             faults[5] = max(faults[5], consecutive)
             if consecutive % self.max_consecutive_fallbacks == 0:
@@ -554,10 +561,10 @@ class FollowerMpc(LeafSystem):
                 warm_state.set_value(WarmStart())
                 faults[6] += 1
         if faults is not None:
-            groups[self._fault_index].set_value(faults)
-        groups[self._command_index].set_value(
+            groups[fault_group].set_value(faults)
+        groups[command_group].set_value(
             self.applied_command(command, discrete))
-        groups[self._plan_index].set_value(new_plan)
+        groups[plan_group].set_value(new_plan)
         if self.clearance is not None:
             # Far rows: no slack (`ClearanceModel.slack`), without the
             # split; else the rows' arrays as this step's problem made
@@ -567,7 +574,7 @@ class FollowerMpc(LeafSystem):
                     *self.qp.split(new_plan[1:]),
                     reference["clearance_normals"][0],
                     reference["clearance_bounds"])
-            slacks = groups[self._slack_index].get_mutable_value()
+            slacks = groups[slack_group].get_mutable_value()
             if slack != 0.0 or slacks[0] != 0.0:  # else unchanged
                 slacks[1] = max(slacks[1], slack)
                 slacks[2] += slack > 1e-6
