@@ -260,9 +260,14 @@ def QuadrotorPlant_(T):
 
         def DoCalcTimeDerivatives(self, context, derivatives):
             if T is float:
+                # Inlined (`_state`, `_force`): each Python call and
+                # accessor costs a microsecond at 6 calls a simulated ms.
+                disturbance = self._disturbance
+                force = disturbance.Eval(context) \
+                    if disturbance.HasValue(context) else _NO_FORCE
                 derivatives.SetFromVector(quadrotor_derivatives(
-                    self._state(context), self._rotors.Eval(context),
-                    self._force(context), self._constants))
+                    context.get_continuous_state().CopyToVector(),
+                    self._rotors.Eval(context), force, self._constants))
             else:
                 derivatives.SetFromVector(self.generic_derivatives(context))
 
@@ -290,7 +295,15 @@ def QuadrotorPlant_(T):
             output.SetFromVector(pose_from_state(self._state(context)))
 
         def _calc_velocity(self, context, output):
-            output.SetFromVector(velocity_from_state(self._state(context)))
+            if T is float:  # `velocity_from_state` in scalars
+                _, _, _, roll, pitch, _, vx, vy, vz, _, wy, wz = \
+                    context.get_continuous_state().CopyToVector().tolist()
+                rate = (math.sin(roll) * wy + math.cos(roll) * wz) \
+                    / math.cos(pitch)
+                output.SetFromVector([vx, vy, vz, rate])
+            else:
+                output.SetFromVector(velocity_from_state(
+                    self._state(context)))
 
         def _calc_wrench(self, context, output):
             thrust, tau_x, tau_y, tau_z = self._thrust_and_torques(context)

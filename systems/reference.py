@@ -45,6 +45,13 @@ class UnicycleReference:
         for (t0, w), (t1, _) in zip(self.turn_rates, self.turn_rates[1:]):
             knots.append(self._advance(knots[-1], w, t1 - t0))
         object.__setattr__(self, "_knots", knots)
+        # What `ReferenceTrajectory` needs of each segment, its products
+        # taken once (the same floats `_advance` and `evaluate` compute).
+        v = self.speed
+        object.__setattr__(self, "_segments", tuple(
+            (t0, x, y, theta, w, abs(w) < 1e-12, v / w if w else 0.0,
+             math.cos(theta), math.sin(theta), v * w, -v * w)
+            for (t0, w), (x, y, theta) in zip(self.turn_rates, knots)))
 
     def validate(self):
         require_finite("speed", self.speed)
@@ -130,21 +137,31 @@ class ReferenceTrajectory(LeafSystem):
     def __init__(self, reference=None):
         super().__init__()
         self.reference = reference or UnicycleReference()
+        self._segments = self.reference._segments
+        self._times = self.reference._times
+        self._speed = self.reference.speed
+        self._altitude = self.reference.altitude
         self.DeclareVectorOutputPort(
             "trajectory", sum(size for _, size in REFERENCE_SIGNALS),
             self._calc, prerequisites_of_calc={self.time_ticket()})
 
     def _calc(self, context, output):
-        # Floats (the layout of `evaluate`): one list, no arrays.
-        reference = self.reference
+        # `_advance` and `evaluate` inlined over the segment's constants
+        # (three calls a simulated ms); floats, one list, no arrays.
         t = max(context.get_time(), 0.0)
-        k, t0, w = reference._segment(t)
-        x, y, theta = reference._advance(reference._knots[k], w, t - t0)
-        v = reference.speed
-        c, s = math.cos(theta), math.sin(theta)
-        z = reference.altitude
-        output.SetFromVector([x, y, z, v * c, v * s, 0.0, -v * w * s,
-                              v * w * c, 0.0, x, y, z, theta, v, w])
+        t0, x, y, theta, w, straight, ratio, c0, s0, vw, minus_vw = \
+            self._segments[bisect.bisect_right(self._times, t) - 1]
+        dt = t - t0
+        v = self._speed
+        theta1 = theta + w * dt
+        c, s = math.cos(theta1), math.sin(theta1)
+        if straight:
+            x, y = x + v * dt * c0, y + v * dt * s0
+        else:
+            x, y = x + ratio * (s - s0), y - ratio * (c - c0)
+        z = self._altitude
+        output.SetFromVector([x, y, z, v * c, v * s, 0.0, minus_vw * s,
+                              vw * c, 0.0, x, y, z, theta1, v, w])
 
 
 class ReferenceSource(Diagram):

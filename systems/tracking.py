@@ -8,7 +8,7 @@ import numpy as np
 from numba import njit
 from pydrake.systems.controllers import PidController
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import MatrixGain, Multiplexer
+from pydrake.systems.primitives import Multiplexer
 
 from bearing_formation.systems.checks import require_positive, require_nonnegative
 from bearing_formation.systems.quadrotor import (
@@ -196,12 +196,12 @@ def attitude_thrust(x, command, feedforward, constants):
     return wrench
 
 
-def position_velocity_selector():
-    """MatrixGain picking [p, v] out of the 12-element quadrotor state."""
+def position_velocity_selection():
+    """The 6 x 12 matrix picking [p, v] out of the quadrotor state."""
     select = np.zeros((6, QUADROTOR_STATE_SIZE))
     select[0:3, POSITION] = np.eye(3)
     select[3:6, VELOCITY] = np.eye(3)
-    return MatrixGain(select)
+    return select
 
 
 def make_quadrotor_tracking_controller(params=None, gains=None,
@@ -220,30 +220,31 @@ def make_quadrotor_tracking_controller(params=None, gains=None,
         - wrench
 
     Outer loop: Drake's ``PidController`` on position (desired state
-    [p_ref, v_ref]) gives an acceleration command; the reference
-    acceleration is the feed-forward. Inner loop:
-    `QuadrotorAttitudeThrustController`.
+    [p_ref, v_ref]; its state projection picks [p, v] out of the 12-state)
+    gives an acceleration command; the reference acceleration is the
+    feed-forward. Inner loop: `QuadrotorAttitudeThrustController`.
     """
     gains = (gains or QuadrotorTrackingGains()).validate()
     builder = DiagramBuilder()
-    select = builder.AddNamedSystem("position_velocity",
-                                    position_velocity_selector())
     desired = builder.AddNamedSystem("desired_state", Multiplexer([3, 3]))
+    # The projection inside the PID instead of a MatrixGain before it: one
+    # system fewer to evaluate at every integrator stage, the same
+    # products.
     pid = builder.AddNamedSystem(
         "position_pid",
-        PidController(np.asarray(gains.position_kp, dtype=float),
+        PidController(position_velocity_selection(),
+                      np.asarray(gains.position_kp, dtype=float),
                       np.asarray(gains.position_ki, dtype=float),
                       np.asarray(gains.position_kd, dtype=float)))
     inner = builder.AddNamedSystem(
         "attitude_thrust",
         QuadrotorAttitudeThrustController(params, gains, desired_yaw))
-    builder.Connect(select.get_output_port(),
-                    pid.get_input_port_estimated_state())
     builder.Connect(desired.get_output_port(),
                     pid.get_input_port_desired_state())
     builder.Connect(pid.get_output_port_control(),
                     inner.GetInputPort("acceleration_command"))
-    state_in = builder.ExportInput(select.get_input_port(), "state")
+    state_in = builder.ExportInput(pid.get_input_port_estimated_state(),
+                                   "state")
     builder.ConnectInput(state_in, inner.GetInputPort("state"))
     builder.ExportInput(desired.get_input_port(0), "reference_position")
     builder.ExportInput(desired.get_input_port(1), "reference_velocity")
