@@ -93,10 +93,12 @@ class DistanceEstimator(LeafSystem):
         self.k_g, self.gamma = bearing_gain, adaptation_gain
         self.eps = excitation_floor
         self.bounds = (min_distance, max_distance)
-        self.DeclareVectorInputPort("bearing", 3)
-        self.DeclareVectorInputPort("follower_velocity", 4)
-        self.DeclareVectorInputPort("follower_heading", 1)
-        self.DeclareVectorInputPort("leader_velocity", leader_size)
+        # Ports kept (get_input_port costs 2 us): read every period.
+        self._inputs = (
+            self.DeclareVectorInputPort("bearing", 3),
+            self.DeclareVectorInputPort("follower_velocity", 4),
+            self.DeclareVectorInputPort("follower_heading", 1),
+            self.DeclareVectorInputPort("leader_velocity", leader_size))
         # State: [initialised, g_hat (3), rho_hat].
         self._state = self.DeclareDiscreteState(
             np.array([0.0, 0.0, 0.0, 0.0, 1.0 / initial_distance]))
@@ -125,7 +127,7 @@ class DistanceEstimator(LeafSystem):
 
     def _update(self, context, discrete_state):
         state = context.get_discrete_state(self._state).get_value()
-        inputs = [self.get_input_port(i).Eval(context) for i in range(4)]
+        inputs = [port.Eval(context) for port in self._inputs]
         discrete_state.set_value(self._state, self.step(
             state, inputs[0], inputs[1], inputs[2][0], inputs[3]))
 
