@@ -70,7 +70,9 @@ class UnicycleTrackingController(LeafSystem):
                         self.DeclareVectorInputPort("reference_pose", 4),
                         self.DeclareVectorInputPort(
                             "reference_speed_commands", 2))
-        self.DeclareVectorOutputPort("command", 2, self._calc_command)
+        self.DeclareVectorOutputPort(
+            "command", 2, self._calc_command,
+            prerequisites_of_calc={self.all_input_ports_ticket()})
 
     def body_frame_error(self, state, reference_pose):
         x, y, theta = state
@@ -147,7 +149,10 @@ class QuadrotorAttitudeThrustController(LeafSystem):
             self.DeclareVectorInputPort("state", QUADROTOR_STATE_SIZE),
             self.DeclareVectorInputPort("acceleration_command", 3),
             self.DeclareVectorInputPort("feedforward_acceleration", 3))
-        self.DeclareVectorOutputPort("wrench", 4, self._calc_wrench)
+        # Its inputs only, not time (the default's all sources).
+        self.DeclareVectorOutputPort(
+            "wrench", 4, self._calc_wrench,
+            prerequisites_of_calc={self.all_input_ports_ticket()})
         # The law is compiled (`attitude_thrust`): Python scalars cost more
         # than the three input evaluations.
         g = self.gains

@@ -34,7 +34,11 @@ class RelativeDistance(LeafSystem):
         # Ports kept (a lookup costs a microsecond); scalars through math.
         self._poses = (self.DeclareVectorInputPort("pose_a", 4),
                        self.DeclareVectorInputPort("pose_b", 4))
-        self.DeclareVectorOutputPort("distance", 1, self._calc)
+        # Inputs only (not time, the default): Drake need not notify it
+        # at every integrator stage.
+        self.DeclareVectorOutputPort(
+            "distance", 1, self._calc,
+            prerequisites_of_calc={self.all_input_ports_ticket()})
 
     def _calc(self, context, output):
         ax, ay, az, _ = self._poses[0].Eval(context).tolist()
