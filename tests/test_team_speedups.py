@@ -2,7 +2,8 @@
 it computed before, to the bit: the leader's PID with its state projection
 against a selector MatrixGain before a plain PID, the reference from its
 segments' constants against `UnicycleReference.evaluate`, the plants'
-inlined float paths against their documented helpers."""
+inlined float paths against their documented helpers; and the outputs that
+read only their inputs are not invalidated by a time change."""
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from pydrake.systems.controllers import PidController
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import MatrixGain, Multiplexer
 
+from bearing_formation.systems.mpc.distance import RelativeDistance
 from bearing_formation.systems.quadrotor import (
     QuadrotorParams,
     QuadrotorPlant,
@@ -23,6 +25,7 @@ from bearing_formation.systems.reference import (
 from bearing_formation.systems.tracking import (
     QuadrotorAttitudeThrustController,
     QuadrotorTrackingGains,
+    UnicycleTrackingController,
     make_quadrotor_tracking_controller,
     position_velocity_selection,
 )
@@ -153,3 +156,24 @@ def test_unicycle_float_derivatives_are_its_world_velocity(seed):
     np.testing.assert_allclose(
         xdot, [v * np.cos(x[2]), v * np.sin(x[2]), w], rtol=1e-14,
         atol=1e-15)
+
+
+@pytest.mark.parametrize("make, inputs", [
+    (RelativeDistance, [np.zeros(4), np.array([1.0, 2.0, 2.0, 0.0])]),
+    (UnicycleTrackingController, [np.zeros(3), np.ones(4), np.ones(2)]),
+    (QuadrotorAttitudeThrustController,
+     [np.zeros(12), np.ones(3), np.zeros(3)]),
+])
+def test_outputs_of_inputs_only_stay_cached_when_time_moves(make, inputs):
+    system = make()
+    context = system.CreateDefaultContext()
+    for k, value in enumerate(inputs):
+        system.get_input_port(k).FixValue(context, value)
+    port = system.get_output_port()
+    entry = port.cache_entry()
+    before = port.Eval(context).copy()
+    context.SetTime(1.25)  # an integrator stage's time
+    assert not entry.is_out_of_date(context)
+    system.get_input_port(0).FixValue(context, inputs[0] + 0.5)
+    assert entry.is_out_of_date(context)
+    assert not np.array_equal(port.Eval(context), before)
