@@ -42,11 +42,11 @@ import numpy as np
 from bearing_formation.systems.mpc.kernels import (
     active_set_solve,
     changed_inputs,
+    corrected_polytope_active_set_solve,
     finite,
     held_guess,
     interior_point_solve,
     load,
-    polytope_active_set_solve,
     shifted_rows,
     stacked_solution,
 )
@@ -218,15 +218,17 @@ class RiccatiBackend:
         unconstrained problem, used while no row binds)."""
         saved, lam, factor = self._warm_start(warm, self.qp.nc)
         try:
-            dX, du, lam, iterations, settled, factor = self._polytope(
-                lam, factor, min(self.max_iterations,
-                                 self.POLYTOPE_ITERATIONS))
+            dX, du, lam, iterations, settled, factor, correction = \
+                self._polytope(lam, factor, min(self.max_iterations,
+                                                self.POLYTOPE_ITERATIONS),
+                               saved.get("correction"))
         except np.linalg.LinAlgError:  # a singular Quu: no solution here
             saved.clear()
             return SolveResult(z=z_guess, y=None, success=False,
                                iterations=0, status="singular Riccati step")
         handed_off = not settled
         if handed_off:
+            correction = None  # the interior point's: nothing to repeat
             result, dX, du, lam = self._solve_by_interior_point(
                 z_guess, iterations, factor)
             settled = lam is not None
@@ -241,25 +243,30 @@ class RiccatiBackend:
             self.path["active" if held else "free"] += 1
         if warm is not None:
             warm.solver = {"generation": warm.generation, "factor": factor,
-                           "multipliers": lam}
+                           "multipliers": lam, "correction": correction}
         return SolveResult(z=z, y=None, success=True,
                            iterations=int(iterations), status="solved")
 
-    def _polytope(self, mu, factor, max_iterations):
-        """`kernels.polytope_active_set_solve` on the QP from the
-        multipliers `mu` (N, nc) and the unconstrained factor (or None):
-        (dX, du, mu, iterations, settled, factor or None)."""
+    def _polytope(self, mu, factor, max_iterations, correction=None):
+        """`kernels.corrected_polytope_active_set_solve` on the QP from the
+        multipliers `mu` (N, nc), the unconstrained factor (or None) and
+        the previous step's correction of its first guess (or None):
+        (dX, du, mu, iterations, settled, factor or None, this solve's
+        correction or None)."""
         gx, gu, gap, defects, lower, upper = self._stage_vectors()
         have_factor = factor is not None
         if factor is None:  # typed placeholders; have_factor=False
             factor = self._no_factor()
-        dX, du, mu, iterations, success, factor, have_factor = \
-            polytope_active_set_solve(
+        if correction is None:
+            correction = np.zeros(mu.shape, dtype=np.int8)
+        dX, du, mu, iterations, success, factor, have_factor, correction = \
+            corrected_polytope_active_set_solve(
                 *self._blocks, gx, gu, gap, defects, self.C, lower, upper,
-                mu, max_iterations, factor, have_factor)
+                mu, max_iterations, factor, have_factor, correction)
         settled = success and finite(dX, du)
         return (dX, du, mu, iterations, settled,
-                factor if have_factor else None)
+                factor if have_factor else None,
+                correction if settled else None)
 
     #: Iterations of the active set on general limits before the QP goes
     #: to the interior point (the first iteration with held rows about
@@ -350,7 +357,7 @@ class RiccatiBackend:
         settles, else None."""
         *_, lower, upper = self._stage_vectors()
         try:
-            dX, du, lam, _, settled, _ = self._polytope(
+            dX, du, lam, _, settled, _, _ = self._polytope(
                 held_guess(held, lower, upper), factor,
                 self.POLISH_ITERATIONS)
         except np.linalg.LinAlgError:
