@@ -1002,10 +1002,11 @@ def corrected_polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
     ``correction`` (N, nc; the previous step's, in its own stages) moves
     the first guess as the previous step's iterations moved theirs: +1/-1
     holds a row at its upper/lower limit, 2 releases it, at the stage it
-    names and at the one before (the plan shifted by a stage: the held
-    regions' ends move on by about a stage a step). On the team's first
-    500 full-RTI steps: QPs taking 3 or more iterations 91 -> 46,
-    iterations 814 -> 739 (the same fixed points: the KKT points).
+    names and a few before (`_corrected_state`: the plan is shifted by a
+    stage and the held regions' ends move on by a stage or two a step).
+    On the team's first 500 full-RTI steps: QPs taking 3 or more
+    iterations 91 -> 49, 4 or more 31 -> 15, iterations 814 -> 718 (the
+    same fixed points: the KKT points).
     Returns (dx, du, mu, iterations, converged, free_factor,
     have_free_factor, this call's correction): +1/-1 for a row held at
     the end but not by the multipliers' first guess, 2 for one released,
@@ -1133,21 +1134,31 @@ def corrected_polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
             new_correction)
 
 
+#: Stages after a row's own (the plan shifted by one) over which the
+#: previous step's correction holds it (1) and releases it (3): on the
+#: team's first 500 full-RTI steps QPs with 4 or more iterations 31 -> 15
+#: (1 and 1: 26), unchanged with the default Jacobian interval.
+CORRECTION_HOLDS = 1
+CORRECTION_RELEASES = 3
+
+
 @njit(cache=True, inline="always")
 def _corrected_state(guess, correction, k, i):
     """Row i of stage k of the first guess ``guess`` moved by the previous
-    step's ``correction`` at stages k and k + 1 (a release at either
-    wins; a hold at k before one at k + 1)."""
+    step's ``correction``: released if that released it at stage k or up
+    to `CORRECTION_RELEASES` stages later, else ``guess`` if held there,
+    else held as the correction held it at stage k or up to
+    `CORRECTION_HOLDS` stages later (the nearest first)."""
     N = correction.shape[0]
-    own = correction[k, i]
-    later = correction[k + 1, i] if k + 1 < N else np.int8(0)
-    if own == 2 or later == 2:
-        return np.int8(0)
+    for j in range(k, min(N, k + CORRECTION_RELEASES + 1)):
+        if correction[j, i] == 2:
+            return np.int8(0)
     if guess != 0:
         return guess
-    if own != 0:
-        return own
-    return later
+    for j in range(k, min(N, k + CORRECTION_HOLDS + 1)):
+        if correction[j, i] != 0:
+            return correction[j, i]
+    return np.int8(0)
 
 
 @njit(cache=True)
