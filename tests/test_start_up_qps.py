@@ -252,3 +252,66 @@ def test_the_box_releases_a_wrong_signed_held_input_not_sent_across():
     w = np.array([[1.0, -1.0, -0.5, 1.0]])  # at its limit: not past it
     assert _next_box_guess(w, lam, lower, upper, state)
     assert state.tolist() == [[1, -1, 0, 0]]
+
+
+def test_the_previous_correction_moves_the_first_guess():
+    """`_corrected_state`: a release of the previous step at the row's
+    stage or up to `CORRECTION_RELEASES` later wins; else the multipliers'
+    guess if it holds the row; else a hold at the stage or up to
+    `CORRECTION_HOLDS` later (the nearest)."""
+    from bearing_formation.systems.mpc.kernels import (
+        CORRECTION_HOLDS, CORRECTION_RELEASES, _corrected_state)
+    N = 8
+    correction = np.zeros((N, 1), dtype=np.int8)
+    correction[5, 0] = 2
+    for k in range(N):
+        released = 5 - CORRECTION_RELEASES <= k <= 5
+        assert _corrected_state(np.int8(1), correction, k, 0) == (
+            0 if released else 1)
+    correction[:] = 0
+    correction[3, 0], correction[4, 0] = -1, 1
+    for k in range(N):
+        expected = -1 if 3 - CORRECTION_HOLDS <= k <= 3 else (
+            1 if 4 - CORRECTION_HOLDS <= k <= 4 else 0)
+        assert _corrected_state(np.int8(0), correction, k, 0) == expected
+        # The multipliers' own hold is kept.
+        assert _corrected_state(np.int8(-1), correction, k, 0) == -1
+
+
+def test_a_qp_from_its_own_correction_settles_to_the_same_solution(
+        climbing_qp):
+    """The correction a settled solve returns (+1/-1: held at the end, not
+    by the first guess; 2: released) moves the first guess of the same QP
+    towards its solution: no more iterations, the same solution bit for
+    bit (the final active set's factor and solve are the same), and the
+    backend keeps it for the next step."""
+    from bearing_formation.systems.mpc.kernels import (
+        corrected_polytope_active_set_solve, _row_state)
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
+    backend = RiccatiBackend(climbing_qp)
+    args = _kernel_arguments(backend)
+    N, nc = args[7].shape[0], args[10].shape[0]
+    C_rows, lower, upper = args[10:]
+    factor = backend._no_factor()
+    mu = np.zeros((N, nc))
+    plain = corrected_polytope_active_set_solve(
+        *args, mu, 30, factor, False, np.zeros((N, nc), dtype=np.int8))
+    assert plain[4] and plain[3] >= 2
+    correction = plain[7]
+    first = np.array([[_row_state(C_rows, np.zeros((N, C_rows.shape[1])),
+                                  mu, lower, upper, k, i) for i in range(nc)]
+                      for k in range(N)])
+    final = np.sign(plain[2]).astype(int)
+    np.testing.assert_array_equal(
+        correction, np.where((final != 0) & (first == 0), final,
+                             np.where((final == 0) & (first != 0), 2, 0)))
+    assert np.count_nonzero(correction) > 0
+    again = corrected_polytope_active_set_solve(*args, mu, 30, factor, False,
+                                                correction)
+    assert again[4] and again[3] <= plain[3]
+    for a, b in zip(again[:3], plain[:3]):
+        np.testing.assert_array_equal(a, b)
+    warm = WarmStart()
+    assert backend.solve(climbing_qp.z_bar, None, warm).success
+    kept = warm.solver["correction"]
+    assert kept.dtype == np.int8 and kept.shape == (N, nc)

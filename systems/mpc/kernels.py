@@ -1087,7 +1087,9 @@ def corrected_polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
                     factored_counts[k] = counts[k]
                     factored_rows[k] = rows[k]
                 if changed and counts[k] == 0:  # M = I: the stage as it is
-                    Minv[k] = np.eye(nu)
+                    for a in range(nu):
+                        for b in range(nu):
+                            Minv[k, a, b] = 1.0 if a == b else 0.0
                     Bt[k], Hxut[k], Huut[k], gut[k] = Bd[k], Hxu[k], \
                         Huu[k], gu[k]
                 elif changed:
