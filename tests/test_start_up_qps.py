@@ -315,3 +315,41 @@ def test_a_qp_from_its_own_correction_settles_to_the_same_solution(
     assert backend.solve(climbing_qp.z_bar, None, warm).success
     kept = warm.solver["correction"]
     assert kept.dtype == np.int8 and kept.shape == (N, nc)
+
+
+def test_a_sweep_from_the_last_changed_stage_is_the_whole_sweep():
+    """`_held_riccati_sweeps` from stage ``top``, its buffers holding the
+    sweep of a problem that differs only up to ``top`` (held inputs, their
+    values, a gradient), gives `held_riccati_solve` of the changed problem
+    bit for bit."""
+    from bearing_formation.systems.mpc.kernels import (
+        _held_riccati_sweeps, held_riccati_solve, riccati_refactor)
+    rng = np.random.default_rng(5)
+    N, nx, nu, top = 15, 12, 4, 9
+    Ad = np.eye(nx) + 0.05 * rng.normal(size=(N, nx, nx))
+    Bd = 0.05 * rng.normal(size=(N, nx, nu))
+    Hxx = np.array([np.eye(nx)] * N)
+    Hxu = 0.01 * rng.normal(size=(N, nx, nu))
+    Huu = np.array([np.eye(nu)] * N)
+    HN = 2 * np.eye(nx)
+    gx, gu = rng.normal(size=(N + 1, nx)), rng.normal(size=(N, nu))
+    gap, defects = rng.normal(size=nx), 0.1 * rng.normal(size=(N, nx))
+    free = rng.random((N, nu)) < 0.5
+    fixed = np.where(free, 0.0, rng.normal(size=(N, nu)))
+    factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free)
+    feedforward, affine = np.zeros((N, nu)), np.empty((N + 1, nx))
+    _held_riccati_sweeps(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
+                         defects, True, feedforward, affine, N - 1)
+    free[top, :2] = [False, True]
+    free[3] = True
+    fixed[:top + 1] += 0.5
+    fixed[free] = 0.0
+    gu[top - 1] += 1.0
+    riccati_refactor(Ad, Bd, Hxx, Hxu, Huu, free, factor, top)
+    resumed = _held_riccati_sweeps(Ad, Bd, Hxu, Huu, factor, free, fixed, gx,
+                                   gu, gap, defects, True, feedforward,
+                                   affine, top)
+    whole = held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu,
+                               gap, defects, True)
+    for a, b in zip(resumed, whole):
+        np.testing.assert_array_equal(a, b)

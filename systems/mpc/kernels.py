@@ -448,13 +448,30 @@ def held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     free inputs, or (0, nu) without). `riccati_solve` with every input
     free goes to `_free_riccati_solve`, a copy of these sweeps without the
     tests of ``free``: an edit of the sweeps here belongs there too."""
-    P, Quu_inv, Qux, K = factor
     N, nx, nu = Bd.shape
     feedforward = np.zeros((N, nu))
-    p = gx[N].copy()
     affine = np.empty((N + 1 if multipliers else 0, nx))  # p_k
-    if multipliers:
-        affine[N] = p
+    return _held_riccati_sweeps(Ad, Bd, Hxu, Huu, factor, free, fixed, gx,
+                                gu, gap, defects, multipliers, feedforward,
+                                affine, N - 1)
+
+
+@njit(cache=True)
+def _held_riccati_sweeps(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
+                         defects, multipliers, feedforward, affine, top):
+    """`held_riccati_solve` into the buffers ``feedforward`` (N, nu) and
+    ``affine`` (N + 1, nx; (0, nx) without ``multipliers``) with the
+    backward sweep from stage ``top`` only: those above it must hold the
+    sweep of a problem the same there (the active set's next iterations
+    change the stages up to the last changed one)."""
+    P, Quu_inv, Qux, K = factor
+    N, nx, nu = Bd.shape
+    if top == N - 1:
+        p = gx[N].copy()
+        if multipliers:
+            affine[N] = p
+    else:
+        p = affine[top + 1].copy()
     v = np.empty(nx)
     shifted = np.empty(nx)
     qu = np.empty(nu)
@@ -462,7 +479,7 @@ def held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     # Products as sums of rows (axpy): no chain of dependent additions.
     # No test of ``free`` in the inner loops (held is zero where free: the
     # same sums, 32 -> 28.5 us at N = 80 with half the inputs held).
-    for k in range(N - 1, -1, -1):
+    for k in range(top, -1, -1):
         for n in range(nu):
             held[n] = 0.0 if free[k, n] else fixed[k, n]
         for j in range(nx):  # the defect with the held inputs: d + B_X u_X
@@ -1038,6 +1055,7 @@ def corrected_polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
     factor = (np.empty((0, nx, nx)), np.empty((0, nu, nu)),
               np.empty((0, nu, nx)), np.empty((0, nu, nx)))
     have_factor = False
+    feedforward, affine = np.empty((0, nu)), np.empty((0, nx))  # its sweep
     factored_rows = np.zeros((N, nu), dtype=np.int64)
     factored_counts = np.zeros(N, dtype=np.int64)
     # M^-1 of the held-row patterns met (they depend on C only).
@@ -1078,6 +1096,8 @@ def corrected_polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
                 factor = (np.empty((N + 1, nx, nx)), np.empty((N, nu, nu)),
                           np.empty((N, nu, nx)), np.empty((N, nu, nx)))
                 factor[0][N] = HN
+                feedforward = np.zeros((N, nu))
+                affine = np.empty((N + 1, nx))
             for k in range(N):
                 changed = not have_factor or counts[k] != factored_counts[k]
                 for j in range(counts[k]):
@@ -1107,9 +1127,11 @@ def corrected_polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
                             else lower[k, i]
             riccati_refactor(Ad, Bt, Hxx, Hxut, Huut, free, factor, top)
             have_factor = True
-            dx, w, lam = held_riccati_solve(Ad, Bt, Hxut, Huut, factor,
-                                            free, fixed, gx, gut, gap,
-                                            defects, True)
+            # The backward sweep above ``top`` is the last one's, too.
+            dx, w, lam = _held_riccati_sweeps(Ad, Bt, Hxut, Huut, factor,
+                                              free, fixed, gx, gut, gap,
+                                              defects, True, feedforward,
+                                              affine, top)
             du_new = np.empty((N, nu))
             mu_new = np.zeros((N, nc))
             for k in range(N):
