@@ -1063,10 +1063,15 @@ def corrected_polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
     pattern_inverses = np.empty((PATTERN_MEMORY, nu, nu))
     # The first guess from the multipliers (warm start) at du = 0; the
     # next ones from each iterate and the guess it solved (`_next_guess`).
+    corrected = False  # (none after a step where no row bound)
+    for k in range(N):
+        for i in range(nc):
+            corrected = corrected or correction[k, i] != 0
     for k in range(N):
         for i in range(nc):
             first[k, i] = _row_state(C, du, mu, lower, upper, k, i)
-            state[k, i] = _corrected_state(first[k, i], correction, k, i)
+            state[k, i] = _corrected_state(first[k, i], correction, k, i) \
+                if corrected else first[k, i]
         counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
                                       scratch[3][0])
     for iteration in range(1, max_iterations + 1):

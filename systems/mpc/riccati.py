@@ -22,7 +22,9 @@ held rows start the active set again, and only if that does not settle
 to the backend's ``fallback`` (Clarabel, from `solvers.make_backend`).
 
 Primal-dual active set (warm-started from the previous multipliers shifted
-by one stage): guess which limits bind, hold those inputs at their limits,
+by one stage and, for general limits, the previous step's correction of
+its first guess: `kernels.corrected_polytope_active_set_solve`): guess
+which limits bind, hold those inputs at their limits,
 minimise over the others, read the multipliers of the held ones off the
 gradient (the costate of the solve's forward sweep), and repeat until the
 guess reproduces itself (a held input whose multiplier has the wrong sign
@@ -81,6 +83,7 @@ class RiccatiBackend:
         self._blocks = None  # scratch: the QP's matrices in stage blocks
         self._views = None  # (q, lower, upper, their stage views)
         self._placeholder = None
+        self._no_correction = None  # zeros: no correction of a first guess
         # For general limits: makes the backend that takes a QP whose
         # active set did not settle (`make_backend` gives Clarabel's).
         self._fallback = fallback
@@ -257,8 +260,11 @@ class RiccatiBackend:
         have_factor = factor is not None
         if factor is None:  # typed placeholders; have_factor=False
             factor = self._no_factor()
-        if correction is None:
-            correction = np.zeros(mu.shape, dtype=np.int8)
+        if correction is None:  # none: zeros (never written into)
+            if self._no_correction is None or \
+                    self._no_correction.shape != mu.shape:
+                self._no_correction = np.zeros(mu.shape, dtype=np.int8)
+            correction = self._no_correction
         dX, du, mu, iterations, success, factor, have_factor, correction = \
             corrected_polytope_active_set_solve(
                 *self._blocks, gx, gu, gap, defects, self.C, lower, upper,
