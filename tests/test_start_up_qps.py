@@ -197,14 +197,9 @@ def test_a_refactor_from_a_stage_is_the_factor_of_the_changed_problem():
     assert not factor[2][5, :2].any() and not factor[3][2, 1].any()
 
 
-def test_the_solve_gives_the_held_multipliers_of_the_adjoint_sweep():
-    """`held_riccati_solve`'s multipliers (from the costate P dx + p of its
-    forward sweep) are those of an adjoint sweep over the cost's gradients
-    at its solution, and its solution is `riccati_solve`'s bit for bit."""
-    from bearing_formation.systems.mpc.kernels import (
-        _cost_gradients, adjoint_sweep, held_riccati_solve, riccati_solve)
-    rng = np.random.default_rng(11)
-    N, nx, nu = 15, 12, 4
+def _random_lq(rng, N, nx, nu):
+    """A random well-conditioned LQ problem: (Ad, Bd, Hxx, Hxu, Huu, HN,
+    gx, gu, gap, defects)."""
     Ad = np.eye(nx) + 0.05 * rng.normal(size=(N, nx, nx))
     Bd = 0.05 * rng.normal(size=(N, nx, nu))
     Hxx = np.array([np.eye(nx)] * N)
@@ -213,6 +208,19 @@ def test_the_solve_gives_the_held_multipliers_of_the_adjoint_sweep():
     HN = 2 * np.eye(nx)
     gx, gu = rng.normal(size=(N + 1, nx)), rng.normal(size=(N, nu))
     gap, defects = rng.normal(size=nx), 0.1 * rng.normal(size=(N, nx))
+    return Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects
+
+
+def test_the_solve_gives_the_held_multipliers_of_the_adjoint_sweep():
+    """`held_riccati_solve`'s multipliers (from the costate P dx + p of its
+    forward sweep) are those of an adjoint sweep over the cost's gradients
+    at its solution, and its solution is `riccati_solve`'s bit for bit."""
+    from bearing_formation.systems.mpc.kernels import (
+        _cost_gradients, adjoint_sweep, held_riccati_solve, riccati_solve)
+    rng = np.random.default_rng(11)
+    N, nx, nu = 15, 12, 4
+    Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects = _random_lq(rng, N, nx,
+                                                                  nu)
     free = rng.random((N, nu)) < 0.4
     free[3] = True  # a stage with none held
     fixed = np.where(free, 0.0, rng.normal(size=(N, nu)))
@@ -326,14 +334,8 @@ def test_a_sweep_from_the_last_changed_stage_is_the_whole_sweep():
         _held_riccati_sweeps, held_riccati_solve, riccati_refactor)
     rng = np.random.default_rng(5)
     N, nx, nu, top = 15, 12, 4, 9
-    Ad = np.eye(nx) + 0.05 * rng.normal(size=(N, nx, nx))
-    Bd = 0.05 * rng.normal(size=(N, nx, nu))
-    Hxx = np.array([np.eye(nx)] * N)
-    Hxu = 0.01 * rng.normal(size=(N, nx, nu))
-    Huu = np.array([np.eye(nu)] * N)
-    HN = 2 * np.eye(nx)
-    gx, gu = rng.normal(size=(N + 1, nx)), rng.normal(size=(N, nu))
-    gap, defects = rng.normal(size=nx), 0.1 * rng.normal(size=(N, nx))
+    Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects = _random_lq(rng, N, nx,
+                                                                  nu)
     free = rng.random((N, nu)) < 0.5
     fixed = np.where(free, 0.0, rng.normal(size=(N, nu)))
     factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free)
