@@ -1022,8 +1022,8 @@ def corrected_polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
     names and a few before (`_corrected_state`: the plan is shifted by a
     stage and the held regions' ends move on by a stage or two a step).
     On the team's first 500 full-RTI steps: QPs taking 3 or more
-    iterations 91 -> 49, 4 or more 31 -> 15, iterations 814 -> 718 (the
-    same fixed points: the KKT points).
+    iterations 91 -> 49, 4 or more 32 -> 15 (hand-offs counted),
+    iterations 836 -> 740 (the same fixed points: the KKT points).
     Returns (dx, du, mu, iterations, converged, free_factor,
     have_free_factor, this call's correction): +1/-1 for a row held at
     the end but not by the multipliers' first guess, 2 for one released,
@@ -1165,8 +1165,9 @@ def corrected_polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
 
 #: Stages after a row's own (the plan shifted by one) over which the
 #: previous step's correction holds it (1) and releases it (3): on the
-#: team's first 500 full-RTI steps QPs with 4 or more iterations 31 -> 15
-#: (1 and 1: 26), unchanged with the default Jacobian interval.
+#: team's first 500 full-RTI steps QPs with 4 or more iterations or a
+#: hand-off 32 -> 15 (1 and 1: 26), the same with the default Jacobian
+#: interval (25 -> 25).
 CORRECTION_HOLDS = 1
 CORRECTION_RELEASES = 3
 
