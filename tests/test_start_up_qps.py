@@ -197,14 +197,9 @@ def test_a_refactor_from_a_stage_is_the_factor_of_the_changed_problem():
     assert not factor[2][5, :2].any() and not factor[3][2, 1].any()
 
 
-def test_the_solve_gives_the_held_multipliers_of_the_adjoint_sweep():
-    """`held_riccati_solve`'s multipliers (from the costate P dx + p of its
-    forward sweep) are those of an adjoint sweep over the cost's gradients
-    at its solution, and its solution is `riccati_solve`'s bit for bit."""
-    from bearing_formation.systems.mpc.kernels import (
-        _cost_gradients, adjoint_sweep, held_riccati_solve, riccati_solve)
-    rng = np.random.default_rng(11)
-    N, nx, nu = 15, 12, 4
+def _random_lq(rng, N, nx, nu):
+    """A random well-conditioned LQ problem: (Ad, Bd, Hxx, Hxu, Huu, HN,
+    gx, gu, gap, defects)."""
     Ad = np.eye(nx) + 0.05 * rng.normal(size=(N, nx, nx))
     Bd = 0.05 * rng.normal(size=(N, nx, nu))
     Hxx = np.array([np.eye(nx)] * N)
@@ -213,6 +208,19 @@ def test_the_solve_gives_the_held_multipliers_of_the_adjoint_sweep():
     HN = 2 * np.eye(nx)
     gx, gu = rng.normal(size=(N + 1, nx)), rng.normal(size=(N, nu))
     gap, defects = rng.normal(size=nx), 0.1 * rng.normal(size=(N, nx))
+    return Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects
+
+
+def test_the_solve_gives_the_held_multipliers_of_the_adjoint_sweep():
+    """`held_riccati_solve`'s multipliers (from the costate P dx + p of its
+    forward sweep) are those of an adjoint sweep over the cost's gradients
+    at its solution, and its solution is `riccati_solve`'s bit for bit."""
+    from bearing_formation.systems.mpc.kernels import (
+        _cost_gradients, adjoint_sweep, held_riccati_solve, riccati_solve)
+    rng = np.random.default_rng(11)
+    N, nx, nu = 15, 12, 4
+    Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects = _random_lq(rng, N, nx,
+                                                                  nu)
     free = rng.random((N, nu)) < 0.4
     free[3] = True  # a stage with none held
     fixed = np.where(free, 0.0, rng.normal(size=(N, nu)))
@@ -252,3 +260,98 @@ def test_the_box_releases_a_wrong_signed_held_input_not_sent_across():
     w = np.array([[1.0, -1.0, -0.5, 1.0]])  # at its limit: not past it
     assert _next_box_guess(w, lam, lower, upper, state)
     assert state.tolist() == [[1, -1, 0, 0]]
+
+
+def test_the_previous_correction_moves_the_first_guess():
+    """`_corrected_state`: a release of the previous step at the row's
+    stage or up to `CORRECTION_RELEASES` later wins; else the multipliers'
+    guess if it holds the row; else a hold at the stage or up to
+    `CORRECTION_HOLDS` later (the nearest)."""
+    from bearing_formation.systems.mpc.kernels import (
+        CORRECTION_HOLDS, CORRECTION_RELEASES, _corrected_state)
+    N = 8
+    correction = np.zeros((N, 1), dtype=np.int8)
+    correction[5, 0] = 2
+    for k in range(N):
+        released = 5 - CORRECTION_RELEASES <= k <= 5
+        assert _corrected_state(np.int8(1), correction, k, 0) == (
+            0 if released else 1)
+    correction[:] = 0
+    correction[3, 0], correction[4, 0] = -1, 1
+    for k in range(N):
+        expected = -1 if 3 - CORRECTION_HOLDS <= k <= 3 else (
+            1 if 4 - CORRECTION_HOLDS <= k <= 4 else 0)
+        assert _corrected_state(np.int8(0), correction, k, 0) == expected
+        # The multipliers' own hold is kept.
+        assert _corrected_state(np.int8(-1), correction, k, 0) == -1
+
+
+def test_a_qp_from_its_own_correction_settles_to_the_same_solution(
+        climbing_qp):
+    """The correction a settled solve returns (+1/-1: held at the end, not
+    by the first guess; 2: released) moves the first guess of the same QP
+    towards its solution: no more iterations, the same solution bit for
+    bit (the final active set's factor and solve are the same), and the
+    backend keeps it for the next step."""
+    from bearing_formation.systems.mpc.kernels import (
+        corrected_polytope_active_set_solve, _row_state)
+    from bearing_formation.systems.mpc.riccati import RiccatiBackend
+    backend = RiccatiBackend(climbing_qp)
+    args = _kernel_arguments(backend)
+    N, nc = args[7].shape[0], args[10].shape[0]
+    C_rows, lower, upper = args[10:]
+    factor = backend._no_factor()
+    mu = np.zeros((N, nc))
+    plain = corrected_polytope_active_set_solve(
+        *args, mu, 30, factor, False, np.zeros((N, nc), dtype=np.int8))
+    assert plain[4] and plain[3] >= 2
+    correction = plain[7]
+    first = np.array([[_row_state(C_rows, np.zeros((N, C_rows.shape[1])),
+                                  mu, lower, upper, k, i) for i in range(nc)]
+                      for k in range(N)])
+    final = np.sign(plain[2]).astype(int)
+    np.testing.assert_array_equal(
+        correction, np.where((final != 0) & (first == 0), final,
+                             np.where((final == 0) & (first != 0), 2, 0)))
+    assert np.count_nonzero(correction) > 0
+    again = corrected_polytope_active_set_solve(*args, mu, 30, factor, False,
+                                                correction)
+    assert again[4] and again[3] <= plain[3]
+    for a, b in zip(again[:3], plain[:3]):
+        np.testing.assert_array_equal(a, b)
+    warm = WarmStart()
+    assert backend.solve(climbing_qp.z_bar, None, warm).success
+    kept = warm.solver["correction"]
+    assert kept.dtype == np.int8 and kept.shape == (N, nc)
+
+
+def test_a_sweep_from_the_last_changed_stage_is_the_whole_sweep():
+    """`_held_riccati_sweeps` from stage ``top``, its buffers holding the
+    sweep of a problem that differs only up to ``top`` (held inputs, their
+    values, a gradient), gives `held_riccati_solve` of the changed problem
+    bit for bit."""
+    from bearing_formation.systems.mpc.kernels import (
+        _held_riccati_sweeps, held_riccati_solve, riccati_refactor)
+    rng = np.random.default_rng(5)
+    N, nx, nu, top = 15, 12, 4, 9
+    Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects = _random_lq(rng, N, nx,
+                                                                  nu)
+    free = rng.random((N, nu)) < 0.5
+    fixed = np.where(free, 0.0, rng.normal(size=(N, nu)))
+    factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, HN, free)
+    feedforward, affine = np.zeros((N, nu)), np.empty((N + 1, nx))
+    _held_riccati_sweeps(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
+                         defects, True, feedforward, affine, N - 1)
+    free[top, :2] = [False, True]
+    free[3] = True
+    fixed[:top + 1] += 0.5
+    fixed[free] = 0.0
+    gu[top - 1] += 1.0
+    riccati_refactor(Ad, Bd, Hxx, Hxu, Huu, free, factor, top)
+    resumed = _held_riccati_sweeps(Ad, Bd, Hxu, Huu, factor, free, fixed, gx,
+                                   gu, gap, defects, True, feedforward,
+                                   affine, top)
+    whole = held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu,
+                               gap, defects, True)
+    for a, b in zip(resumed, whole):
+        np.testing.assert_array_equal(a, b)

@@ -448,13 +448,30 @@ def held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     free inputs, or (0, nu) without). `riccati_solve` with every input
     free goes to `_free_riccati_solve`, a copy of these sweeps without the
     tests of ``free``: an edit of the sweeps here belongs there too."""
-    P, Quu_inv, Qux, K = factor
     N, nx, nu = Bd.shape
     feedforward = np.zeros((N, nu))
-    p = gx[N].copy()
     affine = np.empty((N + 1 if multipliers else 0, nx))  # p_k
-    if multipliers:
-        affine[N] = p
+    return _held_riccati_sweeps(Ad, Bd, Hxu, Huu, factor, free, fixed, gx,
+                                gu, gap, defects, multipliers, feedforward,
+                                affine, N - 1)
+
+
+@njit(cache=True)
+def _held_riccati_sweeps(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
+                         defects, multipliers, feedforward, affine, top):
+    """`held_riccati_solve` into the buffers ``feedforward`` (N, nu) and
+    ``affine`` (N + 1, nx; (0, nx) without ``multipliers``) with the
+    backward sweep from stage ``top`` only: those above it must hold the
+    sweep of a problem the same there (the active set's next iterations
+    change the stages up to the last changed one)."""
+    P, Quu_inv, Qux, K = factor
+    N, nx, nu = Bd.shape
+    if top == N - 1:
+        p = gx[N].copy()
+        if multipliers:
+            affine[N] = p
+    else:
+        p = affine[top + 1].copy()
     v = np.empty(nx)
     shifted = np.empty(nx)
     qu = np.empty(nu)
@@ -462,7 +479,7 @@ def held_riccati_solve(Ad, Bd, Hxu, Huu, factor, free, fixed, gx, gu, gap,
     # Products as sums of rows (axpy): no chain of dependent additions.
     # No test of ``free`` in the inner loops (held is zero where free: the
     # same sums, 32 -> 28.5 us at N = 80 with half the inputs held).
-    for k in range(N - 1, -1, -1):
+    for k in range(top, -1, -1):
         for n in range(nu):
             held[n] = 0.0 if free[k, n] else fixed[k, n]
         for j in range(nx):  # the defect with the held inputs: d + B_X u_X
@@ -963,6 +980,22 @@ def changed_inputs(T, Bd, Hxu, Huu):
 def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                               defects, C, lower, upper, mu, max_iterations,
                               free_factor, have_free_factor):
+    """`corrected_polytope_active_set_solve` from the multipliers alone
+    (no correction of their guess): (dx, du, mu, iterations, converged,
+    free_factor, have_free_factor)."""
+    dx, du, mu, iterations, converged, free_factor, have_free_factor, _ = \
+        corrected_polytope_active_set_solve(
+            Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap, defects, C, lower,
+            upper, mu, max_iterations, free_factor, have_free_factor,
+            np.zeros(mu.shape, dtype=np.int8))
+    return dx, du, mu, iterations, converged, free_factor, have_free_factor
+
+
+@njit(cache=True)
+def corrected_polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu,
+                                        gap, defects, C, lower, upper, mu,
+                                        max_iterations, free_factor,
+                                        have_free_factor, correction):
     """Primal-dual active set on general input limits lower <= C du_k <=
     upper (C (nc, nu), any nc; lower, upper (N, nc), infinite for none),
     the counterpart of `active_set_solve` for limits that are no box in
@@ -981,10 +1014,24 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     only on the guess before it, so a guess met again within the last
     ``CYCLE_MEMORY`` iterations means a cycle: it returns unconverged at
     once (the caller hands the QP on) instead of running to
-    ``max_iterations``. Returns (dx, du, mu, iterations, converged,
-    free_factor, have_free_factor)."""
+    ``max_iterations``.
+
+    ``correction`` (N, nc; the previous step's, in its own stages) moves
+    the first guess as the previous step's iterations moved theirs: +1/-1
+    holds a row at its upper/lower limit, 2 releases it, at the stage it
+    names and a few before (`_corrected_state`: the plan is shifted by a
+    stage and the held regions' ends move on by a stage or two a step).
+    On the team's first 500 full-RTI steps: QPs taking 3 or more
+    iterations 91 -> 49, 4 or more 32 -> 15 (hand-offs counted),
+    iterations 836 -> 740 (the same fixed points: the KKT points).
+    Returns (dx, du, mu, iterations, converged, free_factor,
+    have_free_factor, this call's correction): +1/-1 for a row held at
+    the end but not by the multipliers' first guess, 2 for one released,
+    zeros unless converged."""
     N, nx, nu = Bd.shape
     nc = C.shape[0]
+    new_correction = np.zeros((N, nc), dtype=np.int8)
+    first = np.zeros((N, nc), dtype=np.int8)  # the multipliers' guess
     du = np.zeros((N, nu))
     state = np.zeros((N, nc), dtype=np.int8)  # +1 upper, -1 lower, 0 free
     previous = np.zeros(nc, dtype=np.int8)  # a stage's guess, kept
@@ -1008,6 +1055,7 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     factor = (np.empty((0, nx, nx)), np.empty((0, nu, nu)),
               np.empty((0, nu, nx)), np.empty((0, nu, nx)))
     have_factor = False
+    feedforward, affine = np.empty((0, nu)), np.empty((0, nx))  # its sweep
     factored_rows = np.zeros((N, nu), dtype=np.int64)
     factored_counts = np.zeros(N, dtype=np.int64)
     # M^-1 of the held-row patterns met (they depend on C only).
@@ -1015,9 +1063,15 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
     pattern_inverses = np.empty((PATTERN_MEMORY, nu, nu))
     # The first guess from the multipliers (warm start) at du = 0; the
     # next ones from each iterate and the guess it solved (`_next_guess`).
+    corrected = False  # (none after a step where no row bound)
     for k in range(N):
         for i in range(nc):
-            state[k, i] = _row_state(C, du, mu, lower, upper, k, i)
+            corrected = corrected or correction[k, i] != 0
+    for k in range(N):
+        for i in range(nc):
+            first[k, i] = _row_state(C, du, mu, lower, upper, k, i)
+            state[k, i] = _corrected_state(first[k, i], correction, k, i) \
+                if corrected else first[k, i]
         counts[k] = _independent_rows(C, state, k, rows[k], scratch[1],
                                       scratch[3][0])
     for iteration in range(1, max_iterations + 1):
@@ -1027,7 +1081,7 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
         for back in range(min(iteration - 1, CYCLE_MEMORY)):
             if np.array_equal(seen[back], state):
                 return (dx, du, mu, iteration - 1, False, free_factor,
-                        have_free_factor)
+                        have_free_factor, new_correction)
         seen[(iteration - 1) % CYCLE_MEMORY] = state
         if all_free:
             if not have_free_factor:
@@ -1047,6 +1101,8 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                 factor = (np.empty((N + 1, nx, nx)), np.empty((N, nu, nu)),
                           np.empty((N, nu, nx)), np.empty((N, nu, nx)))
                 factor[0][N] = HN
+                feedforward = np.zeros((N, nu))
+                affine = np.empty((N + 1, nx))
             for k in range(N):
                 changed = not have_factor or counts[k] != factored_counts[k]
                 for j in range(counts[k]):
@@ -1056,7 +1112,9 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                     factored_counts[k] = counts[k]
                     factored_rows[k] = rows[k]
                 if changed and counts[k] == 0:  # M = I: the stage as it is
-                    Minv[k] = np.eye(nu)
+                    for a in range(nu):
+                        for b in range(nu):
+                            Minv[k, a, b] = 1.0 if a == b else 0.0
                     Bt[k], Hxut[k], Huut[k], gut[k] = Bd[k], Hxu[k], \
                         Huu[k], gu[k]
                 elif changed:
@@ -1074,9 +1132,11 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                             else lower[k, i]
             riccati_refactor(Ad, Bt, Hxx, Hxut, Huut, free, factor, top)
             have_factor = True
-            dx, w, lam = held_riccati_solve(Ad, Bt, Hxut, Huut, factor,
-                                            free, fixed, gx, gut, gap,
-                                            defects, True)
+            # The backward sweep above ``top`` is the last one's, too.
+            dx, w, lam = _held_riccati_sweeps(Ad, Bt, Hxut, Huut, factor,
+                                              free, fixed, gx, gut, gap,
+                                              defects, True, feedforward,
+                                              affine, top)
             du_new = np.empty((N, nu))
             mu_new = np.zeros((N, nc))
             for k in range(N):
@@ -1091,9 +1151,44 @@ def polytope_active_set_solve(Ad, Bd, Hxx, Hxu, Huu, HN, gx, gu, gap,
                            counts, scratch, previous)
         du, mu = du_new, mu_new
         if same:
+            for k in range(N):
+                for i in range(nc):
+                    if state[k, i] != 0 and first[k, i] == 0:
+                        new_correction[k, i] = state[k, i]
+                    elif state[k, i] == 0 and first[k, i] != 0:
+                        new_correction[k, i] = 2
             return (dx, du, mu, iteration, True, free_factor,
-                    have_free_factor)
-    return dx, du, mu, max_iterations, False, free_factor, have_free_factor
+                    have_free_factor, new_correction)
+    return (dx, du, mu, max_iterations, False, free_factor, have_free_factor,
+            new_correction)
+
+
+#: Stages after a row's own (the plan shifted by one) over which the
+#: previous step's correction holds it (1) and releases it (3): on the
+#: team's first 500 full-RTI steps QPs with 4 or more iterations or a
+#: hand-off 32 -> 15 (1 and 1: 26), the same with the default Jacobian
+#: interval (25 -> 25).
+CORRECTION_HOLDS = 1
+CORRECTION_RELEASES = 3
+
+
+@njit(cache=True, inline="always")
+def _corrected_state(guess, correction, k, i):
+    """Row i of stage k of the first guess ``guess`` moved by the previous
+    step's ``correction``: released if that released it at stage k or up
+    to `CORRECTION_RELEASES` stages later, else ``guess`` if held there,
+    else held as the correction held it at stage k or up to
+    `CORRECTION_HOLDS` stages later (the nearest first)."""
+    N = correction.shape[0]
+    for j in range(k, min(N, k + CORRECTION_RELEASES + 1)):
+        if correction[j, i] == 2:
+            return np.int8(0)
+    if guess != 0:
+        return guess
+    for j in range(k, min(N, k + CORRECTION_HOLDS + 1)):
+        if correction[j, i] != 0:
+            return correction[j, i]
+    return np.int8(0)
 
 
 @njit(cache=True)
