@@ -150,17 +150,33 @@ def bench_mpc(steps, baseline_steps):
             "speedup_vs_baseline": speedup, "full_rti": full}, recorded
 
 
-def timed_run(scenario, duration):
+def timed_run(scenario, duration, repeats=1):
     """{sim_s, wall_s, realtime_factor, cpu_s} of one run of `scenario`
     (built first, untimed; wall and CPU time of the simulation alone, CPU
-    time to see through a busy machine), and the `Run`."""
+    time to see through a busy machine), and the `Run`. With `repeats` >
+    1 the built diagram runs that many times from its initial state (the
+    same run each time) and the fastest counts, as `timeit` does: on a
+    shared VM a short run's time is mostly the hiccups it met;
+    ``wall_s_runs`` lists every run's."""
+    if not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"repeats must be a positive integer, got "
+                         f"{repeats!r}")
     built = build(scenario)
-    cpu = time.process_time()
-    run = built.simulate(duration)
-    cpu = time.process_time() - cpu
-    return {"sim_s": float(duration), "wall_s": float(run.wall_time),
-            "realtime_factor": float(duration / run.wall_time),
-            "cpu_s": float(cpu)}, run
+    best, walls = None, []
+    for _ in range(repeats):
+        cpu = time.process_time()
+        run = built.simulate(duration)
+        cpu = time.process_time() - cpu
+        walls.append(float(run.wall_time))
+        if best is None or run.wall_time < best[0].wall_time:
+            best = run, cpu
+    run, cpu = best
+    row = {"sim_s": float(duration), "wall_s": float(run.wall_time),
+           "realtime_factor": float(duration / run.wall_time),
+           "cpu_s": float(cpu)}
+    if repeats > 1:
+        row["wall_s_runs"] = walls
+    return row, run
 
 
 def bench_team(duration, scenario=None):
@@ -178,15 +194,19 @@ def bench_team(duration, scenario=None):
 
 
 SCALING_FOLLOWERS = (1, 3, 6, 12)
+#: Runs of each generated team with --quick (its 0.3-s runs take 0.15-1.7
+#: s: one hiccup of this VM moved the spread from 9 % to 31 %); the
+#: full bench's 2-s runs once each.
+SCALING_REPEATS = 3
 
 
-def bench_scaling(duration, followers=SCALING_FOLLOWERS):
+def bench_scaling(duration, followers=SCALING_FOLLOWERS, repeats=1):
     """Generated teams (`generated_team`) of each count of `followers`,
-    `duration` s each: speed and wall / CPU seconds per follower and
-    simulated second."""
+    `duration` s each (the fastest of `repeats` runs, `timed_run`): speed
+    and wall / CPU seconds per follower and simulated second."""
     rows = []
     for n in followers:
-        row, run = timed_run(generated_team(n), duration)
+        row, run = timed_run(generated_team(n), duration, repeats)
         kinds = follower_kinds(n)
         rows.append(dict(
             row, followers=n, quadrotors=kinds.count("quadrotor"),
@@ -292,8 +312,9 @@ def run_bench(steps=1000, duration=50.0, quick=False, scaling_duration=2.0,
               scaling_followers=SCALING_FOLLOWERS, backends=SOLVER_BACKENDS):
     """The whole report (see the README's `formation bench`). `quick`
     caps it to fit in a minute: 500 MPC steps (30 of them for the naive
-    baseline), 2-s and 1-s team runs, 0.3-s generated teams and 100 solver
-    steps (one for an NLP)."""
+    baseline), 2-s and 1-s team runs, 0.3-s generated teams (the fastest
+    of three runs each: `SCALING_REPEATS`) and 100 solver steps (one for
+    an NLP)."""
     nlp_steps, budget = max(1, solver_steps // 10), 30.0
     if quick:
         steps, duration = min(steps, 500), min(duration, 2.0)
@@ -315,7 +336,7 @@ def run_bench(steps=1000, duration=50.0, quick=False, scaling_duration=2.0,
                  min(duration, 1.0) if quick else duration,
                  get_scenario("team").with_mpc_settings(jacobian_interval=1))
     scaling = timed("scaling", bench_scaling, scaling_duration,
-                    scaling_followers)
+                    scaling_followers, SCALING_REPEATS if quick else 1)
     solvers = timed("solvers", bench_solvers, problems["quadrotor"][1],
                     solver_steps, nlp_steps, budget, backends)
     report = dict(
@@ -327,6 +348,7 @@ def run_bench(steps=1000, duration=50.0, quick=False, scaling_duration=2.0,
         solvers=solvers, machine=machine(),
         settings={"horizon": 80, "period_s": 0.001, "steps": steps,
                   "quick": quick, "scaling_duration_s": scaling_duration,
+                  "scaling_repeats": SCALING_REPEATS if quick else 1,
                   "solver_steps": solver_steps, "nlp_steps": nlp_steps,
                   "section_wall_s": sections})
     report["flops"] = bench_flops(report["full_rti"], {

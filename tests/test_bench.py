@@ -113,6 +113,35 @@ def test_scaling_rows_for_each_generated_team(report):
     assert bench.scaling_spread(rows[:2]) is None
 
 
+def test_repeated_runs_count_the_fastest_of_the_same_run():
+    # A 3-follower team, three 10-ms runs of one built diagram.
+    row, run = bench.timed_run(generated_team(3), 0.01, repeats=3)
+    assert len(row["wall_s_runs"]) == 3
+    assert row["wall_s"] == min(row["wall_s_runs"])
+    assert row["wall_s"] == pytest.approx(run.wall_time, rel=0, abs=0)
+    # Each run starts from the initial state: the kept run is the same
+    # run as a single one.
+    single, once = bench.timed_run(generated_team(3), 0.01)
+    assert "wall_s_runs" not in single
+    assert once.summary()["edges"] == run.summary()["edges"]
+    for bad in (0, -1, 1.5, "3"):
+        with pytest.raises(ValueError, match="repeats"):
+            bench.timed_run(generated_team(3), 0.01, repeats=bad)
+
+
+def test_quick_scaling_repeats_each_team(monkeypatch):
+    seen = []
+    real = bench.timed_run
+
+    def counting(scenario, duration, repeats=1):
+        seen.append(repeats)
+        return real(scenario, duration, repeats)
+    monkeypatch.setattr(bench, "timed_run", counting)
+    rows = bench.bench_scaling(0.01, (1, 3), bench.SCALING_REPEATS)
+    assert seen == [bench.SCALING_REPEATS] * 2
+    assert all(len(r["wall_s_runs"]) == bench.SCALING_REPEATS for r in rows)
+
+
 def test_solver_backends_and_a_skipped_one(report, monkeypatch):
     for name in ("riccati", "clarabel"):
         row = report["solvers"][name]
