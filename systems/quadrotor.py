@@ -260,14 +260,9 @@ def QuadrotorPlant_(T):
 
         def DoCalcTimeDerivatives(self, context, derivatives):
             if T is float:
-                # Inlined (`_state`, `_force`): each Python call and
-                # accessor costs a microsecond at 6 calls a simulated ms.
-                disturbance = self._disturbance
-                force = disturbance.Eval(context) \
-                    if disturbance.HasValue(context) else _NO_FORCE
                 derivatives.SetFromVector(quadrotor_derivatives(
-                    context.get_continuous_state().CopyToVector(),
-                    self._rotors.Eval(context), force, self._constants))
+                    self._state(context), self._rotors.Eval(context),
+                    self._force(context), self._constants))
             else:
                 derivatives.SetFromVector(self.generic_derivatives(context))
 

@@ -16,6 +16,18 @@ THESIS_TURN_RATES = ((0.0, 0.0), (10.0, 0.02), (20.0, 0.0), (30.0, -0.02),
                      (40.0, 0.0))
 
 
+def _along(x, y, theta, c0, s0, w, ratio, straight, v, dt):
+    """(x, y, theta, cos theta, sin theta) dt after a segment's start
+    (x, y, theta) with c0, s0 its heading's cosine and sine, ratio = v / w
+    and `straight` for |w| < 1e-12: the arc in closed form, floats through
+    math (numpy scalars cost ten times more at every integrator stage)."""
+    theta1 = theta + w * dt
+    c, s = math.cos(theta1), math.sin(theta1)
+    if straight:
+        return x + v * dt * c0, y + v * dt * s0, theta1, c, s
+    return x + ratio * (s - s0), y - ratio * (c - c0), theta1, c, s
+
+
 @dataclasses.dataclass(frozen=True)
 class UnicycleReference:
     """Reference pose, velocity and acceleration of a unicycle driven by a
@@ -46,7 +58,7 @@ class UnicycleReference:
             knots.append(self._advance(knots[-1], w, t1 - t0))
         object.__setattr__(self, "_knots", knots)
         # What `ReferenceTrajectory` needs of each segment, its products
-        # taken once (the same floats `_advance` and `evaluate` compute).
+        # taken once (`_along`'s arguments as `_advance` makes them).
         v = self.speed
         object.__setattr__(self, "_segments", tuple(
             (t0, x, y, theta, w, abs(w) < 1e-12, v / w if w else 0.0,
@@ -74,16 +86,10 @@ class UnicycleReference:
         return self
 
     def _advance(self, state, w, dt):
-        # Floats through math (the reference is evaluated at every
-        # integrator stage; numpy scalars cost ten times more).
         x, y, theta = state
         v = self.speed
-        theta1 = theta + w * dt
-        if abs(w) < 1e-12:
-            return (x + v * dt * math.cos(theta),
-                    y + v * dt * math.sin(theta), theta1)
-        return (x + v / w * (math.sin(theta1) - math.sin(theta)),
-                y - v / w * (math.cos(theta1) - math.cos(theta)), theta1)
+        return _along(x, y, theta, math.cos(theta), math.sin(theta), w,
+                      v / w if w else 0.0, abs(w) < 1e-12, v, dt)[:3]
 
     def _segment(self, t):
         times = self._times
@@ -146,19 +152,14 @@ class ReferenceTrajectory(LeafSystem):
             self._calc, prerequisites_of_calc={self.time_ticket()})
 
     def _calc(self, context, output):
-        # `_advance` and `evaluate` inlined over the segment's constants
-        # (three calls a simulated ms); floats, one list, no arrays.
+        # `evaluate` over the segment's constants (three calls a simulated
+        # ms); floats, one list, no arrays.
         t = max(context.get_time(), 0.0)
         t0, x, y, theta, w, straight, ratio, c0, s0, vw, minus_vw = \
             self._segments[bisect.bisect_right(self._times, t) - 1]
-        dt = t - t0
         v = self._speed
-        theta1 = theta + w * dt
-        c, s = math.cos(theta1), math.sin(theta1)
-        if straight:
-            x, y = x + v * dt * c0, y + v * dt * s0
-        else:
-            x, y = x + ratio * (s - s0), y - ratio * (c - c0)
+        x, y, theta1, c, s = _along(x, y, theta, c0, s0, w, ratio, straight,
+                                    v, t - t0)
         z = self._altitude
         output.SetFromVector([x, y, z, v * c, v * s, 0.0, minus_vw * s,
                               vw * c, 0.0, x, y, z, theta1, v, w])

@@ -125,16 +125,7 @@ def UnicyclePlant_(T):
             return np.array([v * np.cos(theta), v * np.sin(theta), w])
 
         def DoCalcTimeDerivatives(self, context, derivatives):
-            if T is float:  # `_world_velocity`'s float path, inlined
-                right, left = self._wheels.Eval(context).tolist()
-                (a, b), (c, d) = self._to_command_rows
-                v = a * right + b * left
-                theta = context.get_continuous_state_vector().GetAtIndex(2)
-                derivatives.SetFromVector(np.array([
-                    v * math.cos(theta), v * math.sin(theta),
-                    c * right + d * left]))
-            else:
-                derivatives.SetFromVector(self._world_velocity(context))
+            derivatives.SetFromVector(self._world_velocity(context))
 
         def _calc_pose(self, context, output):
             x = context.get_continuous_state_vector().CopyToVector()

@@ -2,7 +2,7 @@
 it computed before, to the bit: the leader's PID with its state projection
 against a selector MatrixGain before a plain PID, the reference from its
 segments' constants against `UnicycleReference.evaluate`, the plants'
-inlined float paths against their documented helpers; and the outputs that
+float paths against their documented helpers; and the outputs that
 read only their inputs are not invalidated by a time change."""
 
 import numpy as np
