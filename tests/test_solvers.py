@@ -12,7 +12,7 @@ from bearing_formation.systems.mpc.follower import WarmStart
 from bearing_formation.systems.mpc.quadrotor_follower import (
     QuadrotorFollowerMpc,
 )
-from bearing_formation.systems.mpc.result import SolverFailure
+from bearing_formation.systems.mpc.result import SolveResult, SolverFailure
 from bearing_formation.systems.mpc.single_shooting import (
     SingleShootingBackend,
     _input_box,
@@ -386,8 +386,68 @@ def test_single_rows_become_input_bounds():
 @pytest.mark.parametrize("kwargs, match", [
     ({"solver": "cplex"}, "cplex"),
     ({"scaling": "cholesky"}, "cholesky"),
+    ({"start": "zero"}, "zero"),
 ])
 def test_bad_single_shooting_settings_raise(kwargs, match):
     mpc, _ = _quadrotor(horizon=4)
     with pytest.raises(ValueError, match=match):
         SingleShootingBackend(mpc.qp, **kwargs)
+
+
+@pytest.mark.parametrize("solver", NLP)
+def test_single_shooting_starts_from_the_qp_solution(solver):
+    # The start is the linearised QP's solution (one Gauss-Newton step
+    # from the shifted plan, as the real-time iteration takes it); both
+    # starts reach the same optimum, the QP's with fewer evaluations.
+    mpc, (x0, params, reference) = _quadrotor()
+    qp = mpc.qp
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    qp.linearize(x0, X, U, params, reference)
+    X[0] = x0
+    z_plan = qp.stack(X, U)
+    exact = make_backend(qp, "riccati").solve(z_plan, None)
+    assert exact.success
+    from_qp = SingleShootingBackend(qp, solver)
+    np.testing.assert_array_equal(from_qp.start_point(z_plan), exact.z)
+    from_plan = SingleShootingBackend(qp, solver, start="plan")
+    assert from_plan.start_point(z_plan) is z_plan
+    # Over closed-loop steps on the model (after the first, cold one) the
+    # QP's start needs fewer evaluations (measured: IPOPT 13-15 against
+    # 17, SNOPT 22 against 26) and gives the same commands.
+    commands, evaluations = {}, {}
+    for start in SingleShootingBackend.STARTS:
+        mpc, problem = _quadrotor()
+        mpc.backend = SingleShootingBackend(mpc.qp, solver, start=start)
+        mpc.solver_name = solver
+        x0, params, reference = problem
+        plan, warm = np.zeros(mpc.qp.n + 1), WarmStart()
+        commands[start], evaluations[start] = [], []
+        for _ in range(4):
+            command, plan, solved, count = mpc.step(x0, params, reference,
+                                                    plan, warm)
+            assert solved
+            commands[start].append(command)
+            evaluations[start].append(count)
+            x0 = mpc.qp.split(plan[1:])[0][1].copy()
+    assert all(a < b for a, b in zip(evaluations["qp"][1:],
+                                     evaluations["plan"][1:]))
+    scale = 1.0 + np.abs(np.array(commands["plan"]))
+    atol = 1e-5 if solver == "ipopt" else 5e-4
+    assert np.all(np.abs(np.array(commands["qp"]) -
+                         np.array(commands["plan"])) <= atol * scale)
+
+
+def test_single_shooting_starts_from_the_plan_without_a_qp_solution():
+    mpc, (x0, params, reference) = _quadrotor(horizon=6)
+    qp = mpc.qp
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    qp.linearize(x0, X, U, params, reference)
+    z_plan = qp.stack(X, U)
+    nlp = SingleShootingBackend(qp, "ipopt")
+
+    class Unsolved:
+        def solve(self, z_guess, y_guess):
+            return SolveResult(z=np.full_like(z_guess, np.nan), y=None,
+                               success=False, iterations=0, status="x")
+    nlp._qp_backend = Unsolved()
+    assert nlp.start_point(z_plan) is z_plan

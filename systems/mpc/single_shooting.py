@@ -27,6 +27,7 @@ from pydrake.solvers import (
 from bearing_formation.systems.mpc import quadrotor_follower, unicycle_follower
 from bearing_formation.systems.mpc.kernels import adjoint_sweep
 from bearing_formation.systems.mpc.result import SolveResult, SolverFailure
+from bearing_formation.systems.mpc.riccati import RiccatiBackend
 
 
 #: Models with a compiled rollout (`_rollout`'s ``kind``).
@@ -159,6 +160,13 @@ class SingleShootingBackend:
     stage); as bounds through the rotor rows' inverse the Hessian in v
     was so badly conditioned that IPOPT took 104 iterations instead of 17.
 
+    The start (``start``): "qp" (the default) is the solution of the
+    step's QP (`RiccatiBackend`, cold: the real-time iteration's one
+    Gauss-Newton step from the shifted plan), the shifted plan itself
+    when that QP has no solution; "plan" the shifted plan. On 11
+    recorded uav-uav steps the QP's start cut IPOPT's evaluations from 34
+    to 30 and SNOPT's from 89 to 54 at the median (README, "Performance").
+
     One Python cost over all inputs: Drake's IPOPT and SNOPT evaluate a
     cost on AutoDiff inputs (the identity over its variables) only, so it
     reads their values, computes cost and gradient in doubles and returns
@@ -192,17 +200,23 @@ class SingleShootingBackend:
     #: The scaling D each solver starts from (see the class docstring).
     DEFAULT_SCALING = {"ipopt": "inputs", "snopt": "diagonal"}
     SCALINGS = ("diagonal", "inputs", "none")
+    STARTS = ("qp", "plan")
 
-    def __init__(self, qp, solver="ipopt", scaling=None, options=None):
+    def __init__(self, qp, solver="ipopt", scaling=None, options=None,
+                 start="qp"):
         if solver not in ("ipopt", "snopt"):
             raise ValueError(f"solver must be 'ipopt' or 'snopt', got "
                              f"{solver!r}")
+        if start not in self.STARTS:
+            raise ValueError(f"start must be one of {', '.join(self.STARTS)}"
+                             f"; got {start!r}")
         if scaling is None and solver in self.DEFAULT_SCALING:
             scaling = self.DEFAULT_SCALING[solver]
         if scaling not in self.SCALINGS:
             raise ValueError(f"scaling must be one of "
                              f"{', '.join(self.SCALINGS)}; got {scaling!r}")
-        self.qp, self.scaling = qp, scaling
+        self.qp, self.scaling, self.start = qp, scaling, start
+        self._qp_backend = RiccatiBackend(qp) if start == "qp" else None
         model, N, nu = qp.model, qp.N, qp.model.nu
         self._rollout = rollout_function(model)
         self.x0 = self.params = self.reference = None
@@ -290,8 +304,19 @@ class SingleShootingBackend:
             d = np.einsum("kii->ki", H)
         return 1.0 / np.sqrt(np.maximum(d, 1e-6 * max(d.max(), 1.0)))
 
+    def start_point(self, z_guess):
+        """The stacked plan the NLP starts from (``start``): the QP's
+        solution, or `z_guess` (the shifted plan) when it has none."""
+        if self._qp_backend is None:
+            return z_guess
+        result = self._qp_backend.solve(z_guess, None)
+        if not result.success or not np.all(np.isfinite(result.z)):
+            return z_guess
+        return result.z
+
     def solve(self, z_guess, y_guess, x0, params, reference):
         qp = self.qp
+        z_guess = self.start_point(z_guess)
         self.x0 = np.asarray(x0, dtype=float)
         self.params, self.reference = params, reference
         self.evaluations = 0
