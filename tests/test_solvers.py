@@ -451,3 +451,31 @@ def test_single_shooting_starts_from_the_plan_without_a_qp_solution():
                                success=False, iterations=0, status="x")
     nlp._qp_backend = Unsolved()
     assert nlp.start_point(z_plan) is z_plan
+
+
+def _nlp_starts_example():
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "examples" / \
+        "compare_nlp_starts.py"
+    spec = importlib.util.spec_from_file_location("compare_nlp_starts", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    return example
+
+
+@pytest.mark.skipif(not IpoptSolver().available(),
+                    reason="ipopt not available")
+def test_nlp_starts_example_reaches_the_sqp_from_both_starts():
+    report = _nlp_starts_example().compare("ipopt", steps=2, duration=0.02)
+    assert set(report) == {"qp", "plan"}
+    for row in report.values():
+        assert row["steps"] == 2
+        assert row["evaluations_median"] > 0
+        # IPOPT's tolerance on inputs of order 1 to 15 (as above).
+        assert row["max_error_from_sqp"] < 1e-5
+
+
+def test_nlp_starts_example_rejects_no_steps():
+    with pytest.raises(ValueError, match="steps must be at least 1, got 0"):
+        _nlp_starts_example().compare("ipopt", steps=0)
