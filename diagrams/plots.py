@@ -1,6 +1,7 @@
 """PNG figures of a run, like the thesis' figures: trajectories against the
 reference, errors, velocities, and actuator signals with their limits."""
 
+import gc
 import os
 
 import numpy as np
@@ -20,6 +21,10 @@ def save_figure(fig, folder, name, dpi=110):
     path = os.path.join(folder, name)
     fig.tight_layout()
     fig.savefig(path, dpi=dpi)
+    # Freed now, not when the collector next runs (a Figure is a web of
+    # cycles): the six figures of `team` peaked 8 MB higher one on another.
+    fig.clear()
+    gc.collect()
     return path
 
 

@@ -1544,9 +1544,16 @@ _LOADED = False
 
 
 def load():
-    """Calls every kernel once on a tiny problem: compiling (or loading
-    from numba's cache) takes milliseconds per kernel at its first call,
-    which would otherwise land in some MPC step of a run."""
+    """Calls every kernel that the backends call from Python once on a tiny
+    problem: compiling (or loading from numba's cache) takes milliseconds
+    per kernel at its first call, which would otherwise land in some MPC
+    step of a run. Kernels that only other kernels call (`riccati_factor`,
+    `riccati_solve`, `polytope_active_set_solve`) are compiled into their
+    callers' code and not loaded on their own: each loaded kernel keeps its
+    machine code in memory (`polytope_active_set_solve` about 10 MB, a
+    copy of `corrected_polytope_active_set_solve`'s), and nothing in a run
+    calls them from Python; nor `adjoint_sweep` (the NLPs' single
+    shooting, which does not call `load`)."""
     global _LOADED
     if _LOADED:
         return
@@ -1555,20 +1562,19 @@ def load():
         np.ones((1, 1, 1))
     gap, defects, du = np.zeros(2), np.zeros((1, 2)), np.zeros((1, 1))
     free = np.ones((1, 1), dtype=np.bool_)
-    adjoint_sweep(Ad, Bd, np.zeros((2, 2)), du)
+    # The types of `riccati_factor`'s factor, never read with have_factor
+    # False (as `RiccatiBackend._no_factor` gives them).
+    factor = (np.zeros((2, 2, 2)), np.zeros((1, 1, 1)), np.zeros((1, 1, 2)),
+              np.zeros((1, 1, 2)))
     changed_inputs(np.eye(1), Bd, Hxu, Huu)
-    factor = riccati_factor(Ad, Bd, Hxx, Hxu, Huu, np.eye(2), free)
-    riccati_solve(Ad, Bd, Hxu, Huu, factor, free, du, np.zeros((2, 2)), du,
-                  gap, defects)
-    for have_factor in (False, True):
-        active_set_solve(Ad, Bd, Hxx, Hxu, Huu, np.eye(2), np.zeros((2, 2)),
-                         du, gap, defects, du - 1.0, du + 1.0, du, 3, free,
-                         factor, have_factor)
-        C = np.array([[1.0], [2.0]])
-        polytope_active_set_solve(
-            Ad, Bd, Hxx, Hxu, Huu, np.eye(2), np.zeros((2, 2)), du, gap,
-            defects, C, np.full((1, 2), -1.0), np.full((1, 2), np.inf),
-            np.zeros((1, 2)), 3, factor, have_factor)
+    active_set_solve(Ad, Bd, Hxx, Hxu, Huu, np.eye(2), np.zeros((2, 2)),
+                     du, gap, defects, du - 1.0, du + 1.0, du, 3, free,
+                     factor, False)
+    corrected_polytope_active_set_solve(
+        Ad, Bd, Hxx, Hxu, Huu, np.eye(2), np.zeros((2, 2)), du, gap,
+        defects, np.array([[1.0], [2.0]]), np.full((1, 2), -1.0),
+        np.full((1, 2), np.inf), np.zeros((1, 2)), 3, factor, False,
+        np.zeros((1, 2), dtype=np.int8))
     interior_point_solve(Ad, Bd, Hxx, Hxu, Huu, np.eye(2), np.zeros((2, 2)),
                          du, gap, defects, np.array([[1.0], [2.0]]),
                          np.full((1, 2), -1.0), np.full((1, 2), np.inf), 3,
