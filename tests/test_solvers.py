@@ -479,3 +479,18 @@ def test_nlp_starts_example_reaches_the_sqp_from_both_starts():
 def test_nlp_starts_example_rejects_no_steps():
     with pytest.raises(ValueError, match="steps must be at least 1, got 0"):
         _nlp_starts_example().compare("ipopt", steps=0)
+
+
+def test_single_shooting_starts_from_the_plan_without_a_riccati_form(
+        monkeypatch):
+    from bearing_formation.systems.mpc import single_shooting
+
+    def no_riccati_form(qp):
+        raise ValueError("the riccati backend needs an input constraint "
+                         "matrix of full column rank")
+    monkeypatch.setattr(single_shooting, "RiccatiBackend", no_riccati_form)
+    mpc, _ = _quadrotor(horizon=4)
+    nlp = SingleShootingBackend(mpc.qp, "ipopt")
+    assert nlp.start == "plan"
+    z = np.zeros(mpc.qp.n)
+    assert nlp.start_point(z) is z

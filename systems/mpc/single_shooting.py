@@ -163,9 +163,12 @@ class SingleShootingBackend:
     The start (``start``): "qp" (the default) is the solution of the
     step's QP (`RiccatiBackend`, cold: the real-time iteration's one
     Gauss-Newton step from the shifted plan), the shifted plan itself
-    when that QP has no solution; "plan" the shifted plan. On 11
-    recorded uav-uav steps the QP's start cut IPOPT's evaluations from 34
-    to 30 and SNOPT's from 89 to 54 at the median (README, "Performance").
+    when that QP has no solution; "plan" the shifted plan. A model whose
+    input constraint the Riccati backend cannot take (its matrix not of
+    full column rank) starts from the plan (``start`` then reads "plan").
+    On 21 recorded uav-uav steps the QP's start cut IPOPT's evaluations
+    from 34 to 30 and SNOPT's from 88 to 54 at the median
+    (`examples/compare_nlp_starts.py`; README, "Performance").
 
     One Python cost over all inputs: Drake's IPOPT and SNOPT evaluate a
     cost on AutoDiff inputs (the identity over its variables) only, so it
@@ -216,7 +219,12 @@ class SingleShootingBackend:
             raise ValueError(f"scaling must be one of "
                              f"{', '.join(self.SCALINGS)}; got {scaling!r}")
         self.qp, self.scaling, self.start = qp, scaling, start
-        self._qp_backend = RiccatiBackend(qp) if start == "qp" else None
+        self._qp_backend = None
+        if start == "qp":
+            try:
+                self._qp_backend = RiccatiBackend(qp)
+            except ValueError:  # no Riccati form of its limits
+                self.start = "plan"
         model, N, nu = qp.model, qp.N, qp.model.nu
         self._rollout = rollout_function(model)
         self.x0 = self.params = self.reference = None
