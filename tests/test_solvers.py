@@ -411,6 +411,10 @@ def test_single_shooting_starts_from_the_qp_solution(solver):
     np.testing.assert_array_equal(from_qp.start_point(z_plan), exact.z)
     from_plan = SingleShootingBackend(qp, solver, start="plan")
     assert from_plan.start_point(z_plan) is z_plan
+    # A plan the QP was not linearised about: that plan, not the QP's
+    # solution about another.
+    z_other = z_plan + 1e-3
+    assert from_qp.start_point(z_other) is z_other
     # Over closed-loop steps on the model (after the first, cold one) the
     # QP's start needs fewer evaluations (measured: IPOPT 13-15 against
     # 17, SNOPT 22 against 26) and gives the same commands.

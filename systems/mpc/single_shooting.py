@@ -313,9 +313,14 @@ class SingleShootingBackend:
         return 1.0 / np.sqrt(np.maximum(d, 1e-6 * max(d.max(), 1.0)))
 
     def start_point(self, z_guess):
-        """The stacked plan the NLP starts from (``start``): the QP's
-        solution, or `z_guess` (the shifted plan) when it has none."""
-        if self._qp_backend is None:
+        """The stacked plan the NLP starts from (``start``): the solution
+        of the QP as the step linearised it, or `z_guess` (the shifted
+        plan) when that QP has none or was linearised elsewhere (its
+        plan, all but the initial state, not `z_guess`'s: a caller that
+        did not linearise about `z_guess` starts from it)."""
+        nx = self.qp.model.nx
+        if self._qp_backend is None or not np.array_equal(
+                self.qp.z_bar[nx:], np.asarray(z_guess)[nx:]):
             return z_guess
         result = self._qp_backend.solve(z_guess, None)
         if not result.success or not np.all(np.isfinite(result.z)):
