@@ -30,7 +30,7 @@ from bearing_formation.systems.mpc.follower import (
 from bearing_formation.systems.mpc.single_shooting import (
     SingleShootingBackend,
 )
-from bearing_formation.systems.mpc.solvers import make_backend
+from bearing_formation.systems.mpc.solvers import converged_sqp
 
 
 def recorded_problems(duration):
@@ -43,17 +43,11 @@ def recorded_problems(duration):
     return mpc.recorder.problems
 
 
-def converged_inputs(mpc, problem, iterations=30):
+def converged_inputs(mpc, problem):
     """U of the Gauss-Newton SQP iterated from the step's guess."""
     x0, params, reference, plan = problem
-    qp = mpc.qp
-    backend = make_backend(qp, "riccati")
     X, U = mpc._guess(plan, x0, reference)
-    X[0] = x0
-    for _ in range(iterations):
-        qp.linearize(x0, X, U, params, reference)
-        X, U = qp.split(backend.solve(qp.stack(X, U), None, WarmStart()).z)
-    return U
+    return converged_sqp(mpc.qp, x0, X, U, params, reference)[1]
 
 
 def compare(solver="ipopt", steps=21, duration=0.3):

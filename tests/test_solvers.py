@@ -22,6 +22,7 @@ from bearing_formation.systems.mpc.single_shooting import (
 from bearing_formation.systems.mpc.solvers import (
     DrakeQpBackend,
     NlpBackend,
+    converged_sqp,
     make_backend,
 )
 from bearing_formation.systems.mpc.unicycle_follower import (
@@ -67,19 +68,69 @@ def _nominal_loop(mpc, problem, steps):
     return np.array(commands), np.array(plans)
 
 
-def _converged_sqp(mpc, problem, iterations=20):
-    """The NLP's minimiser: Gauss-Newton SQP with the exact QP solver,
-    iterated from the first guess until it stands still."""
+def _converged_sqp(mpc, problem):
+    """The NLP's minimiser from the first guess (`converged_sqp`)."""
     x0, params, reference = problem
-    qp = mpc.qp
-    backend = make_backend(qp, "riccati")
-    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
-    for _ in range(iterations):
-        qp.linearize(x0, X, U, params, reference)
-        result = backend.solve(qp.stack(X, U), None, WarmStart())
-        assert result.success
-        X, U = qp.split(result.z)
+    X, U = mpc._guess(np.zeros(mpc.qp.n + 1), x0, reference)
+    X, U, _ = converged_sqp(mpc.qp, x0, X, U, params, reference)
     return X, U
+
+
+@pytest.mark.parametrize("make", [_quadrotor, _unicycle])
+def test_converged_sqp_is_a_fixed_point_of_the_real_time_iteration(make):
+    mpc, problem = make()
+    x0, params, reference = problem
+    X, U = _converged_sqp(mpc, problem)
+    # One more Gauss-Newton step from there stays there, and it is a
+    # minimiser: every small step of the inputs costs more.
+    qp = mpc.qp
+    qp.linearize(x0, X, U, params, reference)
+    z = make_backend(qp, "riccati").solve(qp.stack(X, U), None).z
+    np.testing.assert_allclose(z, qp.stack(X, U), atol=1e-7)
+    # A minimiser: moving towards the (feasible) first guess costs more.
+    cost = qp.cost(X, U, reference)
+    _, U_first = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    C = np.asarray(qp.model.input_matrix)
+    assert np.all(U_first @ C.T >= qp.model.input_lower - 1e-12)
+    assert np.all(U_first @ C.T <= qp.model.input_upper + 1e-12)
+    rollout = rollout_function(qp.model)
+    for t in (1e-4, 1e-3, 1e-2):
+        U_near = U + t * (U_first - U)
+        X_near = rollout(x0, U_near, params, qp.h, False)[0]
+        assert qp.cost(X_near, U_near, reference) > cost
+
+
+def test_converged_sqp_reports_what_it_could_not_do():
+    mpc, problem = _quadrotor()
+    x0, params, reference = problem
+    X, U = mpc._guess(np.zeros(mpc.qp.n + 1), x0, reference)
+    with pytest.raises(SolverFailure, match="after 1 iterations"):
+        converged_sqp(mpc.qp, x0, X, U, params, reference, max_iterations=1)
+    for bad, match in (({"max_iterations": 0}, "max_iterations"),
+                       ({"max_iterations": 2.5}, "max_iterations"),
+                       ({"tolerance": 0.0}, "tolerance"),
+                       ({"tolerance": float("nan")}, "tolerance")):
+        with pytest.raises(ValueError, match=match):
+            converged_sqp(mpc.qp, x0, X, U, params, reference, **bad)
+    with pytest.raises(ValueError, match=r"U \(20, 4\).*\(19, 4\)"):
+        converged_sqp(mpc.qp, x0, X, U[1:], params, reference)
+
+
+def test_a_linearisation_of_its_own_leaves_a_followers_jacobians_alone():
+    # A step keeps the warm start's Jacobians between refreshes; a
+    # linearisation in between without that warm start (the converged
+    # SQP, the bench's naive step) must not lend the step its own.
+    mpc, (x0, params, reference) = _unicycle()
+    mpc.jacobian_interval = 10  # (the scenarios' default)
+    warm = WarmStart()
+    _, plan, _, _ = mpc.step(x0, params, reference, np.zeros(mpc.qp.n + 1),
+                             warm)
+    X, U = mpc.qp.split(plan[1:])
+    converged_sqp(mpc.qp, x0, X, U, params, reference)
+    assert mpc.qp._jacobians is not warm.jacobians
+    mpc.step(x0, params, reference, plan, warm)
+    assert warm.steps_since_refresh == 2  # no refresh: the kept ones
+    assert mpc.qp._jacobians is warm.jacobians
 
 
 @pytest.mark.parametrize("solver", ["drake-osqp", "clarabel"])

@@ -313,6 +313,8 @@ class MultipleShootingQp:
         if warm is not None:
             warm.steps_since_refresh += 1
             self._source_generation = warm.generation
+        elif refresh:  # Jacobians of no warm start: the next one reloads
+            self._source_generation = -1
 
     def _write_layouts(self):
         jac = self._jacobians

@@ -659,3 +659,44 @@ def make_backend(qp, solver):
         return SingleShootingBackend(qp, solver)
     raise ValueError(f"solver must be one of {', '.join(SOLVERS)}; "
                      f"got {solver!r}")
+
+
+def converged_sqp(qp, x0, X, U, params, reference, max_iterations=50,
+                  tolerance=1e-9):
+    """The minimiser of the MPC's nonlinear program near the plan (X (N+1,
+    nx), U (N, nu)): the Gauss-Newton SQP, each QP linearised about the
+    last plan (Jacobians refreshed) and solved exactly by a cold Riccati
+    backend, iterated until no entry of the plan moves by more than
+    ``tolerance`` (1 + |entry|). The reference the NLP backends and the
+    real-time iteration are checked against. X[0] is replaced by ``x0``.
+
+    Returns (X, U, iterations). Raises ValueError for a plan of the wrong
+    shape or a non-positive limit, SolverFailure when a QP has no solution
+    or the plan still moves after ``max_iterations``. Leaves ``qp``
+    linearised about the result (a follower's next step reloads its own
+    Jacobians)."""
+    if not isinstance(max_iterations, int) or max_iterations < 1:
+        raise ValueError(f"max_iterations must be a positive integer, got "
+                         f"{max_iterations!r}")
+    if not tolerance > 0:
+        raise ValueError(f"tolerance must be positive, got {tolerance!r}")
+    nx, nu, N = qp.model.nx, qp.model.nu, qp.N
+    X, U = np.array(X, dtype=float), np.array(U, dtype=float)
+    if X.shape != (N + 1, nx) or U.shape != (N, nu):
+        raise ValueError(f"the plan must be X ({N + 1}, {nx}) and U ({N}, "
+                         f"{nu}), got {X.shape} and {U.shape}")
+    backend = make_backend(qp, "riccati")
+    X[0] = x0
+    for iteration in range(1, max_iterations + 1):
+        qp.linearize(x0, X, U, params, reference)
+        result = backend.solve(qp.stack(X, U), None)
+        if not result.success:
+            raise SolverFailure(f"SQP iteration {iteration}: the QP has no "
+                                f"solution ({result.status})")
+        z = qp.stack(X, U)
+        moved = np.max(np.abs(result.z - z) / (1.0 + np.abs(z)))
+        X, U = (part.copy() for part in qp.split(result.z))
+        if moved <= tolerance:
+            return X, U, iteration
+    raise SolverFailure(f"the SQP still moves the plan by {moved:.1e} "
+                        f"(relative) after {max_iterations} iterations")
