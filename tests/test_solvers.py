@@ -114,6 +114,15 @@ def test_converged_sqp_reports_what_it_could_not_do():
             converged_sqp(mpc.qp, x0, X, U, params, reference, **bad)
     with pytest.raises(ValueError, match=r"U \(20, 4\).*\(19, 4\)"):
         converged_sqp(mpc.qp, x0, X, U[1:], params, reference)
+    with pytest.raises(ValueError, match=r"x0 must be \(12,\).*\(11,\)"):
+        converged_sqp(mpc.qp, x0[1:], X, U, params, reference)
+    U_bad = U.copy()
+    U_bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="U must be finite"):
+        converged_sqp(mpc.qp, x0, X, U_bad, params, reference)
+    with pytest.raises(ValueError, match="max_iterations"):
+        converged_sqp(mpc.qp, x0, X, U, params, reference,
+                      max_iterations=True)
 
 
 def test_a_linearisation_of_its_own_leaves_a_followers_jacobians_alone():

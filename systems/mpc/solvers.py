@@ -670,21 +670,28 @@ def converged_sqp(qp, x0, X, U, params, reference, max_iterations=50,
     ``tolerance`` (1 + |entry|). The reference the NLP backends and the
     real-time iteration are checked against. X[0] is replaced by ``x0``.
 
-    Returns (X, U, iterations). Raises ValueError for a plan of the wrong
-    shape or a non-positive limit, SolverFailure when a QP has no solution
-    or the plan still moves after ``max_iterations``. Leaves ``qp``
-    linearised about the result (a follower's next step reloads its own
-    Jacobians)."""
-    if not isinstance(max_iterations, int) or max_iterations < 1:
+    Returns (X, U, iterations). Raises ValueError for an x0 or a plan of
+    the wrong shape or not finite, a max_iterations that is no positive
+    integer or a tolerance that is not positive; SolverFailure when a QP
+    has no solution or the plan still moves after ``max_iterations``.
+    Leaves ``qp`` linearised about the result (a follower's next step
+    reloads its own Jacobians)."""
+    if isinstance(max_iterations, bool) or not isinstance(
+            max_iterations, (int, np.integer)) or max_iterations < 1:
         raise ValueError(f"max_iterations must be a positive integer, got "
                          f"{max_iterations!r}")
     if not tolerance > 0:
         raise ValueError(f"tolerance must be positive, got {tolerance!r}")
     nx, nu, N = qp.model.nx, qp.model.nu, qp.N
+    x0 = np.array(x0, dtype=float)
     X, U = np.array(X, dtype=float), np.array(U, dtype=float)
-    if X.shape != (N + 1, nx) or U.shape != (N, nu):
-        raise ValueError(f"the plan must be X ({N + 1}, {nx}) and U ({N}, "
-                         f"{nu}), got {X.shape} and {U.shape}")
+    if x0.shape != (nx,) or X.shape != (N + 1, nx) or U.shape != (N, nu):
+        raise ValueError(f"x0 must be ({nx},) and the plan X ({N + 1}, {nx})"
+                         f" and U ({N}, {nu}), got {x0.shape}, {X.shape} "
+                         f"and {U.shape}")
+    for name, value in (("x0", x0), ("X", X), ("U", U)):
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"{name} must be finite, got {value!r}")
     backend = make_backend(qp, "riccati")
     X[0] = x0
     for iteration in range(1, max_iterations + 1):
