@@ -388,6 +388,10 @@ def _fill_rows(r, Jx, Ju, velocity, dx, du, normals, bounds, offsets,
                                      normals[i, 2] * du[k, 2, n])
 
 
+#: `_fill_rows`' point Jacobians when it writes no Jacobians.
+_NO_JACOBIANS = np.zeros((0, 3, 0))
+
+
 class ClearanceModel:
     """A prediction model with the clearance rows appended to its stage
     residuals (the model's other attributes pass through; those a step
@@ -460,7 +464,9 @@ class ClearanceModel:
             r[:, r.shape[1] - K:] = 0.0
         else:
             normals, bounds, offsets = self._rows(ref, x.shape[0])
-            velocity, dx, du = self._point_velocity(x, u)
+            velocity, dx, du = self._point_velocity(x, u, jacobians)
+            if not jacobians:  # (the kernel reads them only with)
+                dx, du = _NO_JACOBIANS, _NO_JACOBIANS
             _fill_rows(r, Jx, Ju, _vector(velocity), _vector(dx),
                        _vector(du), normals, bounds, offsets, jacobians)
         return r, Jx, Ju
@@ -560,11 +566,18 @@ def unicycle_point_velocity(look_ahead):
     look_ahead = float(look_ahead)
 
     def point_velocity(x, u, jacobians=True):
-        velocity, dx, du = _unicycle_point_velocity(
-            np.ascontiguousarray(x, dtype=float),
-            np.ascontiguousarray(u, dtype=float), look_ahead, jacobians)
-        return (velocity, dx, du) if jacobians else (velocity, None, None)
+        x = np.ascontiguousarray(x, dtype=float)
+        u = np.ascontiguousarray(u, dtype=float)
+        if not jacobians:  # (one array returned instead of three)
+            return _unicycle_velocity(x, u, look_ahead), None, None
+        return _unicycle_point_velocity(x, u, look_ahead, True)
     return point_velocity
+
+
+@njit(cache=True)
+def _unicycle_velocity(x, u, look_ahead):
+    """q' of `_unicycle_point_velocity` alone."""
+    return _unicycle_point_velocity(x, u, look_ahead, False)[0]
 
 
 @njit(cache=True)
