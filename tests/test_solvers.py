@@ -87,13 +87,14 @@ def test_converged_sqp_is_a_fixed_point_of_the_real_time_iteration(make):
     qp.linearize(x0, X, U, params, reference)
     z = make_backend(qp, "riccati").solve(qp.stack(X, U), None).z
     np.testing.assert_allclose(z, qp.stack(X, U), atol=1e-7)
-    # A minimiser: moving towards the (feasible) first guess costs more.
-    cost = qp.cost(X, U, reference)
+    # A minimiser: moving towards the (feasible) first guess costs more
+    # (the states of both the exact rollout of their inputs).
+    rollout = rollout_function(qp.model)
+    cost = qp.cost(rollout(x0, U, params, qp.h, False)[0], U, reference)
     _, U_first = mpc._guess(np.zeros(qp.n + 1), x0, reference)
     C = np.asarray(qp.model.input_matrix)
     assert np.all(U_first @ C.T >= qp.model.input_lower - 1e-12)
     assert np.all(U_first @ C.T <= qp.model.input_upper + 1e-12)
-    rollout = rollout_function(qp.model)
     for t in (1e-4, 1e-3, 1e-2):
         U_near = U + t * (U_first - U)
         X_near = rollout(x0, U_near, params, qp.h, False)[0]
