@@ -81,8 +81,7 @@ def test_converged_sqp_is_a_fixed_point_of_the_real_time_iteration(make):
     mpc, problem = make()
     x0, params, reference = problem
     X, U = _converged_sqp(mpc, problem)
-    # One more Gauss-Newton step from there stays there, and it is a
-    # minimiser: every small step of the inputs costs more.
+    # One more Gauss-Newton step from there stays there.
     qp = mpc.qp
     qp.linearize(x0, X, U, params, reference)
     z = make_backend(qp, "riccati").solve(qp.stack(X, U), None).z
@@ -119,7 +118,8 @@ def test_converged_sqp_reports_what_it_could_not_do():
         converged_sqp(mpc.qp, x0[1:], X, U, params, reference)
     U_bad = U.copy()
     U_bad[3, 1] = np.nan
-    with pytest.raises(ValueError, match="U must be finite"):
+    with pytest.raises(ValueError,
+                       match=r"U must be finite, got nan at U\[3, 1\]$"):
         converged_sqp(mpc.qp, x0, X, U_bad, params, reference)
     with pytest.raises(ValueError, match="max_iterations"):
         converged_sqp(mpc.qp, x0, X, U, params, reference,

@@ -690,17 +690,20 @@ def converged_sqp(qp, x0, X, U, params, reference, max_iterations=50,
                          f" and U ({N}, {nu}), got {x0.shape}, {X.shape} "
                          f"and {U.shape}")
     for name, value in (("x0", x0), ("X", X), ("U", U)):
-        if not np.all(np.isfinite(value)):
-            raise ValueError(f"{name} must be finite, got {value!r}")
+        bad = np.argwhere(~np.isfinite(value))
+        if bad.size:
+            index = tuple(int(i) for i in bad[0])
+            raise ValueError(f"{name} must be finite, got "
+                             f"{float(value[index])} at {name}{list(index)}")
     backend = make_backend(qp, "riccati")
     X[0] = x0
     for iteration in range(1, max_iterations + 1):
         qp.linearize(x0, X, U, params, reference)
-        result = backend.solve(qp.stack(X, U), None)
+        z = qp.stack(X, U)
+        result = backend.solve(z, None)
         if not result.success:
             raise SolverFailure(f"SQP iteration {iteration}: the QP has no "
                                 f"solution ({result.status})")
-        z = qp.stack(X, U)
         moved = np.max(np.abs(result.z - z) / (1.0 + np.abs(z)))
         X, U = (part.copy() for part in qp.split(result.z))
         if moved <= tolerance:
