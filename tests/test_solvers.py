@@ -223,7 +223,7 @@ def test_nlp_backends_reach_the_converged_sqp(solver, make, backend):
                        reference)
     assert result.success
     X_nlp, U_nlp = qp.split(result.z)
-    # IPOPT stops at a KKT error of 1e-8 (1e-7 in the single-shooting
+    # IPOPT stops at a KKT error of 1e-8 (1e-5 in the single-shooting
     # program's scaling), SNOPT at a relative optimality of 1e-6 (1e-8 and
     # its rows feasible to 1e-9 there), on inputs of order 1 to 15
     # (torques, thrust, speeds).
@@ -376,30 +376,62 @@ def test_compiled_rollout_is_the_models_rk4(make):
     assert rollout_function(Other())(x0, U, params, qp.h, False)[1] is None
 
 
+@pytest.mark.parametrize("solver", ["ipopt", "snopt"])
 @pytest.mark.parametrize("scaling", SingleShootingBackend.SCALINGS)
-def test_single_shooting_cost_and_gradient(scaling):
-    # The Drake evaluator: the cost of the rolled-out plan, its AutoDiff
-    # gradient the adjoint sweep's, chained through the scaling.
+def test_single_shooting_cost_and_gradient(scaling, solver):
+    # The solvers call the visualization callback at a point before they
+    # evaluate the cost there: the cost's model then has the cost of the
+    # rolled-out plan as its value and the cost's gradient (numeric here)
+    # chained through the scaling as its AutoDiff gradient.
     mpc, (x0, params, reference) = _quadrotor(horizon=6)
     qp = mpc.qp
-    nlp = SingleShootingBackend(qp, "ipopt", scaling=scaling)
+    nlp = SingleShootingBackend(qp, solver, scaling=scaling)
     nlp.x0, nlp.params, nlp.reference = x0, params, reference
     rng = np.random.default_rng(4)
     nlp.U_ref = mpc._guess(np.zeros(qp.n + 1), x0, reference)[1] + \
         0.1 * rng.normal(size=(qp.N, qp.model.nu))
     nlp.D = nlp._scale(nlp.U_ref)
-    evaluator = nlp.prog.GetAllCosts()[0].evaluator()
+    [binding] = nlp.prog.GetAllCosts()
+    evaluator = binding.evaluator()
+    # SNOPT moves linear costs into its constant objective row.
+    assert type(evaluator).__name__ == (
+        "QuadraticCost" if solver == "snopt" else "LinearCost")
+
+    def cost(v):
+        U = nlp.inputs_of(v)
+        X, _, _ = rollout_function(qp.model)(x0, U, params, qp.h, False)
+        return qp.cost(X, U, reference)
     v = 0.1 * rng.normal(size=nlp.v.size)
-    U = nlp.inputs_of(v)
-    X, _, _ = rollout_function(qp.model)(x0, U, params, qp.h, False)
-    assert float(evaluator.Eval(v)[0]) == pytest.approx(
-        qp.cost(X, U, reference), rel=1e-12)
+    [callback] = nlp.prog.visualization_callbacks()
+    callback.evaluator().Eval(v)
+    np.testing.assert_array_equal(nlp._model_point, v)
+    assert float(evaluator.Eval(v)[0]) == pytest.approx(cost(v), rel=1e-12)
     gradient = ExtractGradient(evaluator.Eval(InitializeAutoDiff(v)))[0]
-    numeric = np.array([
-        (float(evaluator.Eval(v + e)[0]) - float(evaluator.Eval(v - e)[0]))
-        / 2e-6 for e in 1e-6 * np.eye(v.size)])
+    numeric = np.array([(cost(v + e) - cost(v - e)) / 2e-6
+                        for e in 1e-6 * np.eye(v.size)])
     np.testing.assert_allclose(gradient, numeric,
                                atol=1e-5 * (1 + np.abs(numeric).max()))
+
+
+@pytest.mark.parametrize("solver", NLP)
+def test_single_shooting_catches_a_cost_model_left_behind(solver):
+    # A solver that evaluated the cost without the callback first would
+    # optimise a stale model: the solve must fail, not return its point.
+    mpc, (x0, params, reference) = _quadrotor(horizon=6)
+    qp = mpc.qp
+
+    class FirstModelOnly(SingleShootingBackend):
+        def model_cost_at(self, v):
+            if self.evaluations == 0:
+                super().model_cost_at(v)
+            else:
+                self.evaluations += 1
+    nlp = FirstModelOnly(qp, solver)
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    qp.linearize(x0, X, U, params, reference)
+    with pytest.raises(SolverFailure, match="cost model was not evaluated "
+                       "at the solution"):
+        nlp.solve(qp.stack(X, U), None, x0, params, reference)
 
 
 def test_stage_hessian_blocks_are_the_gauss_newton_hessians():

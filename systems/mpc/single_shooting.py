@@ -16,7 +16,6 @@ scalar (see `SingleShootingBackend`).
 import numpy as np
 import scipy.sparse as sparse
 from numba import njit
-from pydrake.autodiffutils import AutoDiffXd, ExtractValue
 from pydrake.solvers import (
     IpoptSolver,
     MathematicalProgram,
@@ -170,14 +169,24 @@ class SingleShootingBackend:
     from 34 to 30 and SNOPT's from 88 to 54 at the median
     (`examples/compare_nlp_starts.py`; README, "Performance").
 
-    One Python cost over all inputs: Drake's IPOPT and SNOPT evaluate a
-    cost on AutoDiff inputs (the identity over its variables) only, so it
-    reads their values, computes cost and gradient in doubles and returns
-    one `AutoDiffXd(value, gradient)`: about 0.2 ms of our work an
-    evaluation, 0.1 ms reading the values and 0.5 ms of Drake's conversion
-    of the 320 x 320 identity into Python objects. Failures (the solver's
-    or Drake's) raise `SolverFailure`; the iterations reported are the
-    cost's evaluations with their gradient.
+    The cost reaches the solver in doubles. Drake's IPOPT and SNOPT
+    evaluate costs on AutoDiff inputs only (the identity over the
+    variables), and a Python cost turns that 320 x 320 identity into 320
+    Python objects at every evaluation (0.5 ms of the 0.8 ms an evaluation
+    took). Both solvers call the program's visualization callbacks with
+    the point, in doubles, just before they evaluate its costs
+    (`ipopt_solver_internal.cc` EvaluateCosts, `snopt_solver.cc`
+    snopt_userfun). So the callback computes cost and gradient there and
+    writes them into a C++ cost as its first-order model at that point,
+    f(v_bar) + g^T (v - v_bar), which the solver then evaluates at v_bar:
+    the value is the cost and its gradient the gradient. IPOPT's model is
+    a `LinearCost`; SNOPT's a `QuadraticCost` with a zero Hessian (SNOPT
+    moves linear costs into its constant objective row, read once). After
+    the solve the model's point must be the solution's (it is the last
+    point evaluated) and its value the cost there, else `SolverFailure`:
+    a solver that evaluated its costs without the callback would be
+    caught. Failures (the solver's or Drake's) raise `SolverFailure`; the
+    iterations reported are the cost's evaluations.
     """
 
     #: Options a solver gets unless ``options`` say otherwise (measured on
@@ -187,15 +196,17 @@ class SingleShootingBackend:
     #: in the limited-memory Hessian (6 by default: 65 evaluations instead
     #: of 24 at the median); the start, the shifted plan, pushed 1e-6 into
     #: the bounds instead of 1e-2 (17.5 evaluations instead of 20 on the
-    #: first steps); tol 1e-7 on this scaling leaves the solutions as close
-    #: to the exact ones as the multiple-shooting program's (1e-6: 10 %
-    #: faster, 6e-6 off). SNOPT: the linear rows feasible to 1e-9 (at 1e-6,
+    #: first steps); tol 1e-5: from the step's QP solution the inputs end
+    #: within 1.1e-6 (relative) of the converged SQP on 21 recorded
+    #: uav-uav steps, closer than SNOPT's 6.4e-6, in 23 evaluations at the
+    #: median instead of 30 for 1e-7 (8e-8 off): the last two digits of
+    #: the gradient are the limited-memory Hessian's slowest part. SNOPT: the linear rows feasible to 1e-9 (at 1e-6,
     #: after SNOPT's own scaling, the rotor limits were violated by 2e-5
     #: and the inputs 1e-2 from the optimum), optimality 1e-8.
     DEFAULT_OPTIONS = {
         "ipopt": {"print_level": 0, "spral_scaling": "none",
                   "spral_nemin": 2, "nlp_scaling_method": "none",
-                  "limited_memory_max_history": 20, "tol": 1e-7,
+                  "limited_memory_max_history": 20, "tol": 1e-5,
                   "bound_push": 1e-6, "bound_frac": 1e-6,
                   "slack_bound_push": 1e-6, "slack_bound_frac": 1e-6},
         "snopt": {"Minor feasibility tolerance": 1e-9,
@@ -249,7 +260,15 @@ class SingleShootingBackend:
         self.inputs = self.prog.AddLinearConstraint(
             self._input_matrix(), *self._bounds, self.v) \
             if self._C.shape[0] else None
-        self.prog.AddCost(self._cost, self.v)
+        n = self.v.size
+        if solver == "snopt":
+            self._zero_hessian = np.zeros((n, n))
+            self.cost = self.prog.AddQuadraticCost(
+                self._zero_hessian, np.zeros(n), 0.0, self.v, is_convex=True)
+        else:
+            self.cost = self.prog.AddLinearCost(np.zeros(n), 0.0, self.v)
+        self._model_point = np.full(n, np.nan)
+        self.prog.AddVisualizationCallback(self.model_cost_at, self.v)
         self.solver = SnoptSolver() if solver == "snopt" else IpoptSolver()
         self.options = SolverOptions()
         for name, value in dict(self.DEFAULT_OPTIONS[solver],
@@ -288,14 +307,21 @@ class SingleShootingBackend:
         lin_u = np.einsum("kr,krn->kn", Wr, Ju)
         return cost, adjoint_sweep(Ad, Bd, lin_x, lin_u), X
 
-    def _cost(self, v):
+    def model_cost_at(self, v):
+        """Writes the cost's first-order model at the scaled inputs v into
+        the program's cost (class docstring): its value there the cost, its
+        gradient the gradient."""
         self.evaluations += 1
-        if v.dtype == float:
-            return float(self.evaluate(self.inputs_of(v), False)[0])
-        # Drake passes the identity as the derivatives (checked by the
-        # tests): the gradient in v is the chain rule through S alone.
-        cost, grad, _ = self.evaluate(self.inputs_of(ExtractValue(v).ravel()))
-        return AutoDiffXd(cost, (grad * self.D).ravel())
+        v = np.array(v, dtype=float)
+        cost, grad, _ = self.evaluate(self.inputs_of(v))
+        a = (grad * self.D).ravel()
+        b = cost - a @ v
+        if self.solver.solver_id() == SnoptSolver.id():
+            self.cost.evaluator().UpdateCoefficients(self._zero_hessian, a,
+                                                     b, True)
+        else:
+            self.cost.evaluator().UpdateCoefficients(a, b)
+        self._model_point = v
 
     def _scale(self, U):
         """D at the inputs U (see the class docstring)."""
@@ -346,14 +372,21 @@ class SingleShootingBackend:
                     self._bounds[1] - applied)
             result = self.solver.Solve(self.prog, np.zeros(self.v.size),
                                        self.options)
-            U = self.inputs_of(result.GetSolution(self.v))
+            v = result.GetSolution(self.v)
+            U = self.inputs_of(v)
             cost, _, X = self.evaluate(U, False)
         except (RuntimeError, np.linalg.LinAlgError) as error:
             raise SolverFailure(f"{self.solver.solver_id().name()}: "
                                 f"{error}") from error
+        name = self.solver.solver_id().name()
         if not np.isfinite(cost):  # SNOPT reports success on a NaN cost
-            raise SolverFailure(f"{self.solver.solver_id().name()}: "
-                                f"non-finite cost {cost}")
+            raise SolverFailure(f"{name}: non-finite cost {cost}")
+        reported = result.get_optimal_cost()
+        if not np.array_equal(v, self._model_point) or not np.isclose(
+                reported, cost, rtol=1e-9, atol=0.0):
+            raise SolverFailure(
+                f"{name}: the cost model was not evaluated at the solution "
+                f"(reported cost {reported}, the cost there {cost})")
         return SolveResult(z=qp.stack(X, U), y=None,
                            success=result.is_success(),
                            iterations=self.evaluations,
