@@ -434,6 +434,74 @@ def test_single_shooting_catches_a_cost_model_left_behind(solver):
         nlp.solve(qp.stack(X, U), None, x0, params, reference)
 
 
+def _saturating_quadrotor():
+    """A quadrotor follower spinning fast enough that its plan holds 37 of
+    the 80 rotor rows at their limits."""
+    mpc, _ = _quadrotor()
+    state = np.zeros(12)
+    state[6:9] = [2.0, 0.0, -3.0]
+    g = np.array([0.8, 0.3, 0.2])
+    message = np.concatenate([[0.1, 0.02, 0.0], np.zeros(6),
+                              [0, 0, 0, 14.715]])
+    return mpc, mpc.problem(state, g / np.linalg.norm(g), message, 0.4)
+
+
+@pytest.mark.parametrize("solver", NLP)
+def test_screened_rows_give_the_whole_programs_solution(solver):
+    # Handed no rows at first (the cold guess is far from every limit),
+    # the solution breaks some; solved again with them it must be the
+    # converged SQP's, which holds rows at their limits.
+    mpc, problem = _saturating_quadrotor()
+    x0, params, reference = problem
+    qp = mpc.qp
+    X, U = _converged_sqp(mpc, problem)
+    rows = SingleShootingBackend(qp, solver)._C
+    held = np.isclose(U @ rows.T, 0.0, atol=1e-6) | \
+        np.isclose(U @ rows.T, 1.0, atol=1e-6)
+    assert held.sum() == 37
+    X_guess, U_guess = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    z_guess = qp.stack(X_guess, U_guess)
+    solutions = {}
+    for rows_within in (None, 0.0):
+        nlp = SingleShootingBackend(qp, solver, start="plan",
+                                    rows_within=rows_within)
+        result = nlp.solve(z_guess, None, x0, params, reference)
+        assert result.success
+        solutions[rows_within] = qp.split(result.z)[1]
+        if rows_within is None:
+            assert (nlp.rows_handed, nlp.row_solves) == (80, 1)
+        else:
+            assert nlp.row_solves >= 2 and 0 < nlp.rows_handed <= 80
+    atol = 1e-5 if solver == "ipopt" else 1e-4
+    np.testing.assert_allclose(solutions[0.0], U, atol=atol)
+    np.testing.assert_allclose(solutions[0.0], solutions[None], atol=atol)
+    applied = solutions[0.0] @ rows.T
+    assert applied.min() > -1e-7 and applied.max() < 1 + 1e-7
+
+
+@pytest.mark.skipif(not IpoptSolver().available(),
+                    reason="ipopt not available")
+def test_ipopt_is_handed_only_the_rows_near_their_limits():
+    # IPOPT's default: from a start far from every limit no row is handed
+    # and none is broken (one solve); near the saturating plan the held
+    # rows and their neighbours, not all 80.
+    mpc, problem = _quadrotor()
+    x0, params, reference = problem
+    qp = mpc.qp
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    nlp = SingleShootingBackend(qp, "ipopt", start="plan")
+    assert nlp.rows_within == 0.2
+    assert nlp.solve(qp.stack(X, U), None, x0, params, reference).success
+    assert (nlp.rows_handed, nlp.row_solves) == (0, 1)
+    mpc, problem = _saturating_quadrotor()
+    x0, params, reference = problem
+    X, U = _converged_sqp(mpc, problem)
+    result = nlp.solve(qp.stack(X, U), None, x0, params, reference)
+    assert result.success and nlp.row_solves == 1
+    assert 37 <= nlp.rows_handed < 80
+    np.testing.assert_allclose(qp.split(result.z)[1], U, atol=1e-5)
+
+
 def test_stage_hessian_blocks_are_the_gauss_newton_hessians():
     mpc, (x0, params, reference) = _quadrotor(horizon=5)
     qp = mpc.qp
@@ -480,6 +548,10 @@ def test_single_rows_become_input_bounds():
     ({"solver": "cplex"}, "cplex"),
     ({"scaling": "cholesky"}, "cholesky"),
     ({"start": "zero"}, "zero"),
+    ({"rows_within": -0.1}, "rows_within .* got -0.1"),
+    ({"rows_within": float("nan")}, "rows_within .* got nan"),
+    ({"rows_within": "all"}, "rows_within .* got 'all'"),
+    ({"rows_within": True}, "rows_within .* got True"),
 ])
 def test_bad_single_shooting_settings_raise(kwargs, match):
     mpc, _ = _quadrotor(horizon=4)

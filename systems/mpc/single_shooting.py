@@ -159,6 +159,18 @@ class SingleShootingBackend:
     stage); as bounds through the rotor rows' inverse the Hessian in v
     was so badly conditioned that IPOPT took 104 iterations instead of 17.
 
+    The rows a solver is handed (``rows_within``): each general row
+    (the rotor limits, one per rotor and stage) costs IPOPT a slack, a
+    multiplier and more work in every back-solve of its KKT matrix, yet
+    most of them are far from their limits. So only the rows within
+    ``rows_within`` of their range from a limit at the start are handed
+    over; if the solution breaks another row (by more than 1e-8 of its
+    range), the program is solved again with those rows added, and a third
+    time with all of them. A solution of the screened program that keeps
+    every row is a solution of the whole one (the dropped rows' multipliers
+    are zero), so screening changes the time, not the answer.
+    ``rows_handed`` and ``row_solves`` tell what the last solve did.
+
     The start (``start``): "qp" (the default) is the solution of the
     step's QP (`RiccatiBackend`, cold: the real-time iteration's one
     Gauss-Newton step from the shifted plan), the shifted plan itself
@@ -211,16 +223,31 @@ class SingleShootingBackend:
                   "slack_bound_push": 1e-6, "slack_bound_frac": 1e-6},
         "snopt": {"Minor feasibility tolerance": 1e-9,
                   "Major optimality tolerance": 1e-8}}
+    #: The general input rows each solver is handed (``rows_within``, see
+    #: the class docstring; None: all of them). IPOPT: those within 0.2 of
+    #: their range from a limit at the start (on 21 recorded uav-uav steps
+    #: median 60.1 -> 50.0 ms, a second solve on 2 of them); SNOPT all
+    #: (screened: 114 -> 101 ms at the median but 354 ms at most).
+    DEFAULT_ROWS_WITHIN = {"ipopt": 0.2, "snopt": None}
     #: The scaling D each solver starts from (see the class docstring).
     DEFAULT_SCALING = {"ipopt": "inputs", "snopt": "diagonal"}
     SCALINGS = ("diagonal", "inputs", "none")
     STARTS = ("qp", "plan")
 
     def __init__(self, qp, solver="ipopt", scaling=None, options=None,
-                 start="qp"):
+                 start="qp", rows_within="default"):
         if solver not in ("ipopt", "snopt"):
             raise ValueError(f"solver must be 'ipopt' or 'snopt', got "
                              f"{solver!r}")
+        if isinstance(rows_within, str) and rows_within == "default":
+            rows_within = self.DEFAULT_ROWS_WITHIN[solver]
+        if rows_within is not None and (
+                isinstance(rows_within, bool)
+                or not isinstance(rows_within, (int, float))
+                or not np.isfinite(rows_within) or rows_within < 0):
+            raise ValueError(f"rows_within must be None or a finite "
+                             f"fraction >= 0, got {rows_within!r}")
+        self.rows_within = rows_within
         if start not in self.STARTS:
             raise ValueError(f"start must be one of {', '.join(self.STARTS)}"
                              f"; got {start!r}")
@@ -250,6 +277,15 @@ class SingleShootingBackend:
         self._C = C[~single]
         self._bounds = (np.tile(lower[~single], N),
                         np.tile(upper[~single], N))
+        # A row's distance to its limits is measured in its range (in the
+        # finite limit's size when one side is open).
+        span = self._bounds[1] - self._bounds[0]
+        finite = np.where(np.isfinite(self._bounds), np.abs(self._bounds),
+                          0.0).max(axis=0)
+        self._row_scale = np.where(np.isfinite(span), span,
+                                   np.maximum(finite, 1.0))
+        self.rows_handed = 0
+        self.row_solves = 0
         self.D = np.ones((N, nu))
         self._pattern = None
         self.evaluations = 0
@@ -257,9 +293,7 @@ class SingleShootingBackend:
         self.v = self.prog.NewContinuousVariables(N * nu, "v")
         self.box = self.prog.AddBoundingBoxConstraint(
             np.full(N * nu, -np.inf), np.full(N * nu, np.inf), self.v)
-        self.inputs = self.prog.AddLinearConstraint(
-            self._input_matrix(), *self._bounds, self.v) \
-            if self._C.shape[0] else None
+        self.inputs = None  # the rows handed over, set by each solve
         n = self.v.size
         if solver == "snopt":
             self._zero_hessian = np.zeros((n, n))
@@ -353,6 +387,48 @@ class SingleShootingBackend:
             return z_guess
         return result.z
 
+    def _hand_rows(self, keep, applied):
+        """The general input rows `keep` (bool per row) as the program's
+        one linear constraint on v (none when no row is kept)."""
+        if self.inputs is not None:
+            self.prog.RemoveConstraint(self.inputs)
+            self.inputs = None
+        self.rows_handed = int(np.count_nonzero(keep))
+        if self.rows_handed:
+            lower, upper = self._bounds
+            self.inputs = self.prog.AddLinearConstraint(
+                self._input_matrix().tocsr()[keep].tocsc(),
+                (lower - applied)[keep], (upper - applied)[keep], self.v)
+
+    def _solve_with_rows(self):
+        """Solves with the general input rows screened (class docstring):
+        those within ``rows_within`` of a limit at the start, then the ones
+        the solution broke as well, then all."""
+        lower, upper = self._bounds
+        applied = (self.U_ref @ self._C.T).ravel()
+        if self.rows_within is None:
+            keep = np.ones(applied.size, dtype=bool)
+        else:
+            distance = np.minimum(applied - lower, upper - applied)
+            keep = distance < self.rows_within * self._row_scale
+        self.row_solves = 0
+        while True:
+            self._hand_rows(keep, applied)
+            result = self.solver.Solve(self.prog, np.zeros(self.v.size),
+                                       self.options)
+            self.row_solves += 1
+            if keep.all():
+                return result
+            rows = (self.inputs_of(result.GetSolution(self.v))
+                    @ self._C.T).ravel()
+            # Beyond IPOPT's own relaxation of the rows it was handed.
+            slack = 1e-8 * self._row_scale
+            broken = ~keep & ((rows < lower - slack) | (rows > upper + slack))
+            if not broken.any() and result.is_success():
+                return result
+            keep = keep | broken if self.row_solves == 1 else \
+                np.ones_like(keep)
+
     def solve(self, z_guess, y_guess, x0, params, reference):
         qp = self.qp
         z_guess = self.start_point(z_guess)
@@ -365,13 +441,7 @@ class SingleShootingBackend:
             self.box.evaluator().set_bounds(
                 ((self._box[0] - self.U_ref) / self.D).ravel(),
                 ((self._box[1] - self.U_ref) / self.D).ravel())
-            if self.inputs is not None:
-                applied = (self.U_ref @ self._C.T).ravel()
-                self.inputs.evaluator().UpdateCoefficients(
-                    self._input_matrix(), self._bounds[0] - applied,
-                    self._bounds[1] - applied)
-            result = self.solver.Solve(self.prog, np.zeros(self.v.size),
-                                       self.options)
+            result = self._solve_with_rows()
             v = result.GetSolution(self.v)
             U = self.inputs_of(v)
             cost, _, X = self.evaluate(U, False)
