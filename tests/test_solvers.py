@@ -395,7 +395,7 @@ def test_single_shooting_cost_and_gradient(scaling, solver):
     evaluator = binding.evaluator()
     # SNOPT moves linear costs into its constant objective row.
     assert type(evaluator).__name__ == (
-        "QuadraticCost" if solver == "snopt" else "LinearCost")
+        "L1NormCost" if solver == "snopt" else "LinearCost")
 
     def cost(v):
         U = nlp.inputs_of(v)

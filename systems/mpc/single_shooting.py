@@ -18,6 +18,7 @@ import scipy.sparse as sparse
 from numba import njit
 from pydrake.solvers import (
     IpoptSolver,
+    L1NormCost,
     MathematicalProgram,
     SnoptSolver,
     SolverOptions,
@@ -165,8 +166,8 @@ class SingleShootingBackend:
     most of them are far from their limits. So only the rows within
     ``rows_within`` of their range from a limit at the start are handed
     over; if the solution breaks another row (by more than 1e-8 of its
-    range), the program is solved again with those rows added, and a third
-    time with all of them. A solution of the screened program that keeps
+    range), the program is solved again from that solution with the rows
+    it broke or came that near added, and a third time with all of them. A solution of the screened program that keeps
     every row is a solution of the whole one (the dropped rows' multipliers
     are zero), so screening changes the time, not the answer.
     ``rows_handed`` and ``row_solves`` tell what the last solve did.
@@ -192,8 +193,11 @@ class SingleShootingBackend:
     writes them into a C++ cost as its first-order model at that point,
     f(v_bar) + g^T (v - v_bar), which the solver then evaluates at v_bar:
     the value is the cost and its gradient the gradient. IPOPT's model is
-    a `LinearCost`; SNOPT's a `QuadraticCost` with a zero Hessian (SNOPT
-    moves linear costs into its constant objective row, read once). After
+    a `LinearCost`. SNOPT moves linear costs into its constant objective
+    row, read once, so its model is a one-row `L1NormCost` |a^T v + b|:
+    the cost, a weighted sum of squares, is never negative, so at v_bar
+    that is the model itself (a `QuadraticCost` with a zero Hessian would
+    copy 320 x 320 zeros at every update, 0.2 ms). After
     the solve the model's point must be the solution's (it is the last
     point evaluated) and its value the cost there, else `SolverFailure`:
     a solver that evaluated its costs without the callback would be
@@ -224,11 +228,11 @@ class SingleShootingBackend:
         "snopt": {"Minor feasibility tolerance": 1e-9,
                   "Major optimality tolerance": 1e-8}}
     #: The general input rows each solver is handed (``rows_within``, see
-    #: the class docstring; None: all of them). IPOPT: those within 0.2 of
-    #: their range from a limit at the start (on 21 recorded uav-uav steps
-    #: median 60.1 -> 50.0 ms, a second solve on 2 of them); SNOPT all
-    #: (screened: 114 -> 101 ms at the median but 354 ms at most).
-    DEFAULT_ROWS_WITHIN = {"ipopt": 0.2, "snopt": None}
+    #: the class docstring; None: all of them): those within 0.2 of their
+    #: range from a limit at the start. On 21 recorded uav-uav steps: IPOPT
+    #: median 60.1 -> 50.0 ms, SNOPT 98 -> 76 ms; the two steps that need
+    #: a second solve take 1.6-1.9 times as long as before.
+    DEFAULT_ROWS_WITHIN = {"ipopt": 0.2, "snopt": 0.2}
     #: The scaling D each solver starts from (see the class docstring).
     DEFAULT_SCALING = {"ipopt": "inputs", "snopt": "diagonal"}
     SCALINGS = ("diagonal", "inputs", "none")
@@ -296,9 +300,8 @@ class SingleShootingBackend:
         self.inputs = None  # the rows handed over, set by each solve
         n = self.v.size
         if solver == "snopt":
-            self._zero_hessian = np.zeros((n, n))
-            self.cost = self.prog.AddQuadraticCost(
-                self._zero_hessian, np.zeros(n), 0.0, self.v, is_convex=True)
+            self.cost = self.prog.AddCost(
+                L1NormCost(np.zeros((1, n)), np.ones(1)), self.v)
         else:
             self.cost = self.prog.AddLinearCost(np.zeros(n), 0.0, self.v)
         self._model_point = np.full(n, np.nan)
@@ -351,8 +354,8 @@ class SingleShootingBackend:
         a = (grad * self.D).ravel()
         b = cost - a @ v
         if self.solver.solver_id() == SnoptSolver.id():
-            self.cost.evaluator().UpdateCoefficients(self._zero_hessian, a,
-                                                     b, True)
+            self.cost.evaluator().UpdateCoefficients(a[None, :],
+                                                     np.array([b]))
         else:
             self.cost.evaluator().UpdateCoefficients(a, b)
         self._model_point = v
@@ -402,8 +405,8 @@ class SingleShootingBackend:
 
     def _solve_with_rows(self):
         """Solves with the general input rows screened (class docstring):
-        those within ``rows_within`` of a limit at the start, then the ones
-        the solution broke as well, then all."""
+        those within ``rows_within`` of a limit at the start, then also the
+        ones the solution broke or came near, then all."""
         lower, upper = self._bounds
         applied = (self.U_ref @ self._C.T).ravel()
         if self.rows_within is None:
@@ -412,22 +415,29 @@ class SingleShootingBackend:
             distance = np.minimum(applied - lower, upper - applied)
             keep = distance < self.rows_within * self._row_scale
         self.row_solves = 0
+        start = np.zeros(self.v.size)
         while True:
             self._hand_rows(keep, applied)
-            result = self.solver.Solve(self.prog, np.zeros(self.v.size),
-                                       self.options)
+            result = self.solver.Solve(self.prog, start, self.options)
             self.row_solves += 1
             if keep.all():
                 return result
-            rows = (self.inputs_of(result.GetSolution(self.v))
-                    @ self._C.T).ravel()
+            v = result.GetSolution(self.v)
+            rows = (self.inputs_of(v) @ self._C.T).ravel()
             # Beyond IPOPT's own relaxation of the rows it was handed.
             slack = 1e-8 * self._row_scale
             broken = ~keep & ((rows < lower - slack) | (rows > upper + slack))
             if not broken.any() and result.is_success():
                 return result
-            keep = keep | broken if self.row_solves == 1 else \
+            # Then the rows near their limits at this solution as well.
+            near = np.minimum(rows - lower, upper - rows) < \
+                self.rows_within * self._row_scale
+            keep = keep | broken | near if self.row_solves == 1 else \
                 np.ones_like(keep)
+            # Again from this solution: it is the answer but for the rows
+            # it broke.
+            if np.all(np.isfinite(v)):
+                start = v
 
     def solve(self, z_guess, y_guess, x0, params, reference):
         qp = self.qp
