@@ -404,6 +404,8 @@ def test_single_shooting_cost_and_gradient(scaling, solver):
     v = 0.1 * rng.normal(size=nlp.v.size)
     [callback] = nlp.prog.visualization_callbacks()
     callback.evaluator().Eval(v)
+    callback.evaluator().Eval(v)  # asked again: the model is there
+    assert nlp.evaluations == 1
     np.testing.assert_array_equal(nlp._model_point, v)
     assert float(evaluator.Eval(v)[0]) == pytest.approx(cost(v), rel=1e-12)
     gradient = ExtractGradient(evaluator.Eval(InitializeAutoDiff(v)))[0]
@@ -411,6 +413,26 @@ def test_single_shooting_cost_and_gradient(scaling, solver):
                         for e in 1e-6 * np.eye(v.size)])
     np.testing.assert_allclose(gradient, numeric,
                                atol=1e-5 * (1 + np.abs(numeric).max()))
+
+
+@pytest.mark.parametrize("solver", NLP)
+def test_single_shooting_models_each_problem_afresh(solver):
+    # A model left anchored at v = 0 by the last problem is not taken for
+    # the next one's there: its first evaluation is its start, U_ref.
+    mpc, (x0, params, reference) = _quadrotor(horizon=6)
+    qp = mpc.qp
+    X, U = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    nlp = SingleShootingBackend(qp, solver, start="plan")
+    evaluated = []
+    evaluate = nlp.evaluate
+
+    def recording(U, gradient=True):
+        evaluated.append(np.array(U))
+        return evaluate(U, gradient)
+    nlp.evaluate = recording
+    nlp._model_point = np.zeros(nlp.v.size)
+    assert nlp.solve(qp.stack(X, U), None, x0, params, reference).success
+    np.testing.assert_array_equal(evaluated[0], U)
 
 
 @pytest.mark.parametrize("solver", NLP)

@@ -348,8 +348,10 @@ class SingleShootingBackend:
         """Writes the cost's first-order model at the scaled inputs v into
         the program's cost (class docstring): its value there the cost, its
         gradient the gradient."""
-        self.evaluations += 1
         v = np.array(v, dtype=float)
+        if np.array_equal(v, self._model_point):
+            return  # IPOPT asks again for a point it has (a third of calls)
+        self.evaluations += 1
         cost, grad, _ = self.evaluate(self.inputs_of(v))
         a = (grad * self.D).ravel()
         b = cost - a @ v
@@ -448,6 +450,7 @@ class SingleShootingBackend:
         try:
             self.U_ref = qp.split(np.asarray(z_guess, dtype=float))[1].copy()
             self.D = self._scale(self.U_ref)
+            self._model_point = np.full(self.v.size, np.nan)  # new problem
             self.box.evaluator().set_bounds(
                 ((self._box[0] - self.U_ref) / self.D).ravel(),
                 ((self._box[1] - self.U_ref) / self.D).ravel())
