@@ -230,8 +230,8 @@ class SingleShootingBackend:
     #: The general input rows each solver is handed (``rows_within``, see
     #: the class docstring; None: all of them): those within 0.2 of their
     #: range from a limit at the start. On 21 recorded uav-uav steps: IPOPT
-    #: median 60.1 -> 50.0 ms, SNOPT 98 -> 76 ms; the two steps that need
-    #: a second solve take 1.6-1.9 times as long as before.
+    #: median 58.7 -> 50.5 ms, SNOPT 90.2 -> 77.7 ms; the two steps that
+    #: need a second solve take 1.6-1.9 times as long as with all rows.
     DEFAULT_ROWS_WITHIN = {"ipopt": 0.2, "snopt": 0.2}
     #: The scaling D each solver starts from (see the class docstring).
     DEFAULT_SCALING = {"ipopt": "inputs", "snopt": "diagonal"}
