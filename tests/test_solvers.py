@@ -34,10 +34,10 @@ NLP = [pytest.param(name, marks=pytest.mark.skipif(
     for name, solver in (("ipopt", IpoptSolver), ("snopt", SnoptSolver))]
 
 
-def _quadrotor(horizon=20):
+def _quadrotor(horizon=20, rates=(0.1, 0.0, -0.3)):
     mpc = QuadrotorFollowerMpc(horizon=horizon)
     state = np.zeros(12)
-    state[6:9] = [0.1, 0.0, -0.3]
+    state[6:9] = rates
     g = np.array([0.8, 0.3, 0.2])
     message = np.concatenate([[0.1, 0.02, 0.0], np.zeros(6),
                               [0, 0, 0, 14.715]])
@@ -459,13 +459,7 @@ def test_single_shooting_catches_a_cost_model_left_behind(solver):
 def _saturating_quadrotor():
     """A quadrotor follower spinning fast enough that its plan holds 37 of
     the 80 rotor rows at their limits."""
-    mpc, _ = _quadrotor()
-    state = np.zeros(12)
-    state[6:9] = [2.0, 0.0, -3.0]
-    g = np.array([0.8, 0.3, 0.2])
-    message = np.concatenate([[0.1, 0.02, 0.0], np.zeros(6),
-                              [0, 0, 0, 14.715]])
-    return mpc, mpc.problem(state, g / np.linalg.norm(g), message, 0.4)
+    return _quadrotor(rates=(2.0, 0.0, -3.0))
 
 
 @pytest.mark.parametrize("solver", NLP)
