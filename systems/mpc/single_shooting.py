@@ -9,8 +9,8 @@ unknowns are the N x nu inputs alone::
 the same optimum as the multiple-shooting program of `NlpBackend`. Cost
 and gradient come in doubles from compiled code: the rollout with its
 sensitivities (the models' RK4 kernels, one stage at a time) and the
-adjoint sweep (`kernels.adjoint_sweep`), handed to Drake as one AutoDiff
-scalar (see `SingleShootingBackend`).
+adjoint sweep (`kernels.adjoint_sweep`), handed to Drake in doubles as
+the point's first-order model in a C++ cost (see `SingleShootingBackend`).
 """
 
 import numpy as np
@@ -167,9 +167,10 @@ class SingleShootingBackend:
     ``rows_within`` of their range from a limit at the start are handed
     over; if the solution breaks another row (by more than 1e-8 of its
     range), the program is solved again from that solution with the rows
-    it broke or came that near added, and a third time with all of them. A solution of the screened program that keeps
-    every row is a solution of the whole one (the dropped rows' multipliers
-    are zero), so screening changes the time, not the answer.
+    it broke or came that near added, and a third time with all of them.
+    A solution of the screened program that keeps every row is a solution
+    of the whole one (the dropped rows' multipliers are zero), so
+    screening changes the time, not the answer.
     ``rows_handed`` and ``row_solves`` tell what the last solve did.
 
     The start (``start``): "qp" (the default) is the solution of the
@@ -216,9 +217,10 @@ class SingleShootingBackend:
     #: within 1.1e-6 (relative) of the converged SQP on 21 recorded
     #: uav-uav steps, closer than SNOPT's 6.4e-6, in 23 evaluations at the
     #: median instead of 30 for 1e-7 (8e-8 off): the last two digits of
-    #: the gradient are the limited-memory Hessian's slowest part. SNOPT: the linear rows feasible to 1e-9 (at 1e-6,
-    #: after SNOPT's own scaling, the rotor limits were violated by 2e-5
-    #: and the inputs 1e-2 from the optimum), optimality 1e-8.
+    #: the gradient are the limited-memory Hessian's slowest part. SNOPT:
+    #: the linear rows feasible to 1e-9 (at 1e-6, after SNOPT's own
+    #: scaling, the rotor limits were violated by 2e-5 and the inputs 1e-2
+    #: from the optimum), optimality 1e-8.
     DEFAULT_OPTIONS = {
         "ipopt": {"print_level": 0, "spral_scaling": "none",
                   "spral_nemin": 2, "nlp_scaling_method": "none",
@@ -426,7 +428,7 @@ class SingleShootingBackend:
                 return result
             v = result.GetSolution(self.v)
             rows = (self.inputs_of(v) @ self._C.T).ravel()
-            # Beyond IPOPT's own relaxation of the rows it was handed.
+            # Beyond the solvers' own tolerance on the rows they were handed.
             slack = 1e-8 * self._row_scale
             broken = ~keep & ((rows < lower - slack) | (rows > upper + slack))
             if not broken.any() and result.is_success():
