@@ -301,14 +301,15 @@ class SingleShootingBackend:
             np.full(N * nu, -np.inf), np.full(N * nu, np.inf), self.v)
         self.inputs = None  # the rows handed over, set by each solve
         n = self.v.size
-        if solver == "snopt":
+        self._snopt = solver == "snopt"
+        if self._snopt:
             self.cost = self.prog.AddCost(
                 L1NormCost(np.zeros((1, n)), np.ones(1)), self.v)
         else:
             self.cost = self.prog.AddLinearCost(np.zeros(n), 0.0, self.v)
         self._model_point = np.full(n, np.nan)
         self.prog.AddVisualizationCallback(self.model_cost_at, self.v)
-        self.solver = SnoptSolver() if solver == "snopt" else IpoptSolver()
+        self.solver = SnoptSolver() if self._snopt else IpoptSolver()
         self.options = SolverOptions()
         for name, value in dict(self.DEFAULT_OPTIONS[solver],
                                 **(options or {})).items():
@@ -357,7 +358,7 @@ class SingleShootingBackend:
         cost, grad, _ = self.evaluate(self.inputs_of(v))
         a = (grad * self.D).ravel()
         b = cost - a @ v
-        if self.solver.solver_id() == SnoptSolver.id():
+        if self._snopt:
             self.cost.evaluator().UpdateCoefficients(a[None, :],
                                                      np.array([b]))
         else:
@@ -407,17 +408,21 @@ class SingleShootingBackend:
                 self._input_matrix().tocsr()[keep].tocsc(),
                 (lower - applied)[keep], (upper - applied)[keep], self.v)
 
+    def _near_limits(self, rows):
+        """Which general rows' values `rows` lie within ``rows_within`` of
+        their range from a limit."""
+        lower, upper = self._bounds
+        return np.minimum(rows - lower, upper - rows) < \
+            self.rows_within * self._row_scale
+
     def _solve_with_rows(self):
         """Solves with the general input rows screened (class docstring):
         those within ``rows_within`` of a limit at the start, then also the
         ones the solution broke or came near, then all."""
         lower, upper = self._bounds
         applied = (self.U_ref @ self._C.T).ravel()
-        if self.rows_within is None:
-            keep = np.ones(applied.size, dtype=bool)
-        else:
-            distance = np.minimum(applied - lower, upper - applied)
-            keep = distance < self.rows_within * self._row_scale
+        keep = np.ones(applied.size, dtype=bool) if self.rows_within is None \
+            else self._near_limits(applied)
         self.row_solves = 0
         start = np.zeros(self.v.size)
         while True:
@@ -434,10 +439,8 @@ class SingleShootingBackend:
             if not broken.any() and result.is_success():
                 return result
             # Then the rows near their limits at this solution as well.
-            near = np.minimum(rows - lower, upper - rows) < \
-                self.rows_within * self._row_scale
-            keep = keep | broken | near if self.row_solves == 1 else \
-                np.ones_like(keep)
+            keep = keep | broken | self._near_limits(rows) \
+                if self.row_solves == 1 else np.ones_like(keep)
             # Again from this solution: it is the answer but for the rows
             # it broke.
             if np.all(np.isfinite(v)):
