@@ -5,7 +5,11 @@ of a follower."""
 
 import numpy as np
 import pytest
-from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
+from pydrake.autodiffutils import (
+    ExtractGradient,
+    ExtractValue,
+    InitializeAutoDiff,
+)
 from pydrake.solvers import IpoptSolver, SnoptSolver
 
 from bearing_formation.systems.mpc.follower import WarmStart
@@ -380,22 +384,37 @@ def test_compiled_rollout_is_the_models_rk4(make):
 @pytest.mark.parametrize("scaling", SingleShootingBackend.SCALINGS)
 def test_single_shooting_cost_and_gradient(scaling, solver):
     # The solvers call the visualization callback at a point before they
-    # evaluate the cost there: the cost's model then has the cost of the
-    # rolled-out plan as its value and the cost's gradient (numeric here)
-    # chained through the scaling as its AutoDiff gradient.
+    # evaluate the cost there: the cost's model (its blocks summed) then
+    # has the cost of the rolled-out plan as its value and the cost's
+    # gradient (numeric here) chained through the scaling as its AutoDiff
+    # gradient.
     mpc, (x0, params, reference) = _quadrotor(horizon=6)
     qp = mpc.qp
-    nlp = SingleShootingBackend(qp, solver, scaling=scaling)
+
+    class SmallBlocks(SingleShootingBackend):
+        COST_BLOCK = 10  # the 24 unknowns in blocks of 10, 10 and 4
+    nlp = SmallBlocks(qp, solver, scaling=scaling)
     nlp.x0, nlp.params, nlp.reference = x0, params, reference
     rng = np.random.default_rng(4)
     nlp.U_ref = mpc._guess(np.zeros(qp.n + 1), x0, reference)[1] + \
         0.1 * rng.normal(size=(qp.N, qp.model.nu))
     nlp.D = nlp._scale(nlp.U_ref)
-    [binding] = nlp.prog.GetAllCosts()
-    evaluator = binding.evaluator()
+    bindings = nlp.prog.GetAllCosts()
+    assert [b.variables().size for b in bindings] == [10, 10, 4]
     # SNOPT moves linear costs into its constant objective row.
-    assert type(evaluator).__name__ == (
-        "L1NormCost" if solver == "snopt" else "LinearCost")
+    assert {type(b.evaluator()).__name__ for b in bindings} == {
+        "L1NormCost" if solver == "snopt" else "LinearCost"}
+
+    def model(v):
+        """The model's value and gradient at v, its blocks summed."""
+        value, gradient = 0.0, np.zeros(v.size)
+        for binding in bindings:
+            rows = [nlp.prog.FindDecisionVariableIndex(var)
+                    for var in binding.variables()]
+            y = binding.evaluator().Eval(InitializeAutoDiff(v[rows]))
+            value += float(ExtractValue(y)[0, 0])
+            gradient[rows] += ExtractGradient(y)[0]
+        return value, gradient
 
     def cost(v):
         U = nlp.inputs_of(v)
@@ -407,8 +426,8 @@ def test_single_shooting_cost_and_gradient(scaling, solver):
     callback.evaluator().Eval(v)  # asked again: the model is there
     assert nlp.evaluations == 1
     np.testing.assert_array_equal(nlp._model_point, v)
-    assert float(evaluator.Eval(v)[0]) == pytest.approx(cost(v), rel=1e-12)
-    gradient = ExtractGradient(evaluator.Eval(InitializeAutoDiff(v)))[0]
+    value, gradient = model(v)
+    assert value == pytest.approx(cost(v), rel=1e-12)
     numeric = np.array([(cost(v + e) - cost(v - e)) / 2e-6
                         for e in 1e-6 * np.eye(v.size)])
     np.testing.assert_allclose(gradient, numeric,

@@ -198,7 +198,13 @@ class SingleShootingBackend:
     row, read once, so its model is a one-row `L1NormCost` |a^T v + b|:
     the cost, a weighted sum of squares, is never negative, so at v_bar
     that is the model itself (a `QuadraticCost` with a zero Hessian would
-    copy 320 x 320 zeros at every update, 0.2 ms). After
+    copy 320 x 320 zeros at every update, 0.2 ms). The model is split into
+    costs on blocks of ``COST_BLOCK`` unknowns, each with an equal share of
+    the value: the solvers evaluate each cost on AutoDiff seeded with the
+    identity over its own unknowns, so one cost on all 320 costs 320
+    derivative vectors of 320 entries an evaluation, ten of 32 a tenth of
+    that (on 21 recorded uav-uav steps 5 % of a step for both solvers).
+    After
     the solve the model's point must be the solution's (it is the last
     point evaluated) and its value the cost there, else `SolverFailure`:
     a solver that evaluated its costs without the callback would be
@@ -220,7 +226,14 @@ class SingleShootingBackend:
     #: the gradient are the limited-memory Hessian's slowest part. SNOPT:
     #: the linear rows feasible to 1e-9 (at 1e-6, after SNOPT's own
     #: scaling, the rotor limits were violated by 2e-5 and the inputs 1e-2
-    #: from the optimum), optimality 1e-8.
+    #: from the optimum), optimality 1e-8; a reduced Hessian of at most 50
+    #: superbasics, its QP subproblems solved by conjugate gradients beyond
+    #: (all 320 unknowns are superbasic, and SNOPT's dense 320 x 320 factor
+    #: of the reduced Hessian, rebuilt from the limited-memory one, took
+    #: most of a step: `formation run uav-uav --mpc-solver snopt` 76-79 ->
+    #: 47-52 ms, the same evaluations), to a relative residual of 0.1
+    #: instead of 0.01 (the slowest of 21 recorded steps 5-15 % faster,
+    #: the median unchanged, the inputs as close to the converged SQP).
     DEFAULT_OPTIONS = {
         "ipopt": {"print_level": 0, "spral_scaling": "none",
                   "spral_nemin": 2, "nlp_scaling_method": "none",
@@ -228,13 +241,16 @@ class SingleShootingBackend:
                   "bound_push": 1e-6, "bound_frac": 1e-6,
                   "slack_bound_push": 1e-6, "slack_bound_frac": 1e-6},
         "snopt": {"Minor feasibility tolerance": 1e-9,
-                  "Major optimality tolerance": 1e-8}}
+                  "Major optimality tolerance": 1e-8,
+                  "Reduced Hessian dimension": 50, "CG tolerance": 0.1}}
     #: The general input rows each solver is handed (``rows_within``, see
     #: the class docstring; None: all of them): those within 0.2 of their
     #: range from a limit at the start. On 21 recorded uav-uav steps: IPOPT
     #: median 58.7 -> 50.5 ms, SNOPT 90.2 -> 77.7 ms; the two steps that
     #: need a second solve take 1.6-1.9 times as long as with all rows.
     DEFAULT_ROWS_WITHIN = {"ipopt": 0.2, "snopt": 0.2}
+    #: The unknowns per block of the cost's model (class docstring).
+    COST_BLOCK = 32
     #: The scaling D each solver starts from (see the class docstring).
     DEFAULT_SCALING = {"ipopt": "inputs", "snopt": "diagonal"}
     SCALINGS = ("diagonal", "inputs", "none")
@@ -302,11 +318,17 @@ class SingleShootingBackend:
         self.inputs = None  # the rows handed over, set by each solve
         n = self.v.size
         self._snopt = solver == "snopt"
+        # The cost's model in blocks of unknowns (class docstring).
+        self._blocks = [slice(i, min(i + self.COST_BLOCK, n))
+                        for i in range(0, n, self.COST_BLOCK)]
         if self._snopt:
-            self.cost = self.prog.AddCost(
-                L1NormCost(np.zeros((1, n)), np.ones(1)), self.v)
+            self.costs = [self.prog.AddCost(
+                L1NormCost(np.zeros((1, b.stop - b.start)), np.ones(1)),
+                self.v[b]) for b in self._blocks]
         else:
-            self.cost = self.prog.AddLinearCost(np.zeros(n), 0.0, self.v)
+            self.costs = [self.prog.AddLinearCost(
+                np.zeros(b.stop - b.start), 0.0, self.v[b])
+                for b in self._blocks]
         self._model_point = np.full(n, np.nan)
         self.prog.AddVisualizationCallback(self.model_cost_at, self.v)
         self.solver = SnoptSolver() if self._snopt else IpoptSolver()
@@ -357,12 +379,17 @@ class SingleShootingBackend:
         self.evaluations += 1
         cost, grad, _ = self.evaluate(self.inputs_of(v))
         a = (grad * self.D).ravel()
-        b = cost - a @ v
-        if self._snopt:
-            self.cost.evaluator().UpdateCoefficients(a[None, :],
-                                                     np.array([b]))
-        else:
-            self.cost.evaluator().UpdateCoefficients(a, b)
+        # Each block's model takes an equal share of the cost as its value
+        # at v (positive, so that SNOPT's |.| is the model itself there).
+        share = cost / len(self._blocks)
+        for binding, block in zip(self.costs, self._blocks):
+            a_block = a[block]
+            b_block = share - a_block @ v[block]
+            if self._snopt:
+                binding.evaluator().UpdateCoefficients(a_block[None, :],
+                                                       np.array([b_block]))
+            else:
+                binding.evaluator().UpdateCoefficients(a_block, b_block)
         self._model_point = v
 
     def _scale(self, U):
