@@ -514,6 +514,36 @@ def test_screened_rows_give_the_whole_programs_solution(solver):
     assert applied.min() > -1e-7 and applied.max() < 1 + 1e-7
 
 
+@pytest.mark.skipif(not SnoptSolver().available(), reason="no SNOPT")
+def test_snopt_solves_long_horizons_by_conjugate_gradients():
+    # The thesis' horizon (80 stages, 320 unknowns) gets SNOPT's conjugate
+    # gradients, a short one (80 unknowns) its dense reduced Hessian; the
+    # long one still reaches the converged SQP, rotor rows held included.
+    solver_id = SnoptSolver().solver_id().name()
+    short = SingleShootingBackend(_quadrotor()[0].qp, "snopt")
+    assert "Reduced Hessian dimension" not in short.options.options[solver_id]
+    mpc, problem = _quadrotor(horizon=80, rates=(2.0, 0.0, -3.0))
+    x0, params, reference = problem
+    qp = mpc.qp
+    nlp = SingleShootingBackend(qp, "snopt", start="plan")
+    options = nlp.options.options[solver_id]
+    assert options["Reduced Hessian dimension"] == 50
+    assert options["CG tolerance"] == 0.1
+    X, U = _converged_sqp(mpc, problem)
+    assert np.count_nonzero(np.isclose(U @ nlp._C.T, 0.0, atol=1e-6) |
+                            np.isclose(U @ nlp._C.T, 1.0, atol=1e-6)) > 0
+    X_guess, U_guess = mpc._guess(np.zeros(qp.n + 1), x0, reference)
+    result = nlp.solve(qp.stack(X_guess, U_guess), None, x0, params,
+                       reference)
+    assert result.success
+    np.testing.assert_allclose(qp.split(result.z)[1], U, atol=1e-4)
+    # Options given are kept over the defaults.
+    dense = SingleShootingBackend(qp, "snopt", options={
+        "Reduced Hessian dimension": 2000})
+    assert dense.options.options[solver_id][
+        "Reduced Hessian dimension"] == 2000
+
+
 @pytest.mark.skipif(not IpoptSolver().available(),
                     reason="ipopt not available")
 def test_ipopt_is_handed_only_the_rows_near_their_limits():

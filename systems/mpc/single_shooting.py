@@ -226,14 +226,8 @@ class SingleShootingBackend:
     #: the gradient are the limited-memory Hessian's slowest part. SNOPT:
     #: the linear rows feasible to 1e-9 (at 1e-6, after SNOPT's own
     #: scaling, the rotor limits were violated by 2e-5 and the inputs 1e-2
-    #: from the optimum), optimality 1e-8; a reduced Hessian of at most 50
-    #: superbasics, its QP subproblems solved by conjugate gradients beyond
-    #: (all 320 unknowns are superbasic, and SNOPT's dense 320 x 320 factor
-    #: of the reduced Hessian, rebuilt from the limited-memory one, took
-    #: most of a step: `formation run uav-uav --mpc-solver snopt` 76-79 ->
-    #: 47-52 ms, the same evaluations), to a relative residual of 0.1
-    #: instead of 0.01 (the slowest of 21 recorded steps 5-15 % faster,
-    #: the median unchanged, the inputs as close to the converged SQP).
+    #: from the optimum), optimality 1e-8; for programs of more than
+    #: ``SNOPT_DENSE_UNKNOWNS`` unknowns, ``SNOPT_CG_OPTIONS`` as well.
     DEFAULT_OPTIONS = {
         "ipopt": {"print_level": 0, "spral_scaling": "none",
                   "spral_nemin": 2, "nlp_scaling_method": "none",
@@ -241,8 +235,21 @@ class SingleShootingBackend:
                   "bound_push": 1e-6, "bound_frac": 1e-6,
                   "slack_bound_push": 1e-6, "slack_bound_frac": 1e-6},
         "snopt": {"Minor feasibility tolerance": 1e-9,
-                  "Major optimality tolerance": 1e-8,
-                  "Reduced Hessian dimension": 50, "CG tolerance": 0.1}}
+                  "Major optimality tolerance": 1e-8}}
+    #: SNOPT's QP subproblems beyond 50 superbasics by conjugate gradients,
+    #: to a relative residual of 0.1 instead of 0.01, for programs of more
+    #: than ``SNOPT_DENSE_UNKNOWNS`` unknowns. All unknowns are superbasic,
+    #: and SNOPT keeps a dense factor of the reduced Hessian, rebuilt from
+    #: the limited-memory one at every major iteration: for the quadrotor's
+    #: 320 unknowns that took most of a step (`formation run uav-uav
+    #: --mpc-solver snopt` 76-79 -> 47-54 ms, the same evaluations; the
+    #: residual 0.1 made the slowest of 21 recorded steps 5-15 % faster,
+    #: the inputs as close to the converged SQP). For the unicycle's 160
+    #: the dense factor is cheaper and the conjugate gradients slow (its
+    #: turn rate has no weight of its own): on 41 recorded ugv-ugv steps
+    #: median 22 ms dense, 40 ms with these options (p95 79 and 296 ms).
+    SNOPT_CG_OPTIONS = {"Reduced Hessian dimension": 50, "CG tolerance": 0.1}
+    SNOPT_DENSE_UNKNOWNS = 200
     #: The general input rows each solver is handed (``rows_within``, see
     #: the class docstring; None: all of them): those within 0.2 of their
     #: range from a limit at the start. On 21 recorded uav-uav steps: IPOPT
@@ -333,8 +340,10 @@ class SingleShootingBackend:
         self.prog.AddVisualizationCallback(self.model_cost_at, self.v)
         self.solver = SnoptSolver() if self._snopt else IpoptSolver()
         self.options = SolverOptions()
-        for name, value in dict(self.DEFAULT_OPTIONS[solver],
-                                **(options or {})).items():
+        defaults = dict(self.DEFAULT_OPTIONS[solver])
+        if self._snopt and n > self.SNOPT_DENSE_UNKNOWNS:
+            defaults.update(self.SNOPT_CG_OPTIONS)
+        for name, value in dict(defaults, **(options or {})).items():
             self.options.SetOption(self.solver.solver_id(), name, value)
 
     def _input_matrix(self):
