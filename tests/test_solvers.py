@@ -380,6 +380,12 @@ def test_compiled_rollout_is_the_models_rk4(make):
     assert rollout_function(Other())(x0, U, params, qp.h, False)[1] is None
 
 
+class _SmallBlocks(SingleShootingBackend):
+    """The cost's model in blocks of 10 unknowns (a horizon of 6: 24
+    unknowns in blocks of 10, 10 and 4)."""
+    COST_BLOCK = 10
+
+
 @pytest.mark.parametrize("solver", ["ipopt", "snopt"])
 @pytest.mark.parametrize("scaling", SingleShootingBackend.SCALINGS)
 def test_single_shooting_cost_and_gradient(scaling, solver):
@@ -390,10 +396,7 @@ def test_single_shooting_cost_and_gradient(scaling, solver):
     # gradient.
     mpc, (x0, params, reference) = _quadrotor(horizon=6)
     qp = mpc.qp
-
-    class SmallBlocks(SingleShootingBackend):
-        COST_BLOCK = 10  # the 24 unknowns in blocks of 10, 10 and 4
-    nlp = SmallBlocks(qp, solver, scaling=scaling)
+    nlp = _SmallBlocks(qp, solver, scaling=scaling)
     nlp.x0, nlp.params, nlp.reference = x0, params, reference
     rng = np.random.default_rng(4)
     nlp.U_ref = mpc._guess(np.zeros(qp.n + 1), x0, reference)[1] + \
@@ -461,7 +464,7 @@ def test_single_shooting_catches_a_cost_model_left_behind(solver):
     mpc, (x0, params, reference) = _quadrotor(horizon=6)
     qp = mpc.qp
 
-    class FirstModelOnly(SingleShootingBackend):
+    class FirstModelOnly(_SmallBlocks):
         def model_cost_at(self, v):
             if self.evaluations == 0:
                 super().model_cost_at(v)
@@ -520,28 +523,38 @@ def test_snopt_solves_long_horizons_by_conjugate_gradients():
     # gradients, a short one (80 unknowns) its dense reduced Hessian; the
     # long one still reaches the converged SQP, rotor rows held included.
     solver_id = SnoptSolver().solver_id().name()
-    short = SingleShootingBackend(_quadrotor()[0].qp, "snopt")
-    assert "Reduced Hessian dimension" not in short.options.options[solver_id]
+    # 50 stages are 200 unknowns, the largest program kept dense.
+    for horizon in (20, 50):
+        options = SingleShootingBackend(
+            _quadrotor(horizon=horizon)[0].qp, "snopt").options.options
+        assert not set(SingleShootingBackend.SNOPT_CG_OPTIONS) & set(
+            options[solver_id])
     mpc, problem = _quadrotor(horizon=80, rates=(2.0, 0.0, -3.0))
     x0, params, reference = problem
     qp = mpc.qp
-    nlp = SingleShootingBackend(qp, "snopt", start="plan")
-    options = nlp.options.options[solver_id]
-    assert options["Reduced Hessian dimension"] == 50
-    assert options["CG tolerance"] == 0.1
     X, U = _converged_sqp(mpc, problem)
-    assert np.count_nonzero(np.isclose(U @ nlp._C.T, 0.0, atol=1e-6) |
-                            np.isclose(U @ nlp._C.T, 1.0, atol=1e-6)) > 0
+    rows = SingleShootingBackend(qp, "snopt")._C
+    assert np.count_nonzero(np.isclose(U @ rows.T, 0.0, atol=1e-6) |
+                            np.isclose(U @ rows.T, 1.0, atol=1e-6)) == 266
     X_guess, U_guess = mpc._guess(np.zeros(qp.n + 1), x0, reference)
-    result = nlp.solve(qp.stack(X_guess, U_guess), None, x0, params,
-                       reference)
-    assert result.success
-    np.testing.assert_allclose(qp.split(result.z)[1], U, atol=1e-4)
-    # Options given are kept over the defaults.
-    dense = SingleShootingBackend(qp, "snopt", options={
-        "Reduced Hessian dimension": 2000})
-    assert dense.options.options[solver_id][
-        "Reduced Hessian dimension"] == 2000
+    z_guess = qp.stack(X_guess, U_guess)
+    # Options given are kept over the defaults: SNOPT's own, dense.
+    dense = {"Reduced Hessian dimension": 2000, "CG tolerance": 0.01}
+    evaluations = {}
+    for given in ({}, dense):
+        nlp = SingleShootingBackend(qp, "snopt", start="plan",
+                                    options=given)
+        options = nlp.options.options[solver_id]
+        assert options["Reduced Hessian dimension"] == (2000 if given
+                                                        else 50)
+        assert options["CG tolerance"] == (0.01 if given else 0.1)
+        result = nlp.solve(z_guess, None, x0, params, reference)
+        assert result.success
+        np.testing.assert_allclose(qp.split(result.z)[1], U, atol=1e-4)
+        evaluations[bool(given)] = result.iterations
+    # SNOPT reads the options (it ignores a misspelt one without a word):
+    # the two QP solvers take different paths.
+    assert evaluations[True] != evaluations[False]
 
 
 @pytest.mark.skipif(not IpoptSolver().available(),

@@ -10,7 +10,7 @@ the same optimum as the multiple-shooting program of `NlpBackend`. Cost
 and gradient come in doubles from compiled code: the rollout with its
 sensitivities (the models' RK4 kernels, one stage at a time) and the
 adjoint sweep (`kernels.adjoint_sweep`), handed to Drake in doubles as
-the point's first-order model in a C++ cost (see `SingleShootingBackend`).
+the point's first-order model in C++ costs (see `SingleShootingBackend`).
 """
 
 import numpy as np
@@ -191,21 +191,22 @@ class SingleShootingBackend:
     the point, in doubles, just before they evaluate its costs
     (`ipopt_solver_internal.cc` EvaluateCosts, `snopt_solver.cc`
     snopt_userfun). So the callback computes cost and gradient there and
-    writes them into a C++ cost as its first-order model at that point,
+    writes them into C++ costs as the first-order model at that point,
     f(v_bar) + g^T (v - v_bar), which the solver then evaluates at v_bar:
-    the value is the cost and its gradient the gradient. IPOPT's model is
-    a `LinearCost`. SNOPT moves linear costs into its constant objective
-    row, read once, so its model is a one-row `L1NormCost` |a^T v + b|:
-    the cost, a weighted sum of squares, is never negative, so at v_bar
-    that is the model itself (a `QuadraticCost` with a zero Hessian would
-    copy 320 x 320 zeros at every update, 0.2 ms). The model is split into
-    costs on blocks of ``COST_BLOCK`` unknowns, each with an equal share of
-    the value: the solvers evaluate each cost on AutoDiff seeded with the
-    identity over its own unknowns, so one cost on all 320 costs 320
-    derivative vectors of 320 entries an evaluation, ten of 32 a tenth of
-    that (on 21 recorded uav-uav steps 5 % of a step for both solvers).
-    After
-    the solve the model's point must be the solution's (it is the last
+    the value is the cost and its gradient the gradient. The model is a
+    sum of m costs, one per block of ``COST_BLOCK`` unknowns v_j (m =
+    ceil(n / ``COST_BLOCK``)), each a_j^T v_j + b_j with b_j chosen so
+    that it equals f(v_bar) / m at v_bar: the solvers evaluate each cost
+    on AutoDiff seeded with the identity over its own unknowns, so one
+    cost on all 320 costs 320 derivative vectors of 320 entries an
+    evaluation, ten of 32 a tenth of that (on 21 recorded uav-uav steps
+    5 % of a step for both solvers). IPOPT's blocks are each a `LinearCost`.
+    SNOPT moves linear costs into its constant objective row, read once,
+    so its blocks are each a one-row `L1NormCost` |a_j^T v_j + b_j|: the
+    cost, a weighted sum of squares, is never negative, so at v_bar each
+    is its linear model itself (a `QuadraticCost` with a zero Hessian
+    would copy 320 x 320 zeros at every update, 0.2 ms). After the
+    solve the model's point must be the solution's (it is the last
     point evaluated) and its value the cost there, else `SolverFailure`:
     a solver that evaluated its costs without the callback would be
     caught. Failures (the solver's or Drake's) raise `SolverFailure`; the
@@ -248,6 +249,10 @@ class SingleShootingBackend:
     #: the dense factor is cheaper and the conjugate gradients slow (its
     #: turn rate has no weight of its own): on 41 recorded ugv-ugv steps
     #: median 22 ms dense, 40 ms with these options (p95 79 and 296 ms).
+    #: The count of unknowns stands in for the model: the thesis' horizon
+    #: (80 stages) gives the quadrotor 320, the unicycle 160. To keep the
+    #: dense factor on a larger program pass ``options`` {"Reduced Hessian
+    #: dimension": 2000, "CG tolerance": 0.01} (SNOPT's own defaults).
     SNOPT_CG_OPTIONS = {"Reduced Hessian dimension": 50, "CG tolerance": 0.1}
     SNOPT_DENSE_UNKNOWNS = 200
     #: The general input rows each solver is handed (``rows_within``, see
