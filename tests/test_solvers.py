@@ -365,10 +365,15 @@ def test_compiled_rollout_is_the_models_rk4(make):
         0.1 * rng.normal(size=(qp.N, qp.model.nu))
     X, Ad, Bd = rollout_function(qp.model)(x0, U, params, qp.h, True)
     x_next, Ad_ref, Bd_ref = qp.model.rk4(X[:-1], U, params, qp.h, True)
+    # The stages chained in one call are the same arithmetic as each
+    # stage's step from its start: the same bits.
     np.testing.assert_array_equal(X[0], x0)
-    np.testing.assert_allclose(X[1:], x_next, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(Ad, Ad_ref, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(Bd, Bd_ref, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(X[1:], x_next)
+    np.testing.assert_array_equal(Ad, Ad_ref)
+    np.testing.assert_array_equal(Bd, Bd_ref)
+    X_only = rollout_function(qp.model)(x0, U, params, qp.h, False)
+    np.testing.assert_array_equal(X_only[0], X)
+    assert X_only[1].shape[0] == X_only[2].shape[0] == 0
     # Any other model: one model.rk4 call a stage, the same numbers.
     class Other:
         def rk4(self, *args):

@@ -185,10 +185,14 @@ def _dynamics_jacobians(x, u, leader_velocity, distance, constants):
 
 
 @njit(cache=True)
-def _rk4(x, u, leader_velocity, distance, constants, h, jacobians):
+def _rk4(x, u, leader_velocity, distance, constants, h, jacobians,
+         chain=False):
     """One RK4 step of every stage: (x_next, Ad, Bd), the sensitivities by
-    `rk4_generated.quadrotor_sensitivity` (empty without ``jacobians``)."""
-    M, nx, nu = x.shape[0], 12, 4
+    `rk4_generated.quadrotor_sensitivity` (empty without ``jacobians``).
+    With ``chain`` the stages are one rollout from x[0] (x_next[k - 1] the
+    start of stage k; one call instead of one a stage, whose allocations
+    cost single shooting about a third of its rollout)."""
+    M, nx, nu = (u.shape[0] if chain else x.shape[0]), 12, 4
     K = M if jacobians else 0
     x_next, Ad, Bd = np.empty((M, nx)), np.empty((K, nx, nx)), \
         np.empty((K, nx, nu))
@@ -198,10 +202,12 @@ def _rk4(x, u, leader_velocity, distance, constants, h, jacobians):
     F = work[:nx * (nx + nu)].reshape(nx, nx + nu)
     A, B = F[:, :nx], F[:, nx:]
     point, f, k_sum = np.empty(nx), np.empty(nx), np.empty(nx)
+    start = np.empty(nx)
     for k in range(M):
         v, d, uk = stage(leader_velocity, k), stage(distance, k), u[k]
         for j in range(nx):
-            point[j] = x[k, j]
+            start[j] = x_next[k - 1, j] if chain and k > 0 else x[k, j]
+            point[j] = start[j]
         for i in range(4):
             _derivatives(point, uk, v, d, constants, f, A, B, jacobians)
             # k_1 + 2 k_2 + 2 k_3 + k_4 and the next point (by hand: a
@@ -210,11 +216,11 @@ def _rk4(x, u, leader_velocity, distance, constants, h, jacobians):
             weight = 1.0 if i == 0 or i == 3 else 2.0
             for j in range(nx):
                 k_sum[j] = (k_sum[j] if i > 0 else 0.0) + weight * f[j]
-                point[j] = x[k, j] + c * f[j]
+                point[j] = start[j] + c * f[j]
             if jacobians:
                 quadrotor_sensitivity(i, h, work, Ad, Bd, k)
         for j in range(nx):
-            x_next[k, j] = x[k, j] + (h / 6.0) * k_sum[j]
+            x_next[k, j] = start[j] + (h / 6.0) * k_sum[j]
     return x_next, Ad, Bd
 
 

@@ -35,35 +35,22 @@ _QUADROTOR, _UNICYCLE = 0, 1
 
 
 @njit(cache=True)
-def _stage_rows(values, k):
-    """Row k of per-stage values as a one-row array, or the one row held
-    over the horizon."""
-    return values[k:k + 1] if values.shape[0] > 1 else values[:1]
-
-
-@njit(cache=True)
 def _rollout(kind, x0, U, leader_velocity, distance, constants, h,
              jacobians):
     """X (N+1, nx) from x0 and the inputs U, with Ad, Bd (N, ...; no stages
     without ``jacobians``): the model's compiled RK4 (`_rk4`, its
-    sensitivities generated) one stage at a time."""
-    N, nx, nu = U.shape[0], x0.size, U.shape[1]
+    sensitivities generated) chained over the stages in one call."""
+    N, nx = U.shape[0], x0.size
     X = np.empty((N + 1, nx))
     X[0] = x0
-    K = N if jacobians else 0
-    Ad, Bd = np.empty((K, nx, nx)), np.empty((K, nx, nu))
-    for k in range(N):
-        v, d = _stage_rows(leader_velocity, k), _stage_rows(distance, k)
-        if kind == _QUADROTOR:
-            x_next, A, B = quadrotor_follower._rk4(
-                X[k:k + 1], U[k:k + 1], v, d, constants, h, jacobians)
-        else:
-            x_next, A, B = unicycle_follower._rk4(
-                X[k:k + 1], U[k:k + 1], v, d, h, jacobians)
-        X[k + 1] = x_next[0]
-        if jacobians:
-            Ad[k] = A[0]
-            Bd[k] = B[0]
+    if kind == _QUADROTOR:
+        x_next, Ad, Bd = quadrotor_follower._rk4(
+            X[:1], U, leader_velocity, distance, constants, h, jacobians,
+            True)
+    else:
+        x_next, Ad, Bd = unicycle_follower._rk4(
+            X[:1], U, leader_velocity, distance, h, jacobians, True)
+    X[1:] = x_next
     return X, Ad, Bd
 
 
@@ -341,6 +328,15 @@ class SingleShootingBackend:
             self.costs = [self.prog.AddLinearCost(
                 np.zeros(b.stop - b.start), 0.0, self.v[b])
                 for b in self._blocks]
+        # The model's coefficients, written into these arrays and handed
+        # to the costs through views of them (a pybind11 call a block).
+        self._evaluators = [cost.evaluator() for cost in self.costs]
+        self._block_starts = np.array([b.start for b in self._blocks])
+        self._a = np.empty((1, n))
+        self._a_blocks = [self._a[:, b] if self._snopt else self._a[0, b]
+                          for b in self._blocks]
+        self._b = np.empty(len(self._blocks))
+        self._b_blocks = [self._b[j:j + 1] for j in range(self._b.size)]
         self._model_point = np.full(n, np.nan)
         self.prog.AddVisualizationCallback(self.model_cost_at, self.v)
         self.solver = SnoptSolver() if self._snopt else IpoptSolver()
@@ -392,18 +388,20 @@ class SingleShootingBackend:
             return  # IPOPT asks again for a point it has (a third of calls)
         self.evaluations += 1
         cost, grad, _ = self.evaluate(self.inputs_of(v))
-        a = (grad * self.D).ravel()
+        a = self._a[0]
+        np.multiply(grad.ravel(), self.D.ravel(), out=a)
         # Each block's model takes an equal share of the cost as its value
         # at v (positive, so that SNOPT's |.| is the model itself there).
-        share = cost / len(self._blocks)
-        for binding, block in zip(self.costs, self._blocks):
-            a_block = a[block]
-            b_block = share - a_block @ v[block]
-            if self._snopt:
-                binding.evaluator().UpdateCoefficients(a_block[None, :],
-                                                       np.array([b_block]))
-            else:
-                binding.evaluator().UpdateCoefficients(a_block, b_block)
+        np.subtract(cost / self._b.size,
+                    np.add.reduceat(a * v, self._block_starts), out=self._b)
+        if self._snopt:
+            for evaluator, a_block, b_block in zip(
+                    self._evaluators, self._a_blocks, self._b_blocks):
+                evaluator.UpdateCoefficients(a_block, b_block)
+        else:
+            for evaluator, a_block, b_block in zip(
+                    self._evaluators, self._a_blocks, self._b.tolist()):
+                evaluator.UpdateCoefficients(a_block, b_block)
         self._model_point = v
 
     def _scale(self, U):
