@@ -356,14 +356,27 @@ def test_nlp_backend_steps_a_scenario_with_its_clearance_rows():
     assert run.mpc_stats["uav_follower"]["failures"] == 0
 
 
+@pytest.mark.parametrize("per_stage", [False, True])
 @pytest.mark.parametrize("make", [_quadrotor, _unicycle])
-def test_compiled_rollout_is_the_models_rk4(make):
+def test_compiled_rollout_is_the_models_rk4(make, per_stage):
     mpc, (x0, params, reference) = make(horizon=6)
     qp = mpc.qp
     rng = np.random.default_rng(5)
+    if per_stage:  # the leader's velocity and distance given per stage
+        params = {key: value + 0.01 * rng.normal(size=(qp.N,) +
+                                                 value.shape[1:])
+                  for key, value in params.items()}
     U = mpc._guess(np.zeros(qp.n + 1), x0, reference)[1] + \
         0.1 * rng.normal(size=(qp.N, qp.model.nu))
-    X, Ad, Bd = rollout_function(qp.model)(x0, U, params, qp.h, True)
+    # The follower models' rollout is their compiled RK4 chained, not a
+    # model.rk4 call a stage.
+    def refuse(*args):
+        raise AssertionError("model.rk4 called")
+    qp.model.rk4 = refuse
+    rollout = rollout_function(qp.model)
+    X, Ad, Bd = rollout(x0, U, params, qp.h, True)
+    X_only = rollout(x0, U, params, qp.h, False)
+    del qp.model.rk4
     x_next, Ad_ref, Bd_ref = qp.model.rk4(X[:-1], U, params, qp.h, True)
     # The stages chained in one call are the same arithmetic as each
     # stage's step from its start: the same bits.
@@ -371,7 +384,6 @@ def test_compiled_rollout_is_the_models_rk4(make):
     np.testing.assert_array_equal(X[1:], x_next)
     np.testing.assert_array_equal(Ad, Ad_ref)
     np.testing.assert_array_equal(Bd, Bd_ref)
-    X_only = rollout_function(qp.model)(x0, U, params, qp.h, False)
     np.testing.assert_array_equal(X_only[0], X)
     assert X_only[1].shape[0] == X_only[2].shape[0] == 0
     # Any other model: one model.rk4 call a stage, the same numbers.
@@ -379,9 +391,9 @@ def test_compiled_rollout_is_the_models_rk4(make):
         def rk4(self, *args):
             return qp.model.rk4(*args)
     X2, Ad2, Bd2 = rollout_function(Other())(x0, U, params, qp.h, True)
-    np.testing.assert_allclose(X2, X, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(Ad2, Ad, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(Bd2, Bd, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(X2, X)
+    np.testing.assert_array_equal(Ad2, Ad)
+    np.testing.assert_array_equal(Bd2, Bd)
     assert rollout_function(Other())(x0, U, params, qp.h, False)[1] is None
 
 

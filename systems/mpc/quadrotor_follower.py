@@ -190,8 +190,9 @@ def _rk4(x, u, leader_velocity, distance, constants, h, jacobians,
     """One RK4 step of every stage: (x_next, Ad, Bd), the sensitivities by
     `rk4_generated.quadrotor_sensitivity` (empty without ``jacobians``).
     With ``chain`` the stages are one rollout from x[0] (x_next[k - 1] the
-    start of stage k; one call instead of one a stage, whose allocations
-    cost single shooting about a third of its rollout)."""
+    start of stage k, M the rows of u, only x[0] read; one call instead
+    of one a stage, whose allocations cost single shooting about a third
+    of its rollout)."""
     M, nx, nu = (u.shape[0] if chain else x.shape[0]), 12, 4
     K = M if jacobians else 0
     x_next, Ad, Bd = np.empty((M, nx)), np.empty((K, nx, nx)), \

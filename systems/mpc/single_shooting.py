@@ -8,9 +8,10 @@ unknowns are the N x nu inputs alone::
 
 the same optimum as the multiple-shooting program of `NlpBackend`. Cost
 and gradient come in doubles from compiled code: the rollout with its
-sensitivities (the models' RK4 kernels, one stage at a time) and the
-adjoint sweep (`kernels.adjoint_sweep`), handed to Drake in doubles as
-the point's first-order model in C++ costs (see `SingleShootingBackend`).
+sensitivities (the model's RK4 kernel chained over the stages in one
+call) and the adjoint sweep (`kernels.adjoint_sweep`), handed to Drake
+in doubles as the point's first-order model in C++ costs (see
+`SingleShootingBackend`).
 """
 
 import numpy as np
@@ -331,7 +332,8 @@ class SingleShootingBackend:
         # The model's coefficients, written into these arrays and handed
         # to the costs through views of them (a pybind11 call a block).
         self._evaluators = [cost.evaluator() for cost in self.costs]
-        self._block_starts = np.array([b.start for b in self._blocks])
+        self._block_starts = np.array([b.start for b in self._blocks],
+                                      dtype=np.intp)
         self._a = np.empty((1, n))
         self._a_blocks = [self._a[:, b] if self._snopt else self._a[0, b]
                           for b in self._blocks]
