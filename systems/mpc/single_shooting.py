@@ -396,14 +396,11 @@ class SingleShootingBackend:
         # at v (positive, so that SNOPT's |.| is the model itself there).
         np.subtract(cost / self._b.size,
                     np.add.reduceat(a * v, self._block_starts), out=self._b)
-        if self._snopt:
-            for evaluator, a_block, b_block in zip(
-                    self._evaluators, self._a_blocks, self._b_blocks):
-                evaluator.UpdateCoefficients(a_block, b_block)
-        else:
-            for evaluator, a_block, b_block in zip(
-                    self._evaluators, self._a_blocks, self._b.tolist()):
-                evaluator.UpdateCoefficients(a_block, b_block)
+        # SNOPT's L1NormCost takes b as a vector, IPOPT's LinearCost a float.
+        b_blocks = self._b_blocks if self._snopt else self._b.tolist()
+        for evaluator, a_block, b_block in zip(self._evaluators,
+                                               self._a_blocks, b_blocks):
+            evaluator.UpdateCoefficients(a_block, b_block)
         self._model_point = v
 
     def _scale(self, U):
