@@ -148,6 +148,18 @@ def linearized_vectors(x0, X, U, X_next, r, Jx, Ju, rN, JN, W, WN,
 
 
 @njit(cache=True)
+def linearized_plan(x0, X, U, X_next, r, Jx, Ju, rN, JN, W, WN,
+                    stage_products, terminal_products, C, input_lower,
+                    input_upper, q, lower, upper):
+    """`linearized_vectors` without the Hessian (a step on kept
+    Jacobians): z_bar alone (its four empty blocks not handed back to
+    Python: 1.8 us a step)."""
+    return linearized_vectors(x0, X, U, X_next, r, Jx, Ju, rN, JN, W, WN,
+                              stage_products, terminal_products, False, C,
+                              input_lower, input_upper, q, lower, upper)[0]
+
+
+@njit(cache=True)
 def shifted_plan(plan, N, nx, nu):
     """(X (N+1, nx), U (N, nu)) of the stacked ``plan`` [flag, X, U]
     shifted by one interval, the last stage repeated (new arrays)."""

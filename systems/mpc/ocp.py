@@ -37,6 +37,7 @@ import scipy.sparse as sparse
 
 from bearing_formation.systems.mpc.kernels import (
     BLAS_SIZE,
+    linearized_plan,
     linearized_vectors,
     pattern_products,
 )
@@ -293,12 +294,18 @@ class MultipleShootingQp:
         # Gauss-Newton gradient (and with a refresh the Hessian) and the
         # QP's vectors, in deviations dz from the plan: dx_0 = x0 - xb_0
         # and dx_{k+1} - Ad dx_k - Bd du_k = F(xb_k, ub_k) - xb_{k+1}.
-        self.z_bar, Hxx, Hxu, Huu, HN = linearized_vectors(
+        arguments = (
             np.asarray(x0, dtype=float), X, U, X_next, r, Jx, Ju,
             np.ascontiguousarray(rN, dtype=float),
             np.ascontiguousarray(JN, dtype=float), self.W, self.WN,
-            self._stage_products, self._terminal_products, refresh, self._C,
-            *self._input_limits, self.q, self.lower, self.upper)
+            self._stage_products, self._terminal_products)
+        vectors = (self._C, *self._input_limits, self.q, self.lower,
+                   self.upper)
+        if refresh:
+            self.z_bar, Hxx, Hxu, Huu, HN = linearized_vectors(
+                *arguments, True, *vectors)
+        else:
+            self.z_bar = linearized_plan(*arguments, *vectors)
         if refresh:
             self._jacobians = Jacobians(Ad, Bd, Jx, Ju, JN, Hxx, Hxu, Huu,
                                         HN[0])

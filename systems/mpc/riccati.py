@@ -161,7 +161,9 @@ class RiccatiBackend:
             if factor is not None:
                 warm.solver["factor"] = (free, factor)
         if factor is not None:
-            self.path["free" if free.all() else "active"] += 1
+            # (count_nonzero: 0.3 against 1.0 us of ndarray.all.)
+            self.path["free" if np.count_nonzero(free) == free.size
+                      else "active"] += 1
         du = w if self.C_inv is None else w @ self.C_inv.T
         z, finite_z, _ = stacked_solution(qp.z_bar, dX, du, lam)
         success = success and finite_z

@@ -333,9 +333,27 @@ def _stage_residuals(x, u, bearing, input_reference, leader_heading,
     return r, Jx, Ju
 
 
-_NO_INPUT = np.zeros((1, 2))
 #: The stage residuals' rows that the terminal cost has.
 _TERMINAL_ROWS = np.array([0, 1, 2, 5, 6, 7])
+
+
+@njit(cache=True)
+def _terminal_residuals(x, bearing, input_reference, leader_heading,
+                        reverse_bearing, bearing_scale, sign):
+    """The `_TERMINAL_ROWS` of `_stage_residuals` at the one state x (4,)
+    (no input), bearing (3,): (r (6,), Jx (6, 4)). One call instead of the
+    stage kernel's and two fancy indexings (8.6 -> 3 us a step)."""
+    r, Jx, _ = _stage_residuals(
+        x.reshape((1, 4)), np.zeros((1, 2)), bearing.reshape((1, 3)),
+        input_reference, leader_heading, reverse_bearing,
+        bearing_scale[:, 0], sign, True, 0)
+    rows = _TERMINAL_ROWS.size
+    rN, JN = np.empty(rows), np.empty((rows, 4))
+    for a in range(rows):
+        rN[a] = r[0, _TERMINAL_ROWS[a]]
+        for j in range(4):
+            JN[a, j] = Jx[0, _TERMINAL_ROWS[a], j]
+    return rN, JN
 
 
 class UnicycleFollowerModel:
@@ -407,12 +425,11 @@ class UnicycleFollowerModel:
         residuals, at the end of the horizon."""
         def values(key):
             return np.ascontiguousarray(ref[key], dtype=float)
-        r, Jx, _ = _stage_residuals(
-            np.ascontiguousarray(x, dtype=float)[None], _NO_INPUT,
-            values("bearing_terminal")[None], values("input_reference"),
+        return _terminal_residuals(
+            np.ascontiguousarray(x, dtype=float),
+            values("bearing_terminal"), values("input_reference"),
             values("leader_heading_terminal"), values("reverse_bearing"),
-            values("bearing_scale")[:, 0], self.leader_frame_sign, True, 0)
-        return r[0, _TERMINAL_ROWS], Jx[0, _TERMINAL_ROWS]
+            values("bearing_scale"), self.leader_frame_sign)
 
 
 #: `unicycle_leader_update`'s `fused` without fusion: the low-pass filter.
