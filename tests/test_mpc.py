@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from pydrake.systems.analysis import Simulator
 
 from bearing_formation.diagrams.build import build
 from bearing_formation.diagrams.library import get_scenario
@@ -376,6 +377,35 @@ def test_solver_statistics_output_counts_failures_in_a_run():
     assert len(calls) == 13
     assert run.mpc_stats["ugv_1"]["solves"] == 12
     assert run.mpc_stats["ugv_1"]["failures"] == 8
+
+
+@pytest.mark.parametrize("interval, kept", [(10, 1), (1, 0)])
+def test_initialize_warms_the_kept_jacobian_linearisation(monkeypatch,
+                                                          interval, kept):
+    # The warm-up at Initialize loads the kernels a run's steps call, so
+    # that none is first loaded inside a timed step: with an interval the
+    # kept Jacobians' own (`linearized_plan`) too, by a linearisation
+    # without a second solve (OSQP would keep that solve's duals).
+    import bearing_formation.systems.mpc.ocp as ocp
+    built = build(get_scenario("uav-ugv").with_mpc_settings(
+        jacobian_interval=interval))
+    mpc = built.mpcs["ugv_1"]
+    plans, solves = [], []
+    real_plan, real_solve = ocp.linearized_plan, mpc.backend.solve
+
+    def counted_plan(*arguments):
+        plans.append(1)
+        return real_plan(*arguments)
+
+    def counted_solve(*arguments, **keywords):
+        solves.append(1)
+        return real_solve(*arguments, **keywords)
+    monkeypatch.setattr(ocp, "linearized_plan", counted_plan)
+    mpc.backend.solve = counted_solve
+    simulator = Simulator(built.diagram)
+    built.set_initial_conditions(simulator.get_mutable_context())
+    simulator.Initialize()
+    assert (len(plans), len(solves)) == (kept, 1)
 
 
 def test_distance_estimator_converges_under_relative_motion():

@@ -397,10 +397,15 @@ class FollowerMpc(LeafSystem):
             self._bearing_override = None
         if not self._warmed_up:
             # One throw-away step loads the compiled kernels (and LAPACK),
-            # so that the first step of the run is timed like the others.
+            # so that the first step of the run is timed like the others;
+            # with an interval, a linearisation on its kept Jacobians loads
+            # theirs (`linearized_plan`; no solve: OSQP keeps its duals).
             recorder, self.recorder = self.recorder, None
-            self.step(x0, params, reference, np.zeros(self.qp.n + 1),
-                      WarmStart())
+            warm, no_plan = WarmStart(), np.zeros(self.qp.n + 1)
+            self.step(x0, params, reference, no_plan, warm)
+            if self.jacobian_interval > 1:
+                X, U = self._guess(no_plan, x0, reference)
+                self.qp.linearize(x0, X, U, params, reference, False, warm)
             self.recorder, self._warmed_up = recorder, True
         state.get_mutable_abstract_state(self._warm_start_index).set_value(
             WarmStart())
