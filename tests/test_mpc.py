@@ -120,6 +120,76 @@ def test_residual_jacobians_match_finite_differences(make_mpc):
                                 for zi in z]), x[:1])[0], atol=1e-7)
 
 
+def _team_plan(name):
+    """A team follower MPC, its first problem and a plan near its guess."""
+    built = build(get_scenario("team"))
+    mpc = built.mpcs[name]
+    context = mpc.GetMyContextFromRoot(built.diagram.CreateDefaultContext())
+    x0, params, reference = mpc.read_problem(context)
+    X, U = mpc._guess(np.zeros(mpc.qp.n + 1), x0, reference)
+    rng = np.random.default_rng(3)
+    return (mpc, x0, params, reference,
+            X + 0.01 * rng.standard_normal(X.shape),
+            U + 0.1 * rng.standard_normal(U.shape))
+
+
+@pytest.mark.parametrize("name", ["uav_follower", "ugv_1"])
+@pytest.mark.parametrize("rows", ["far", "near", "none"])
+def test_plan_residuals_equal_the_calls_one_by_one(name, rows):
+    # A step on kept Jacobians takes rk4's states and the residuals'
+    # values from one compiled call: the same bits as the three calls,
+    # with the clearance rows far (zeros), near (filled) or absent.
+    mpc, _, params, reference, X, U = _team_plan(name)
+    model, N, h = mpc.model, mpc.qp.N, mpc.qp.h
+    if rows == "none":
+        model = model._model
+    else:
+        reference = model.with_offsets(reference, None)
+        reference["clearance_far"] = rows == "far"
+        if rows == "near":  # every row positive somewhere
+            reference["clearance_bounds"] = np.full_like(
+                reference["clearance_bounds"], 0.5)
+    x_next, r, rN = model.plan_residuals(X, U, params, reference, h)
+    assert np.array_equal(x_next, model.rk4(X[:N], U, params, h, False)[0])
+    assert np.array_equal(
+        r, model.stage_residuals(X[:N], U, reference, False)[0])
+    assert np.array_equal(rN, model.terminal_residuals(X[N], reference)[0])
+    if rows != "none":
+        filled = np.count_nonzero(r[:, model._model.nr:])
+        assert (filled > 0) == (rows == "near")
+
+
+class _WithoutPlanResiduals:
+    """A model as a user may write one: no ``plan_residuals``."""
+
+    plan_residuals = None
+
+    def __init__(self, model):
+        self._model = model
+
+    def __getattr__(self, name):
+        return getattr(self._model, name)
+
+
+@pytest.mark.parametrize("name", ["uav_follower", "ugv_1"])
+def test_a_model_without_plan_residuals_gives_the_same_kept_step(name):
+    from bearing_formation.systems.mpc.follower import WarmStart
+    mpc, x0, params, reference, X, U = _team_plan(name)
+    qp, warm = mpc.qp, WarmStart()
+    reference = mpc.model.with_offsets(reference, None)
+    qp.linearize(x0, X, U, params, reference, True, warm)
+    qp.linearize(x0, X, U, params, reference, False, warm)
+    fused = [a.copy() for a in (qp.q, qp.lower, qp.upper, qp.z_bar)]
+    model = qp.model
+    qp.model = _WithoutPlanResiduals(model)
+    try:
+        qp.linearize(x0, X, U, params, reference, False, warm)
+    finally:
+        qp.model = model
+    for got, want in zip(fused, (qp.q, qp.lower, qp.upper, qp.z_bar)):
+        assert np.array_equal(got, want)
+
+
 def _fixed_quadrotor_problem(horizon=10):
     mpc = QuadrotorFollowerMpc(horizon=horizon)
     state = np.zeros(12)

@@ -425,6 +425,10 @@ class ClearanceModel:
         # a lookup).
         for name in ("nx", "nu", "nr_terminal", "rk4", "terminal_residuals"):
             setattr(self, name, getattr(model, name))
+        # A step on kept Jacobians in one call when the model has one (None:
+        # the QP calls rk4 and the residuals one by one).
+        self.plan_residuals = self._plan_residuals if getattr(
+            model, "plan_residuals", None) is not None else None
         self._load()
 
     def _load(self):
@@ -454,9 +458,14 @@ class ClearanceModel:
         return getattr(self._model, name)
 
     def stage_residuals(self, x, u, ref, jacobians=True):
-        K = self.rows.count
         r, Jx, Ju = self._model.stage_residuals(x, u, ref, jacobians,
-                                                extra_rows=K)
+                                                extra_rows=self.rows.count)
+        self._fill(x, u, ref, r, Jx, Ju, jacobians)
+        return r, Jx, Ju
+
+    def _fill(self, x, u, ref, r, Jx, Ju, jacobians):
+        """Writes the rows, the last of (r, Jx, Ju)."""
+        K = self.rows.count
         if ref.get("clearance_far", False):
             # No row can bind: zero rows (their Jacobians are zeros). Not
             # the kernel: its empty arguments would be a second signature,
@@ -469,7 +478,15 @@ class ClearanceModel:
                 dx, du = _NO_JACOBIANS, _NO_JACOBIANS
             _fill_rows(r, Jx, Ju, _vector(velocity), _vector(dx),
                        _vector(du), normals, bounds, offsets, jacobians)
-        return r, Jx, Ju
+
+    def _plan_residuals(self, X, U, p, ref, h):
+        """The model's ``plan_residuals`` with the rows filled, as
+        `stage_residuals` fills them without Jacobians."""
+        x_next, r, rN = self._model.plan_residuals(
+            X, U, p, ref, h, extra_rows=self.rows.count)
+        self._fill(X[:U.shape[0]], U, ref, r, _NO_JACOBIANS, _NO_JACOBIANS,
+                   False)
+        return x_next, r, rN
 
     def _rows(self, ref, stages):
         """(normals (K, 3), bounds, offsets (stages or 1, K)) of the

@@ -27,6 +27,9 @@ the end, r unset and the Jacobians zero there, for a wrapper such as
 `clearance.ClearanceModel` to fill);
 ``terminal_residuals(x, ref) -> (r, Jx)``; and the input constraint
 ``input_matrix (nc, nu), input_lower (nc,), input_upper (nc,)``.
+Optionally ``plan_residuals(X, U, p, ref, h) -> (x_next, r, rN)``: the
+first of `rk4`'s outputs at X[:N], U and the residuals' values (no
+Jacobians) in one call, what a step on kept Jacobians needs.
 """
 
 import collections
@@ -282,12 +285,13 @@ class MultipleShootingQp:
                     self._jacobians = warm.jacobians
                     self._layouts_stale = True
         refresh = update_matrices or self._jacobians is None
-        if refresh:
-            X_next, Ad, Bd = model.rk4(X[:N], U, params, self.h, True)
+        fused = None if refresh else getattr(model, "plan_residuals", None)
+        if fused is not None:  # kept Jacobians: the values, in one call
+            X_next, r, rN = fused(X, U, params, reference, self.h)
         else:
-            X_next = model.rk4(X[:N], U, params, self.h, False)[0]
-        r, Jx, Ju = model.stage_residuals(X[:N], U, reference, refresh)
-        rN, JN = model.terminal_residuals(X[N], reference)
+            X_next, Ad, Bd = model.rk4(X[:N], U, params, self.h, refresh)
+            r, Jx, Ju = model.stage_residuals(X[:N], U, reference, refresh)
+            rN, JN = model.terminal_residuals(X[N], reference)
         if not refresh:  # the gradient J^T W r with the kept Jacobians
             kept = self._jacobians
             Jx, Ju, JN = kept.Jx, kept.Ju, kept.JN

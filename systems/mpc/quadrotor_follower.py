@@ -275,6 +275,18 @@ _MINUS_EYE = -np.eye(12)
 _MINUS_EYE.setflags(write=False)
 
 
+@njit(cache=True)
+def _plan_residuals(X, U, leader_velocity, distance, constants, h, target,
+                    actuation, max_tilt, extra_rows):
+    """`QuadrotorFollowerModel.plan_residuals` compiled: X (N+1, 12)."""
+    N = U.shape[0]
+    x = X[:N]
+    x_next = _rk4(x, U, leader_velocity, distance, constants, h, False)[0]
+    r = _stage_residuals(x, U, target, actuation, max_tilt, False,
+                         extra_rows)[0]
+    return x_next, r, _terminal_residuals(X[N], target)
+
+
 def rotor_limited_inputs(params, box_lower, box_upper):
     """The input constraint (C, lower, upper) on u = [tau_x, tau_y, tau_z,
     T]: the rotor limits 0 <= u_i^2 <= w_max^2, linear in u through the
@@ -399,6 +411,19 @@ class QuadrotorFollowerModel:
         only))."""
         return _terminal_residuals(np.ascontiguousarray(x, dtype=float),
                                    self._target(ref)), _MINUS_EYE
+
+    def plan_residuals(self, X, U, p, ref, h, extra_rows=0):
+        """`rk4` (no sensitivities) of the stages X[:N], U, `stage_residuals`
+        there (no Jacobians; ``extra_rows`` unset rows) and
+        `terminal_residuals` at X[N], in one compiled call: (x_next, r,
+        rN), the same values (a step on kept Jacobians needs nothing
+        else)."""
+        X = np.ascontiguousarray(X, dtype=float)
+        _, u, velocity, distance = stage_arrays(X[:-1], U, p)
+        return _plan_residuals(
+            X, u, velocity, distance, self._constants, h, self._target(ref),
+            np.ascontiguousarray(ref["leader_actuation"], dtype=float),
+            self.max_tilt, extra_rows)
 
 
 class QuadrotorFollowerMpc(FollowerMpc):

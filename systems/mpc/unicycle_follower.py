@@ -432,6 +432,42 @@ class UnicycleFollowerModel:
             values("bearing_scale"), self.leader_frame_sign)
 
 
+    def plan_residuals(self, X, U, p, ref, h, extra_rows=0):
+        """`rk4` (no sensitivities) of the stages X[:N], U, `stage_residuals`
+        there (no Jacobians; ``extra_rows`` unset rows) and
+        `terminal_residuals` at X[N], in one compiled call: (x_next, r,
+        rN), the same values (a step on kept Jacobians needs nothing
+        else; the three calls cost about 10 us more)."""
+        def values(key):
+            return np.ascontiguousarray(ref[key], dtype=float)
+        X = np.ascontiguousarray(X, dtype=float)
+        _, u, velocity, distance = stage_arrays(X[:-1], U, p)
+        return _plan_residuals(
+            X, u, velocity, distance, h, values("bearing"),
+            values("input_reference"), values("leader_heading"),
+            values("reverse_bearing"), values("bearing_scale"),
+            values("bearing_terminal"), values("leader_heading_terminal"),
+            self.leader_frame_sign, extra_rows)
+
+
+@njit(cache=True)
+def _plan_residuals(X, U, leader_velocity, distance, h, bearing,
+                    input_reference, leader_heading, reverse_bearing,
+                    bearing_scale, bearing_terminal, heading_terminal, sign,
+                    extra_rows):
+    """`UnicycleFollowerModel.plan_residuals` compiled: X (N+1, 4)."""
+    N = U.shape[0]
+    x = X[:N]
+    x_next = _rk4(x, U, leader_velocity, distance, h, False)[0]
+    r = _stage_residuals(x, U, bearing, input_reference,
+                         leader_heading[:, 0], reverse_bearing,
+                         bearing_scale[:, 0], sign, False, extra_rows)[0]
+    rN = _terminal_residuals(X[N], bearing_terminal, input_reference,
+                             heading_terminal, reverse_bearing,
+                             bearing_scale, sign)[0]
+    return x_next, r, rN
+
+
 #: `unicycle_leader_update`'s `fused` without fusion: the low-pass filter.
 _LOW_PASS = np.zeros(0)
 
