@@ -172,11 +172,17 @@ class _WithoutPlanResiduals:
 
 
 @pytest.mark.parametrize("name", ["uav_follower", "ugv_1"])
-def test_a_model_without_plan_residuals_gives_the_same_kept_step(name):
+@pytest.mark.parametrize("far", [True, False])
+def test_a_model_without_plan_residuals_gives_the_same_kept_step(name,
+                                                                 far):
     from bearing_formation.systems.mpc.follower import WarmStart
     mpc, x0, params, reference, X, U = _team_plan(name)
     qp, warm = mpc.qp, WarmStart()
     reference = mpc.model.with_offsets(reference, None)
+    reference["clearance_far"] = far
+    if not far:  # the rows filled, not zeroed
+        reference["clearance_bounds"] = np.full_like(
+            reference["clearance_bounds"], 0.5)
     qp.linearize(x0, X, U, params, reference, True, warm)
     qp.linearize(x0, X, U, params, reference, False, warm)
     fused = [a.copy() for a in (qp.q, qp.lower, qp.upper, qp.z_bar)]

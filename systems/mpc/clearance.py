@@ -395,7 +395,9 @@ _NO_JACOBIANS = np.zeros((0, 3, 0))
 class ClearanceModel:
     """A prediction model with the clearance rows appended to its stage
     residuals (the model's other attributes pass through; those a step
-    uses are copied at construction, so wrap the model once it is set up).
+    uses are copied at construction, so wrap the model once it is set up;
+    ``plan_residuals`` is wrapped, with the rows, or None when the model
+    has none, decided at construction too).
     The model's ``stage_residuals`` takes ``extra_rows``: rows it leaves
     for these (see `MultipleShootingQp`'s model protocol).
 

@@ -29,7 +29,11 @@ the end, r unset and the Jacobians zero there, for a wrapper such as
 ``input_matrix (nc, nu), input_lower (nc,), input_upper (nc,)``.
 Optionally ``plan_residuals(X, U, p, ref, h) -> (x_next, r, rN)``: the
 first of `rk4`'s outputs at X[:N], U and the residuals' values (no
-Jacobians) in one call, what a step on kept Jacobians needs.
+Jacobians) in one call, what a step on kept Jacobians needs; r must be
+this model's ``stage_residuals(X[:N], U, ref, False)[0]``, rows a
+wrapper adds included. A wrapper that passes attributes through
+(``__getattr__``) and adds rows must therefore set its own
+``plan_residuals`` (or None), as `clearance.ClearanceModel` does.
 """
 
 import collections

@@ -431,7 +431,6 @@ class UnicycleFollowerModel:
             values("leader_heading_terminal"), values("reverse_bearing"),
             values("bearing_scale"), self.leader_frame_sign)
 
-
     def plan_residuals(self, X, U, p, ref, h, extra_rows=0):
         """`rk4` (no sensitivities) of the stages X[:N], U, `stage_residuals`
         there (no Jacobians; ``extra_rows`` unset rows) and
