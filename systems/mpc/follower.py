@@ -399,7 +399,8 @@ class FollowerMpc(LeafSystem):
             # One throw-away step loads the compiled kernels (and LAPACK),
             # so that the first step of the run is timed like the others;
             # with an interval, a linearisation on its kept Jacobians loads
-            # theirs (`linearized_plan`; no solve: OSQP keeps its duals).
+            # theirs (`linearized_plan`, the model's `plan_residuals`; no
+            # solve: OSQP keeps its duals).
             recorder, self.recorder = self.recorder, None
             warm, no_plan = WarmStart(), np.zeros(self.qp.n + 1)
             self.step(x0, params, reference, no_plan, warm)

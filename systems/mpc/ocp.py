@@ -312,9 +312,6 @@ class MultipleShootingQp:
         if refresh:
             self.z_bar, Hxx, Hxu, Huu, HN = linearized_vectors(
                 *arguments, True, *vectors)
-        else:
-            self.z_bar = linearized_plan(*arguments, *vectors)
-        if refresh:
             self._jacobians = Jacobians(Ad, Bd, Jx, Ju, JN, Hxx, Hxu, Huu,
                                         HN[0])
             self._layouts_stale = True
@@ -324,6 +321,7 @@ class MultipleShootingQp:
                 warm.generation = next(_GENERATIONS)
                 warm.steps_since_refresh = 0
         else:
+            self.z_bar = linearized_plan(*arguments, *vectors)
             self.matrices_changed = reloaded
         if warm is not None:
             warm.steps_since_refresh += 1

@@ -333,6 +333,12 @@ def _stage_residuals(x, u, bearing, input_reference, leader_heading,
     return r, Jx, Ju
 
 
+def _floats(ref, key):
+    """The reference's entry `key` as a contiguous float array (what the
+    kernels take)."""
+    return np.ascontiguousarray(ref[key], dtype=float)
+
+
 #: The stage residuals' rows that the terminal cost has.
 _TERMINAL_ROWS = np.array([0, 1, 2, 5, 6, 7])
 
@@ -410,26 +416,25 @@ class UnicycleFollowerModel:
         """(r, Jx, Ju) of the stage cost (see `_stage_residuals`), with
         ``extra_rows`` unset rows after the model's for the caller
         (`ClearanceModel`)."""
-        def values(key):
-            return np.ascontiguousarray(ref[key], dtype=float)
         return _stage_residuals(
             np.ascontiguousarray(x, dtype=float),
             np.ascontiguousarray(u, dtype=float),
-            values("bearing"), values("input_reference"),
-            values("leader_heading")[:, 0], values("reverse_bearing"),
-            values("bearing_scale")[:, 0], self.leader_frame_sign, jacobians,
-            extra_rows)
+            _floats(ref, "bearing"), _floats(ref, "input_reference"),
+            _floats(ref, "leader_heading")[:, 0],
+            _floats(ref, "reverse_bearing"),
+            _floats(ref, "bearing_scale")[:, 0], self.leader_frame_sign,
+            jacobians, extra_rows)
 
     def terminal_residuals(self, x, ref):
         """[g_ref - g, leader-frame bearing error]: those rows of the stage
         residuals, at the end of the horizon."""
-        def values(key):
-            return np.ascontiguousarray(ref[key], dtype=float)
         return _terminal_residuals(
             np.ascontiguousarray(x, dtype=float),
-            values("bearing_terminal"), values("input_reference"),
-            values("leader_heading_terminal"), values("reverse_bearing"),
-            values("bearing_scale"), self.leader_frame_sign)
+            _floats(ref, "bearing_terminal"),
+            _floats(ref, "input_reference"),
+            _floats(ref, "leader_heading_terminal"),
+            _floats(ref, "reverse_bearing"), _floats(ref, "bearing_scale"),
+            self.leader_frame_sign)
 
     def plan_residuals(self, X, U, p, ref, h, extra_rows=0):
         """`rk4` (no sensitivities) of the stages X[:N], U, `stage_residuals`
@@ -437,16 +442,15 @@ class UnicycleFollowerModel:
         `terminal_residuals` at X[N], in one compiled call: (x_next, r,
         rN), the same values (a step on kept Jacobians needs nothing
         else; the three calls cost about 10 us more)."""
-        def values(key):
-            return np.ascontiguousarray(ref[key], dtype=float)
         X = np.ascontiguousarray(X, dtype=float)
         _, u, velocity, distance = stage_arrays(X[:-1], U, p)
         return _plan_residuals(
-            X, u, velocity, distance, h, values("bearing"),
-            values("input_reference"), values("leader_heading"),
-            values("reverse_bearing"), values("bearing_scale"),
-            values("bearing_terminal"), values("leader_heading_terminal"),
-            self.leader_frame_sign, extra_rows)
+            X, u, velocity, distance, h, _floats(ref, "bearing"),
+            _floats(ref, "input_reference"), _floats(ref, "leader_heading"),
+            _floats(ref, "reverse_bearing"), _floats(ref, "bearing_scale"),
+            _floats(ref, "bearing_terminal"),
+            _floats(ref, "leader_heading_terminal"), self.leader_frame_sign,
+            extra_rows)
 
 
 @njit(cache=True)
