@@ -159,6 +159,25 @@ def test_plan_residuals_equal_the_calls_one_by_one(name, rows):
         assert (filled > 0) == (rows == "near")
 
 
+@pytest.mark.parametrize("name", ["uav_follower", "ugv_1"])
+def test_plan_residuals_name_a_plan_of_the_wrong_shape(name):
+    mpc, _, params, reference, X, U = _team_plan(name)
+    model, h = mpc.model._model, mpc.qp.h
+    with pytest.raises(ValueError, match=r"plan states must have shape "
+                       rf"\(81, {model.nx}\) for 80 inputs, got \(80,"):
+        model.plan_residuals(X[:-1], U, params, reference, h)
+    with pytest.raises(ValueError, match=rf"plan inputs must have shape "
+                       rf"\(N, {model.nu}\), got \(80, 1\)"):
+        model.plan_residuals(X, U[:, :1], params, reference, h)
+
+
+def test_unicycle_terminal_residuals_name_a_state_of_the_wrong_size():
+    mpc, _, _, reference, X, _ = _team_plan("ugv_1")
+    with pytest.raises(ValueError, match=r"terminal state must have 4 "
+                       r"entries, got shape \(3,\)"):
+        mpc.model.terminal_residuals(X[-1, :3], reference)
+
+
 class _WithoutPlanResiduals:
     """A model as a user may write one: no ``plan_residuals``."""
 

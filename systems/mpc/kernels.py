@@ -28,6 +28,21 @@ def stage_arrays(x, u, params):
             np.ascontiguousarray(params["distance"][:, 0], dtype=float))
 
 
+def plan_states(X, U, nx, nu):
+    """The plan's states X as a contiguous float array (N+1, nx) for the
+    inputs U (N, nu); raises ValueError naming a shape that does not fit
+    (the kernels index unchecked)."""
+    X = np.ascontiguousarray(X, dtype=float)
+    shape = np.shape(U)
+    if len(shape) != 2 or shape[1] != nu:
+        raise ValueError(f"plan inputs must have shape (N, {nu}), got "
+                         f"{shape}")
+    if X.shape != (shape[0] + 1, nx):
+        raise ValueError(f"plan states must have shape ({shape[0] + 1}, "
+                         f"{nx}) for {shape[0]} inputs, got {X.shape}")
+    return X
+
+
 @njit(cache=True)
 def stage(values, k):
     """Entry k of per-stage values, or their one entry held over the

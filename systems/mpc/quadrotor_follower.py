@@ -15,6 +15,7 @@ from bearing_formation.systems.mpc.follower_inputs import (
     quadrotor_problem,
 )
 from bearing_formation.systems.mpc.kernels import (
+    plan_states,
     stage,
     stage_arrays,
 )
@@ -418,7 +419,7 @@ class QuadrotorFollowerModel:
         `terminal_residuals` at X[N], in one compiled call: (x_next, r,
         rN), the same values (a step on kept Jacobians needs nothing
         else)."""
-        X = np.ascontiguousarray(X, dtype=float)
+        X = plan_states(X, U, self.nx, self.nu)
         _, u, velocity, distance = stage_arrays(X[:-1], U, p)
         return _plan_residuals(
             X, u, velocity, distance, self._constants, h, self._target(ref),

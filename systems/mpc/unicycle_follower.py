@@ -54,6 +54,7 @@ from bearing_formation.systems.mpc import follower_inputs
 from bearing_formation.systems.mpc.clearance import ClearanceRows
 from bearing_formation.systems.mpc.follower import FollowerMpc, diagonal_weights
 from bearing_formation.systems.mpc.kernels import (
+    plan_states,
     stage,
     stage_arrays,
 )
@@ -428,8 +429,12 @@ class UnicycleFollowerModel:
     def terminal_residuals(self, x, ref):
         """[g_ref - g, leader-frame bearing error]: those rows of the stage
         residuals, at the end of the horizon."""
+        x = np.ascontiguousarray(x, dtype=float)
+        if x.shape != (4,):
+            raise ValueError(f"terminal state must have 4 entries, got shape "
+                             f"{x.shape}")
         return _terminal_residuals(
-            np.ascontiguousarray(x, dtype=float),
+            x,
             _floats(ref, "bearing_terminal"),
             _floats(ref, "input_reference"),
             _floats(ref, "leader_heading_terminal"),
@@ -442,7 +447,7 @@ class UnicycleFollowerModel:
         `terminal_residuals` at X[N], in one compiled call: (x_next, r,
         rN), the same values (a step on kept Jacobians needs nothing
         else; the three calls cost about 10 us more)."""
-        X = np.ascontiguousarray(X, dtype=float)
+        X = plan_states(X, U, self.nx, self.nu)
         _, u, velocity, distance = stage_arrays(X[:-1], U, p)
         return _plan_residuals(
             X, u, velocity, distance, h, _floats(ref, "bearing"),
